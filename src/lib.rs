@@ -1,0 +1,16 @@
+//! capsid: phase-field-crystal (PFC) capsids after Aland, Rätz, Röger, Voigt (2012).
+//!
+//! Stage one ([`stage1`]): the PFC density on a triangulated sphere ([`mesh`], [`assembly`],
+//! [`pfc`]), its particles and defects ([`particles`]), written as the defects artifact
+//! ([`artifact`], [`io`]). Stage two consumes only that artifact.
+pub mod artifact;
+pub mod assembly;
+pub mod figures;
+pub mod io;
+pub mod mesh;
+pub mod particles;
+pub mod pfc;
+pub mod rng;
+pub mod scene;
+pub mod solvers;
+pub mod stage1;

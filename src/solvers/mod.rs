@@ -1,0 +1,2 @@
+//! Linear solvers: sparse direct (faer) and matrix-free Krylov methods.
+pub mod direct;
