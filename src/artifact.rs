@@ -139,7 +139,10 @@ pub fn summarize(particles: &[Particle]) -> Summary {
 #[derive(Debug, thiserror::Error)]
 pub enum ArtifactError {
     #[error("{path}: cannot read defects artifact: {source}")]
-    Read { path: String, source: std::io::Error },
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("{path}: not a defects artifact: {msg}")]
     Parse { path: String, msg: String },
     #[error("{path}: field `schema_version`: version {found} is not supported (this build reads {DEFECTS_SCHEMA_VERSION})")]
@@ -152,7 +155,11 @@ pub enum ArtifactError {
         found: String,
     },
     #[error("{path}: field `{field}`: {msg}")]
-    Mismatch { path: String, field: String, msg: String },
+    Mismatch {
+        path: String,
+        field: String,
+        msg: String,
+    },
     #[error(transparent)]
     Io(#[from] IoError),
 }
@@ -166,24 +173,32 @@ impl DefectsArtifact {
             path: p.clone(),
             source,
         })?;
-        let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| ArtifactError::Parse {
-            path: p.clone(),
-            msg: e.to_string(),
-        })?;
+        let value: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| ArtifactError::Parse {
+                path: p.clone(),
+                msg: e.to_string(),
+            })?;
         if value.get("schema").and_then(|s| s.as_str()) != Some(DEFECTS_SCHEMA) {
             return Err(ArtifactError::Parse {
                 path: p,
                 msg: format!("field `schema` must be \"{DEFECTS_SCHEMA}\""),
             });
         }
-        let version = value.get("schema_version").and_then(|v| v.as_u64()).unwrap_or(0);
+        let version = value
+            .get("schema_version")
+            .and_then(|v| v.as_u64())
+            .unwrap_or(0);
         if version != DEFECTS_SCHEMA_VERSION as u64 {
-            return Err(ArtifactError::Version { path: p, found: version });
+            return Err(ArtifactError::Version {
+                path: p,
+                found: version,
+            });
         }
-        let art: DefectsArtifact = serde_json::from_value(value).map_err(|e| ArtifactError::Parse {
-            path: p.clone(),
-            msg: e.to_string(),
-        })?;
+        let art: DefectsArtifact =
+            serde_json::from_value(value).map_err(|e| ArtifactError::Parse {
+                path: p.clone(),
+                msg: e.to_string(),
+            })?;
         let mesh_path = path.parent().unwrap_or(Path::new(".")).join(&art.mesh.file);
         let found = sha256_file(&mesh_path)?;
         if found != art.mesh.sha256 {
@@ -198,7 +213,11 @@ impl DefectsArtifact {
     }
 
     /// The density mesh of the artifact, checked against the JSON.
-    pub fn load_mesh(&self, json_path: &Path, mesh_path: &Path) -> Result<TriMeshData, ArtifactError> {
+    pub fn load_mesh(
+        &self,
+        json_path: &Path,
+        mesh_path: &Path,
+    ) -> Result<TriMeshData, ArtifactError> {
         let mesh = read_vtu(mesh_path)?;
         let p = json_path.display().to_string();
         if mesh.points.len() != self.mesh.vertices || mesh.triangles.len() != self.mesh.triangles {

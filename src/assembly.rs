@@ -178,7 +178,11 @@ pub fn local_stiffness_into(p: [[f64; 3]; 3], out: &mut [[f64; 3]; 3]) -> f64 {
 }
 
 impl SurfaceFem {
-    pub fn assemble(vertices: &[[f64; 3]], triangles: &[[usize; 3]], neighbours: &[Vec<usize>]) -> Self {
+    pub fn assemble(
+        vertices: &[[f64; 3]],
+        triangles: &[[usize; 3]],
+        neighbours: &[Vec<usize>],
+    ) -> Self {
         let mut stiffness = Csr::from_adjacency(neighbours);
         let mut mass = stiffness.clone();
         let mut mass_lumped = vec![0.0; vertices.len()];

@@ -1,6 +1,263 @@
-//! Figures (SVG) and the data behind them.
+//! Figures of the paper as SVG, each with the data behind it (CSV) in the same directory.
+//!
+//! Fig 5: reads the stage-one runs `data/fig5/n42 … n362` (icosahedral) and `data/fig5/n73`.
+
+use crate::artifact::{DefectsArtifact, Particle};
+use crate::io::{write_atomic, TriMeshData};
+use crate::mesh::{dot, norm, normalize, sub};
+use crate::plot::*;
+use anyhow::{Context, Result};
+use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-pub fn fig5(_data: &Path) -> anyhow::Result<Vec<PathBuf>> {
-    anyhow::bail!("not yet")
+/// Pentamer and hexamer points of one plot.
+type PairSeries = (Vec<(f64, f64)>, Vec<(f64, f64)>);
+
+/// The icosahedral runs of Fig 5.1, 5.2, 5.4 (N = 10T + 2).
+pub const FIG5_ICOSAHEDRAL: [usize; 5] = [42, 92, 162, 252, 362];
+
+fn load_run(dir: &Path) -> Result<(DefectsArtifact, TriMeshData)> {
+    let json = dir.join("defects.json");
+    let (art, mesh_path) =
+        DefectsArtifact::load(&json).with_context(|| format!("loading {}", json.display()))?;
+    let mesh = art.load_mesh(&json, &mesh_path)?;
+    Ok((art, mesh))
+}
+
+fn markers(particles: &[Particle]) -> Vec<Marker> {
+    particles
+        .iter()
+        .filter(|p| p.coordination != 6)
+        .map(|p| Marker {
+            position: p.position,
+            color: match p.coordination {
+                5 => "#d62728".into(),
+                4 => "#ff7f0e".into(),
+                7 => "#1f77b4".into(),
+                _ => "#000000".into(),
+            },
+            radius_px: 5.0,
+            label: None,
+        })
+        .collect()
+}
+
+/// View from the centre of a curved icosahedral triangle: a pentamer and its two nearest pentamers.
+fn face_view(particles: &[Particle]) -> [f64; 3] {
+    let pent: Vec<[f64; 3]> = particles
+        .iter()
+        .filter(|p| p.coordination == 5)
+        .map(|p| p.position)
+        .collect();
+    if pent.len() < 3 {
+        return [0.3, 0.4, 1.0];
+    }
+    let p0 = pent[0];
+    let mut others: Vec<[f64; 3]> = pent[1..].to_vec();
+    others.sort_by(|a, b| norm(sub(*a, p0)).total_cmp(&norm(sub(*b, p0))));
+    let c = [
+        p0[0] + others[0][0] + others[1][0],
+        p0[1] + others[0][1] + others[1][1],
+        p0[2] + others[0][2] + others[1][2],
+    ];
+    normalize(c)
+}
+
+fn up_for(view: [f64; 3]) -> [f64; 3] {
+    if view[2].abs() < 0.9 {
+        [0.0, 0.0, 1.0]
+    } else {
+        [0.0, 1.0, 0.0]
+    }
+}
+
+fn save(dir: &Path, name: &str, text: &str, written: &mut Vec<PathBuf>) -> Result<()> {
+    let p = dir.join(name);
+    write_atomic(&p, text.as_bytes())?;
+    written.push(p);
+    Ok(())
+}
+
+/// Draw Figs 5.1–5.4 from the runs under `data`; returns the files written.
+pub fn fig5(data: &Path) -> Result<Vec<PathBuf>> {
+    let mut written = Vec::new();
+    let mut panels = Vec::new();
+    let mut csv_e = String::from("N,R,e_pentamer_mean,e_hexamer_mean,g_pentamer_mean,g_hexamer_mean,n_pentamers,n_hexamers,e_pentamer_min,e_pentamer_max,e_hexamer_min,e_hexamer_max\n");
+    let mut series_e = (Vec::new(), Vec::new());
+    let mut series_g = (Vec::new(), Vec::new());
+    for n in FIG5_ICOSAHEDRAL {
+        let (art, mesh) = load_run(&data.join(format!("n{n}")))?;
+        let rho = mesh.field("rho").expect("checked by load_mesh");
+        let view = face_view(&art.particles);
+        panels.push(mesh_view_svg(&MeshView {
+            vertices: &mesh.points,
+            triangles: &mesh.triangles,
+            values: rho,
+            markers: markers(&art.particles),
+            view_dir: view,
+            up: up_for(view),
+            title: format!(
+                "N = {} (R = {:.2}), pentamers red",
+                art.summary.n_particles, art.resolved.radius
+            ),
+            colorbar_label: "rho".into(),
+            ..Default::default()
+        }));
+        let s = &art.summary;
+        let stats = |c: usize, f: &dyn Fn(&Particle) -> f64| {
+            let v: Vec<f64> = art
+                .particles
+                .iter()
+                .filter(|p| p.coordination == c)
+                .map(f)
+                .collect();
+            (
+                v.iter().cloned().fold(f64::INFINITY, f64::min),
+                v.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+            )
+        };
+        let (pmin, pmax) = stats(5, &|p| p.energy_density);
+        let (hmin, hmax) = stats(6, &|p| p.energy_density);
+        let nn = s.n_particles as f64;
+        let val = |x: Option<f64>| x.unwrap_or(f64::NAN);
+        let _ = writeln!(
+            csv_e,
+            "{},{},{},{},{},{},{},{},{},{},{},{}",
+            s.n_particles,
+            art.resolved.radius,
+            val(s.pentamers.mean_energy_density),
+            val(s.hexamers.mean_energy_density),
+            val(s.pentamers.mean_g),
+            val(s.hexamers.mean_g),
+            s.pentamers.count,
+            s.hexamers.count,
+            pmin,
+            pmax,
+            hmin,
+            hmax
+        );
+        series_e.0.push((nn, val(s.pentamers.mean_energy_density)));
+        series_e.1.push((nn, val(s.hexamers.mean_energy_density)));
+        series_g.0.push((nn, val(s.pentamers.mean_g)));
+        series_g.1.push((nn, val(s.hexamers.mean_g)));
+    }
+    save(
+        data,
+        "fig5_1.svg",
+        &grid_svg(
+            &panels,
+            3,
+            520.0,
+            480.0,
+            "Fig 5.1: icosahedral arrangements (density rho, pentamers marked)",
+        ),
+        &mut written,
+    )?;
+    save(data, "fig5_2_4.csv", &csv_e, &mut written)?;
+    let plot = |title: &str, y: &str, s: &PairSeries| {
+        line_plot_svg(&LinePlot {
+            title: title.into(),
+            x_label: "number of particles N".into(),
+            y_label: y.into(),
+            series: vec![
+                Series::new("pentamers (5-fold)", s.0.clone(), Style::LineMarkers),
+                Series::new("hexamers (6-fold)", s.1.clone(), Style::LineMarkers),
+            ],
+            ..Default::default()
+        })
+    };
+    save(
+        data,
+        "fig5_2.svg",
+        &plot(
+            "Fig 5.2: energy density e at particle centres",
+            "e = f - |grad rho|^2 + (lap rho)^2/2 (dimensionless)",
+            &series_e,
+        ),
+        &mut written,
+    )?;
+    save(
+        data,
+        "fig5_4.svg",
+        &plot(
+            "Fig 5.4: g at particle centres",
+            "g = f - |grad rho|^2 - (lap rho)^2/2 (dimensionless)",
+            &series_g,
+        ),
+        &mut written,
+    )?;
+
+    // Fig 5.3: the 73-particle sphere coloured by g of the nearest particle, and the histogram.
+    let (art, mesh) = load_run(&data.join("n73"))?;
+    let g_near: Vec<f64> = mesh
+        .points
+        .iter()
+        .map(|x| {
+            art.particles
+                .iter()
+                .max_by(|a, b| {
+                    dot(normalize(*x), normalize(a.position))
+                        .total_cmp(&dot(normalize(*x), normalize(b.position)))
+                })
+                .map_or(f64::NAN, |p| p.g)
+        })
+        .collect();
+    let view = face_view(&art.particles);
+    let sphere = mesh_view_svg(&MeshView {
+        vertices: &mesh.points,
+        triangles: &mesh.triangles,
+        values: &g_near,
+        markers: markers(&art.particles),
+        view_dir: view,
+        up: up_for(view),
+        title: format!(
+            "N = {}: g at the nearest particle (5-fold red, 7-fold blue)",
+            art.summary.n_particles
+        ),
+        colorbar_label: "g".into(),
+        ..Default::default()
+    });
+    let mut groups: Vec<(String, Vec<f64>)> = Vec::new();
+    let mut csv_g = String::from("x,y,z,coordination,g,energy_density\n");
+    for c in [4, 5, 6, 7, 8] {
+        let v: Vec<f64> = art
+            .particles
+            .iter()
+            .filter(|p| p.coordination == c)
+            .map(|p| p.g)
+            .collect();
+        if !v.is_empty() {
+            groups.push((format!("{c}-fold ({})", v.len()), v));
+        }
+    }
+    for p in &art.particles {
+        let _ = writeln!(
+            csv_g,
+            "{},{},{},{},{},{}",
+            p.position[0], p.position[1], p.position[2], p.coordination, p.g, p.energy_density
+        );
+    }
+    let hist = histogram_svg(&Histogram {
+        title: "histogram of g".into(),
+        x_label: "g (dimensionless)".into(),
+        y_label: "particles".into(),
+        groups,
+        bins: 24,
+        stacked: true,
+        ..Default::default()
+    });
+    save(
+        data,
+        "fig5_3.svg",
+        &grid_svg(
+            &[sphere, hist],
+            2,
+            560.0,
+            480.0,
+            "Fig 5.3: 73 particles coloured by g",
+        ),
+        &mut written,
+    )?;
+    save(data, "fig5_3.csv", &csv_g, &mut written)?;
+    Ok(written)
 }

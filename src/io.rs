@@ -9,7 +9,10 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, thiserror::Error)]
 pub enum IoError {
     #[error("{path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("{path}: malformed VTU: {msg}")]
     Vtu { path: String, msg: String },
     #[error("{path}: {msg}")]
@@ -26,9 +29,15 @@ fn io_err(path: &Path, source: std::io::Error) -> IoError {
 /// Write `bytes` to `path` atomically: a temporary file in the same directory, then rename, so a
 /// reader never sees a half-written artifact and a failed run leaves the previous file intact.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
-    let name = path.file_name().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_default();
     let tmp: PathBuf = dir.join(format!(".{name}.tmp{}", std::process::id()));
     std::fs::write(&tmp, bytes).map_err(|e| io_err(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))
@@ -63,7 +72,10 @@ pub struct TriMeshData {
 
 impl TriMeshData {
     pub fn field(&self, name: &str) -> Option<&[f64]> {
-        self.point_data.iter().find(|(n, _)| n == name).map(|(_, v)| v.as_slice())
+        self.point_data
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, v)| v.as_slice())
     }
 }
 
@@ -76,7 +88,10 @@ pub fn vtu_string(mesh: &TriMeshData) -> String {
     let _ = writeln!(s, "<Piece NumberOfPoints=\"{np}\" NumberOfCells=\"{nc}\">");
     s.push_str("<PointData>\n");
     for (name, vals) in &mesh.point_data {
-        let _ = writeln!(s, "<DataArray type=\"Float64\" Name=\"{name}\" format=\"ascii\">");
+        let _ = writeln!(
+            s,
+            "<DataArray type=\"Float64\" Name=\"{name}\" format=\"ascii\">"
+        );
         for v in vals {
             let _ = writeln!(s, "{v:?}");
         }
@@ -146,7 +161,10 @@ pub fn parse_vtu(text: &str) -> Result<TriMeshData, String> {
             match section {
                 "point" => {
                     let v: Result<Vec<f64>, _> = nums.map(str::parse::<f64>).collect();
-                    mesh.point_data.push((name.to_string(), v.map_err(|e| format!("array {name}: {e}"))?));
+                    mesh.point_data.push((
+                        name.to_string(),
+                        v.map_err(|e| format!("array {name}: {e}"))?,
+                    ));
                 }
                 "points" => {
                     let v: Result<Vec<f64>, _> = nums.map(str::parse::<f64>).collect();

@@ -5,11 +5,13 @@
 //! ([`artifact`], [`io`]). Stage two consumes only that artifact.
 pub mod artifact;
 pub mod assembly;
+pub mod diffuse;
 pub mod figures;
 pub mod io;
 pub mod mesh;
 pub mod particles;
 pub mod pfc;
+pub mod plot;
 pub mod rng;
 pub mod scene;
 pub mod solvers;

@@ -8,7 +8,11 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(name = "capsid", version, about = "PFC capsids: stage one (sharp sphere) and stage two (diffuse morphology)")]
+#[command(
+    name = "capsid",
+    version,
+    about = "PFC capsids: stage one (sharp sphere) and stage two (diffuse morphology)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -64,11 +68,16 @@ fn run() -> Result<()> {
                 checkpoint_seconds,
                 ..RunOptions::default()
             };
-            let art = stage1::run(&sc, &out, &opts).with_context(|| format!("running scene {}", scene.display()))?;
+            let art = stage1::run(&sc, &out, &opts)
+                .with_context(|| format!("running scene {}", scene.display()))?;
             println!("{}", stage1::describe(&art));
             println!("wrote {}", out.join("defects.json").display());
             if !art.run.converged {
-                eprintln!("warning: {}: not steady: {}", scene.display(), art.run.stop_reason);
+                eprintln!(
+                    "warning: {}: not steady: {}",
+                    scene.display(),
+                    art.run.stop_reason
+                );
             }
         }
         Command::Inspect { defects } => {

@@ -116,6 +116,7 @@ pub fn relaxed_geodesic_points(n: usize, radius: f64, iterations: usize) -> Vec<
 
 impl SphereMesh {
     /// The geodesic sphere of frequency `n ≥ 1`.
+    #[allow(clippy::needless_range_loop)] // (i, j) are lattice coordinates, not just indices
     pub fn geodesic(n: usize, radius: f64) -> SphereMesh {
         assert!(n >= 1, "frequency must be at least 1");
         let (ico_v, ico_f) = icosahedron();
@@ -140,6 +141,8 @@ impl SphereMesh {
         for f in &ico_f {
             let (a, b, c) = (ico_v[f[0]], ico_v[f[1]], ico_v[f[2]]);
             // Lattice point (i, j): a + i/n (b - a) + j/n (c - a), i + j ≤ n.
+            #[allow(clippy::needless_range_loop)]
+            // (i, j) are lattice coordinates, not just indices
             let mut ids = vec![vec![0usize; n + 1]; n + 1];
             for i in 0..=n {
                 for j in 0..=(n - i) {
@@ -219,7 +222,13 @@ impl SphereMesh {
     pub fn area(&self) -> f64 {
         self.triangles
             .iter()
-            .map(|t| triangle_area(self.vertices[t[0]], self.vertices[t[1]], self.vertices[t[2]]))
+            .map(|t| {
+                triangle_area(
+                    self.vertices[t[0]],
+                    self.vertices[t[1]],
+                    self.vertices[t[2]],
+                )
+            })
             .sum()
     }
 }
@@ -296,13 +305,19 @@ mod tests {
         let mut vol = 0.0;
         for t in &m.triangles {
             for k in 0..3 {
-                assert!(directed.insert((t[k], t[(k + 1) % 3])), "directed edge twice");
+                assert!(
+                    directed.insert((t[k], t[(k + 1) % 3])),
+                    "directed edge twice"
+                );
             }
             let (a, b, c) = (m.vertices[t[0]], m.vertices[t[1]], m.vertices[t[2]]);
             vol += dot(a, cross(b, c)) / 6.0;
         }
         for &(a, b) in &directed {
-            assert!(directed.contains(&(b, a)), "edge without its twin: mesh not closed");
+            assert!(
+                directed.contains(&(b, a)),
+                "edge without its twin: mesh not closed"
+            );
         }
         assert!(vol > 0.0);
     }

@@ -45,7 +45,11 @@ pub struct Located {
 /// Orthonormal tangent frame at a point of the sphere.
 fn tangent_frame(x: [f64; 3]) -> ([f64; 3], [f64; 3], [f64; 3]) {
     let n = normalize(x);
-    let helper = if n[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
+    let helper = if n[0].abs() < 0.9 {
+        [1.0, 0.0, 0.0]
+    } else {
+        [0.0, 1.0, 0.0]
+    };
     let t1 = normalize(cross(n, helper));
     let t2 = cross(n, t1);
     (n, t1, t2)
@@ -53,7 +57,12 @@ fn tangent_frame(x: [f64; 3]) -> ([f64; 3], [f64; 3], [f64; 3]) {
 
 /// Locate each vertex maximum to sub-vertex accuracy; ρ, |∇ρ|² and Δρ are taken from quadratic
 /// least-squares fits of ρ and of the nodal Δρ over the vertex and its 1- and 2-rings.
-pub fn locate(mesh: &SphereMesh, rho: &[f64], laplace_rho: &[f64], maxima: &[usize]) -> Vec<Located> {
+pub fn locate(
+    mesh: &SphereMesh,
+    rho: &[f64],
+    laplace_rho: &[f64],
+    maxima: &[usize],
+) -> Vec<Located> {
     maxima
         .iter()
         .map(|&i| {
@@ -98,7 +107,9 @@ pub fn locate(mesh: &SphereMesh, rho: &[f64], laplace_rho: &[f64], maxima: &[usi
                     v = sv;
                 }
             }
-            let eval = |c: &[f64; 6]| c[0] + c[1] * u + c[2] * v + c[3] * u * u + c[4] * u * v + c[5] * v * v;
+            let eval = |c: &[f64; 6]| {
+                c[0] + c[1] * u + c[2] * v + c[3] * u * u + c[4] * u * v + c[5] * v * v
+            };
             let gu = c[1] + 2.0 * c[3] * u + c[4] * v;
             let gv = c[2] + c[4] * u + 2.0 * c[5] * v;
             let p = add(xi, add(scale(t1, u), scale(t2, v)));
@@ -130,11 +141,15 @@ pub fn coordination_delaunay(points: &[[f64; 3]]) -> Result<Vec<usize>, Particle
     if n < 4 {
         return Err(ParticleError::TooFew(n));
     }
-    let pts: Vec<Vector> = points.iter().map(|p| Vector::new(p[0], p[1], p[2])).collect();
-    let (hv, tris) = parry3d_f64::transformation::try_convex_hull(&pts).map_err(|e| ParticleError::Hull {
-        n,
-        msg: format!("{e:?}"),
-    })?;
+    let pts: Vec<Vector> = points
+        .iter()
+        .map(|p| Vector::new(p[0], p[1], p[2]))
+        .collect();
+    let (hv, tris) =
+        parry3d_f64::transformation::try_convex_hull(&pts).map_err(|e| ParticleError::Hull {
+            n,
+            msg: format!("{e:?}"),
+        })?;
     // The hull returns its own vertex list (a subset of the input); map back by exact coordinates.
     let key = |v: &Vector| (v.x.to_bits(), v.y.to_bits(), v.z.to_bits());
     let index: HashMap<_, usize> = pts.iter().enumerate().map(|(i, v)| (key(v), i)).collect();
@@ -215,20 +230,30 @@ mod tests {
     fn maxima_are_strict() {
         let nb = vec![vec![1], vec![0, 2], vec![1]];
         assert_eq!(vertex_maxima(&nb, &[1.0, 0.0, 2.0], 0.5), vec![0, 2]);
-        assert_eq!(vertex_maxima(&nb, &[1.0, 1.0, 0.0], 0.5), Vec::<usize>::new());
+        assert_eq!(
+            vertex_maxima(&nb, &[1.0, 1.0, 0.0], 0.5),
+            Vec::<usize>::new()
+        );
     }
 
     #[test]
     fn subvertex_fit_recovers_an_offset_peak() {
         let m = SphereMesh::geodesic(12, 10.0);
         let target = scale(normalize([0.3, 0.2, 1.0]), 10.0);
-        let rho: Vec<f64> = m.vertices.iter().map(|x| (-dot(sub(*x, target), sub(*x, target)) / 4.0).exp()).collect();
+        let rho: Vec<f64> = m
+            .vertices
+            .iter()
+            .map(|x| (-dot(sub(*x, target), sub(*x, target)) / 4.0).exp())
+            .collect();
         let lap = vec![0.0; rho.len()];
         let maxima = vertex_maxima(&m.neighbours, &rho, 0.1);
         assert_eq!(maxima.len(), 1);
         let loc = &locate(&m, &rho, &lap, &maxima)[0];
         let err_vertex = norm(sub(m.vertices[maxima[0]], target));
         let err_fit = norm(sub(loc.position, target));
-        assert!(err_fit < 0.25 * err_vertex.max(1e-3), "fit {err_fit} vertex {err_vertex}");
+        assert!(
+            err_fit < 0.25 * err_vertex.max(1e-3),
+            "fit {err_fit} vertex {err_vertex}"
+        );
     }
 }

@@ -34,9 +34,14 @@ pub enum PfcError {
     #[error("linear solver: {0}")]
     Solver(#[from] DirectError),
     #[error("blow-up at step {step} (t = {time}): {what}")]
-    BlowUp { step: usize, time: f64, what: String },
+    BlowUp {
+        step: usize,
+        time: f64,
+        what: String,
+    },
 }
 
+#[allow(clippy::large_enum_variant)] // one per simulation
 enum Stepper {
     Linearized {
         lu: PatternLu,
@@ -100,7 +105,14 @@ pub fn initial_density(scene: &PfcScene, mesh: &SphereMesh, fem: &SurfaceFem) ->
 }
 
 impl Simulation {
-    pub fn new(mesh: SphereMesh, rho: Vec<f64>, epsilon: f64, tau: f64, scheme: Scheme, stabilization: f64) -> Result<Self, PfcError> {
+    pub fn new(
+        mesh: SphereMesh,
+        rho: Vec<f64>,
+        epsilon: f64,
+        tau: f64,
+        scheme: Scheme,
+        stabilization: f64,
+    ) -> Result<Self, PfcError> {
         let fem = SurfaceFem::from_mesh(&mesh);
         let n = mesh.n_vertices();
         let m = &fem.mass_lumped;
@@ -166,7 +178,14 @@ impl Simulation {
         let mesh = SphereMesh::with_edge_length(radius, scene.h);
         let fem = SurfaceFem::from_mesh(&mesh);
         let rho = initial_density(scene, &mesh, &fem);
-        Simulation::new(mesh, rho, scene.epsilon, scene.tau, scene.scheme, scene.stabilization)
+        Simulation::new(
+            mesh,
+            rho,
+            scene.epsilon,
+            scene.tau,
+            scene.scheme,
+            scene.stabilization,
+        )
     }
 
     /// ν = Δρ (lumped).
@@ -203,7 +222,11 @@ impl Simulation {
                 let lap_nu = self.fem.laplacian(&nu);
                 let mu: Vec<f64> = (0..n)
                     .map(|i| {
-                        (1.0 - self.epsilon) * rhs[i] + *s * (rhs[i] - self.rho[i]) + self.rho[i].powi(3) + 2.0 * nu[i] + lap_nu[i]
+                        (1.0 - self.epsilon) * rhs[i]
+                            + *s * (rhs[i] - self.rho[i])
+                            + self.rho[i].powi(3)
+                            + 2.0 * nu[i]
+                            + lap_nu[i]
                     })
                     .collect();
                 self.rho = conservative_update(&self.fem, &self.rho, &mu, tau);

@@ -187,7 +187,11 @@ fn positive(file: &str, field: &str, v: f64) -> Result<(), SceneError> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
-        Err(SceneError::field(file, field, format!("must be > 0 (got {v})")))
+        Err(SceneError::field(
+            file,
+            field,
+            format!("must be > 0 (got {v})"),
+        ))
     }
 }
 
@@ -197,20 +201,32 @@ impl Validate for PfcScene {
             return Err(SceneError::field(file, "name", "must not be empty"));
         }
         if self.radius.is_none() && self.particles.is_none() {
-            return Err(SceneError::field(file, "radius", "give `radius` or `particles`"));
+            return Err(SceneError::field(
+                file,
+                "radius",
+                "give `radius` or `particles`",
+            ));
         }
         if let Some(r) = self.radius {
             positive(file, "radius", r)?;
         }
         if let Some(n) = self.particles {
             if n < 2 {
-                return Err(SceneError::field(file, "particles", format!("must be ≥ 2 (got {n})")));
+                return Err(SceneError::field(
+                    file,
+                    "particles",
+                    format!("must be ≥ 2 (got {n})"),
+                ));
             }
         }
         let (r, _) = self.resolved_radius();
         positive(file, "h", self.h)?;
         if self.h >= r {
-            return Err(SceneError::field(file, "h", format!("must be < R = {r} (got {})", self.h)));
+            return Err(SceneError::field(
+                file,
+                "h",
+                format!("must be < R = {r} (got {})", self.h),
+            ));
         }
         let nv_estimate = 4.0 * std::f64::consts::PI * r * r / (0.433 * self.h * self.h) / 2.0;
         if nv_estimate > 2.0e6 {
@@ -239,7 +255,10 @@ impl Validate for PfcScene {
             return Err(SceneError::field(
                 file,
                 "stabilization",
-                format!("must be ≥ epsilon = {} so that the matrix is SPD (got {})", self.epsilon, self.stabilization),
+                format!(
+                    "must be ≥ epsilon = {} so that the matrix is SPD (got {})",
+                    self.epsilon, self.stabilization
+                ),
             ));
         }
         match &self.init {
@@ -257,7 +276,11 @@ impl Validate for PfcScene {
                     return Err(SceneError::field(file, "init.frequency", "must be ≥ 1"));
                 }
                 if !amplitude.is_finite() || !noise.is_finite() || *noise < 0.0 {
-                    return Err(SceneError::field(file, "init.amplitude", "amplitude and noise must be finite, noise ≥ 0"));
+                    return Err(SceneError::field(
+                        file,
+                        "init.amplitude",
+                        "amplitude and noise must be finite, noise ≥ 0",
+                    ));
                 }
             }
         }

@@ -11,7 +11,9 @@
 
 use crate::artifact::*;
 use crate::io::{write_atomic, write_json, IoError, TriMeshData};
-use crate::particles::{coordination_delaunay, coordination_euclid, energy_density, g_value, locate, ParticleError};
+use crate::particles::{
+    coordination_delaunay, coordination_euclid, energy_density, g_value, locate, ParticleError,
+};
 use crate::pfc::{lattice_spacing, PfcError, Simulation};
 use crate::scene::{DefectRule, PfcScene};
 use serde::{Deserialize, Serialize};
@@ -79,7 +81,11 @@ struct Checkpoint {
 }
 
 /// Run a stage-one scene and write its artifact into `out_dir`.
-pub fn run(scene: &PfcScene, out_dir: &Path, opts: &RunOptions) -> Result<DefectsArtifact, Stage1Error> {
+pub fn run(
+    scene: &PfcScene,
+    out_dir: &Path,
+    opts: &RunOptions,
+) -> Result<DefectsArtifact, Stage1Error> {
     let start = Instant::now();
     let scene_json = serde_json::to_value(scene).expect("scene serialises");
     let mut sim = Simulation::from_scene(scene)?;
@@ -89,14 +95,16 @@ pub fn run(scene: &PfcScene, out_dir: &Path, opts: &RunOptions) -> Result<Defect
     let mut mass_initial = sim.mass();
     let mut wall_before = 0.0;
     if opts.resume && ckpt_path.exists() {
-        let text = std::fs::read_to_string(&ckpt_path).map_err(|e| Stage1Error::CheckpointRead {
-            path: ckpt_path.display().to_string(),
-            msg: e.to_string(),
-        })?;
-        let c: Checkpoint = serde_json::from_str(&text).map_err(|e| Stage1Error::CheckpointRead {
-            path: ckpt_path.display().to_string(),
-            msg: e.to_string(),
-        })?;
+        let text =
+            std::fs::read_to_string(&ckpt_path).map_err(|e| Stage1Error::CheckpointRead {
+                path: ckpt_path.display().to_string(),
+                msg: e.to_string(),
+            })?;
+        let c: Checkpoint =
+            serde_json::from_str(&text).map_err(|e| Stage1Error::CheckpointRead {
+                path: ckpt_path.display().to_string(),
+                msg: e.to_string(),
+            })?;
         if c.scene != scene_json || c.rho.len() != sim.rho.len() {
             return Err(Stage1Error::CheckpointMismatch {
                 path: ckpt_path.display().to_string(),
@@ -115,20 +123,27 @@ pub fn run(scene: &PfcScene, out_dir: &Path, opts: &RunOptions) -> Result<Defect
     }
     let mut last_ckpt = Instant::now();
     // State at the last check that passed, written as the checkpoint when a step fails.
-    let mut good = (sim.rho.clone(), sim.time, sim.steps, history.len(), prev_maxima.clone());
-    let save = |good: &(Vec<f64>, f64, usize, usize, Vec<usize>), history: &[(f64, f64)], wall: f64| {
-        let c = Checkpoint {
-            scene: scene_json.clone(),
-            steps: good.2,
-            time: good.1,
-            rho: good.0.clone(),
-            energy_history: history[..good.3].to_vec(),
-            prev_maxima: good.4.clone(),
-            mass_initial,
-            wall_time_s: wall,
+    let mut good = (
+        sim.rho.clone(),
+        sim.time,
+        sim.steps,
+        history.len(),
+        prev_maxima.clone(),
+    );
+    let save =
+        |good: &(Vec<f64>, f64, usize, usize, Vec<usize>), history: &[(f64, f64)], wall: f64| {
+            let c = Checkpoint {
+                scene: scene_json.clone(),
+                steps: good.2,
+                time: good.1,
+                rho: good.0.clone(),
+                energy_history: history[..good.3].to_vec(),
+                prev_maxima: good.4.clone(),
+                mass_initial,
+                wall_time_s: wall,
+            };
+            write_json(&ckpt_path, &c)
         };
-        write_json(&ckpt_path, &c)
-    };
     let (converged, stop_reason) = loop {
         let mut failure: Option<Stage1Error> = None;
         for _ in 0..scene.check_interval {
@@ -180,12 +195,30 @@ pub fn run(scene: &PfcScene, out_dir: &Path, opts: &RunOptions) -> Result<Defect
         let same = maxima == prev_maxima;
         prev_maxima = maxima;
         if sim.time >= scene.t_min && rate < scene.tolerance && same {
-            break (true, format!("steady: |dF/dt|/|F| = {rate:.3e} < {:e}, particle set unchanged", scene.tolerance));
+            break (
+                true,
+                format!(
+                    "steady: |dF/dt|/|F| = {rate:.3e} < {:e}, particle set unchanged",
+                    scene.tolerance
+                ),
+            );
         }
         if sim.time >= scene.t_max {
-            break (false, format!("t_max = {} reached with |dF/dt|/|F| = {rate:.3e}", scene.t_max));
+            break (
+                false,
+                format!(
+                    "t_max = {} reached with |dF/dt|/|F| = {rate:.3e}",
+                    scene.t_max
+                ),
+            );
         }
-        good = (sim.rho.clone(), sim.time, sim.steps, history.len(), prev_maxima.clone());
+        good = (
+            sim.rho.clone(),
+            sim.time,
+            sim.steps,
+            history.len(),
+            prev_maxima.clone(),
+        );
         if last_ckpt.elapsed().as_secs_f64() >= opts.checkpoint_seconds {
             save(&good, &history, wall_before + start.elapsed().as_secs_f64())?;
             last_ckpt = Instant::now();
@@ -195,7 +228,17 @@ pub fn run(scene: &PfcScene, out_dir: &Path, opts: &RunOptions) -> Result<Defect
         eprintln!();
     }
     let wall = wall_before + start.elapsed().as_secs_f64();
-    let art = build_artifact(scene, scene_json, &sim, history, converged, stop_reason, mass_initial, wall, out_dir)?;
+    let art = build_artifact(
+        scene,
+        scene_json,
+        &sim,
+        history,
+        converged,
+        stop_reason,
+        mass_initial,
+        wall,
+        out_dir,
+    )?;
     if ckpt_path.exists() {
         let _ = std::fs::remove_file(&ckpt_path);
     }
@@ -293,8 +336,16 @@ fn build_artifact(
 pub fn describe(art: &DefectsArtifact) -> String {
     let s = &art.summary;
     let fmt = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.6}"));
-    let counts: Vec<String> = s.coordination_counts.iter().map(|(k, v)| format!("{k}-fold: {v}")).collect();
-    let counts_e: Vec<String> = s.coordination_counts_euclid.iter().map(|(k, v)| format!("{k}: {v}")).collect();
+    let counts: Vec<String> = s
+        .coordination_counts
+        .iter()
+        .map(|(k, v)| format!("{k}-fold: {v}"))
+        .collect();
+    let counts_e: Vec<String> = s
+        .coordination_counts_euclid
+        .iter()
+        .map(|(k, v)| format!("{k}: {v}"))
+        .collect();
     format!(
         "scene {name}: R = {r:.4} ({rule}), mesh {nv} vertices (h_mean = {h:.3})\n\
          run: {steps} steps to t = {t}, converged = {conv} ({why}), F = {f:.6}, wall {w:.2} s\n\
@@ -303,7 +354,11 @@ pub fn describe(art: &DefectsArtifact) -> String {
          defects ({rule_d:?} rule): {nd}\n\
          pentamers: {np}, mean e = {ep}, mean g = {gp}\n\
          hexamers:  {nh}, mean e = {eh}, mean g = {gh}",
-        name = art.scene.get("name").and_then(|v| v.as_str()).unwrap_or("?"),
+        name = art
+            .scene
+            .get("name")
+            .and_then(|v| v.as_str())
+            .unwrap_or("?"),
         r = art.resolved.radius,
         rule = art.resolved.radius_rule,
         nv = art.mesh.vertices,

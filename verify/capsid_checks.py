@@ -67,8 +67,8 @@ ICOSAHEDRAL_MAX_ANGLE_DEG = 10.0
 PEAK_MIN_SEPARATION_DEG = 30.0
 # Final shapes on grids h and 2h must agree to within this many coarse cells.
 GRID_CONVERGENCE_H_MULTIPLE = 1.0
-# Random surface samples (plus all vertices) per side of a Hausdorff estimate.
-HAUSDORFF_SAMPLES = 20000
+# Random surface samples (besides all vertices and centroids) per side of a Hausdorff estimate.
+HAUSDORFF_SAMPLES = 50000
 # A surface time matches a time-series sample if equal to this relative tolerance.
 TIME_MATCH_REL_TOL = 1e-9
 
@@ -85,6 +85,11 @@ class CheckResult:
     bound: str
     ok: bool | None  # None: not applicable to this run
     detail: str = ""
+
+    def __post_init__(self) -> None:
+        # numpy bools would slip past `ok is False`; keep plain True/False/None.
+        if self.ok is not None:
+            self.ok = bool(self.ok)
 
     @property
     def status(self) -> str:
@@ -614,15 +619,19 @@ def icosahedron_mesh(rotation: np.ndarray, area: float, center: np.ndarray) -> T
 
 
 def sample_surface(mesh: TriMesh, n: int, seed: int = 0) -> np.ndarray:
-    """All used vertices plus n area-uniform random points (fixed seed: reproducible)."""
+    """All used vertices and triangle centroids plus n area-uniform random points (fixed seed).
+
+    Vertices and centroids tie the sampling to the mesh resolution, however
+    large the mesh; the random points fill in between on coarse meshes.
+    """
     rng = np.random.default_rng(seed)
-    areas, _ = triangle_areas_centroids(mesh.points, mesh.triangles)
+    areas, cents = triangle_areas_centroids(mesh.points, mesh.triangles)
     f = rng.choice(len(areas), size=n, p=areas / areas.sum())
     u, v = rng.random(n), rng.random(n)
     s = np.sqrt(u)
     a, b, c = (mesh.points[mesh.triangles[f, k]] for k in range(3))
     pts = (1 - s)[:, None] * a + (s * (1 - v))[:, None] * b + (s * v)[:, None] * c
-    return np.vstack([mesh.points[mesh.used], pts])
+    return np.vstack([mesh.points[mesh.used], cents, pts])
 
 
 def closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -687,11 +696,12 @@ def hausdorff(a: TriMesh, b: TriMesh, n: int = HAUSDORFF_SAMPLES) -> tuple[float
     """Symmetric Hausdorff distance estimated from samples; returns (distance, sampling spacing).
 
     Sampled points see the other surface exactly, so the estimate can only
-    miss the true maximum by about the sampling spacing sqrt(area / n).
+    miss the true maximum by about the sampling spacing sqrt(area / #samples).
     """
-    d_ab = distance_to_mesh(sample_surface(a, n, seed=1), b).max()
-    d_ba = distance_to_mesh(sample_surface(b, n, seed=2), a).max()
-    spacing = math.sqrt(max(a.trimesh.area, b.trimesh.area) / n)
+    sa, sb = sample_surface(a, n, seed=1), sample_surface(b, n, seed=2)
+    d_ab = distance_to_mesh(sa, b).max()
+    d_ba = distance_to_mesh(sb, a).max()
+    spacing = max(math.sqrt(a.trimesh.area / len(sa)), math.sqrt(b.trimesh.area / len(sb)))
     return float(max(d_ab, d_ba)), spacing
 
 

@@ -23,9 +23,12 @@ pub enum DirectError {
 }
 
 fn to_faer(a: &Csr) -> Result<SparseColMat<usize, f64>, DirectError> {
-    let trip: Vec<Triplet<usize, usize, f64>> =
-        a.triplets().map(|(i, j, v)| Triplet::new(i, j, v)).collect();
-    SparseColMat::try_new_from_triplets(a.n, a.n, &trip).map_err(|e| DirectError::Build(format!("{e:?}")))
+    let trip: Vec<Triplet<usize, usize, f64>> = a
+        .triplets()
+        .map(|(i, j, v)| Triplet::new(i, j, v))
+        .collect();
+    SparseColMat::try_new_from_triplets(a.n, a.n, &trip)
+        .map_err(|e| DirectError::Build(format!("{e:?}")))
 }
 
 fn check_finite(x: &[f64]) -> Result<(), DirectError> {
@@ -45,7 +48,8 @@ pub struct Cholesky {
 impl Cholesky {
     pub fn new(a: &Csr) -> Result<Self, DirectError> {
         let m = to_faer(a)?;
-        let sym = SymbolicLlt::try_new(m.symbolic(), Side::Lower).map_err(|e| DirectError::Cholesky(format!("{e:?}")))?;
+        let sym = SymbolicLlt::try_new(m.symbolic(), Side::Lower)
+            .map_err(|e| DirectError::Cholesky(format!("{e:?}")))?;
         let llt = Llt::try_new_with_symbolic(sym, m.rb(), Side::Lower)
             .map_err(|e| DirectError::Cholesky(format!("{e:?}")))?;
         Ok(Cholesky { llt, n: a.n })
@@ -73,10 +77,12 @@ pub struct PatternLu {
 
 impl PatternLu {
     pub fn new(n: usize, pattern: &[(usize, usize)]) -> Result<Self, DirectError> {
-        let pairs: Vec<Pair<usize, usize>> = pattern.iter().map(|&(r, c)| Pair::new(r, c)).collect();
+        let pairs: Vec<Pair<usize, usize>> =
+            pattern.iter().map(|&(r, c)| Pair::new(r, c)).collect();
         let (symbolic, argsort) = SymbolicSparseColMat::try_new_from_indices(n, n, &pairs)
             .map_err(|e| DirectError::Build(format!("{e:?}")))?;
-        let symbolic_lu = SymbolicLu::try_new(symbolic.rb()).map_err(|e| DirectError::Lu(format!("{e:?}")))?;
+        let symbolic_lu =
+            SymbolicLu::try_new(symbolic.rb()).map_err(|e| DirectError::Lu(format!("{e:?}")))?;
         Ok(PatternLu {
             n,
             symbolic,
@@ -97,7 +103,10 @@ impl PatternLu {
     }
 
     pub fn solve_in_place(&self, b: &mut [f64]) -> Result<(), DirectError> {
-        let lu = self.lu.as_ref().ok_or_else(|| DirectError::Lu("solve before factor".into()))?;
+        let lu = self
+            .lu
+            .as_ref()
+            .ok_or_else(|| DirectError::Lu("solve before factor".into()))?;
         let mut col = Col::<f64>::from_fn(self.n, |i| b[i]);
         lu.solve_in_place(col.as_mat_mut());
         for (i, bi) in b.iter_mut().enumerate() {
@@ -153,7 +162,15 @@ mod tests {
             // A nonsymmetric variant: scale the strictly lower part.
             let vals: Vec<f64> = a
                 .triplets()
-                .map(|(i, j, v)| if i == j { v + shift } else if i > j { 0.5 * v } else { v })
+                .map(|(i, j, v)| {
+                    if i == j {
+                        v + shift
+                    } else if i > j {
+                        0.5 * v
+                    } else {
+                        v
+                    }
+                })
                 .collect();
             lu.factor(&vals).unwrap();
             let x: Vec<f64> = (0..30).map(|i| i as f64 - 10.0).collect();
