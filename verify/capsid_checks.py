@@ -920,18 +920,16 @@ def grid_pairs(run_dirs: list[Path]) -> list[tuple[Path, Path]]:
 # ---------------------------------------------------------------------------
 
 
-def run_kind(d: Path) -> str | None:
-    if (d / "defects.json").is_file():
-        return "stage1"
-    if (d / "summary.json").is_file():
-        return "stage2"
-    return None
+def run_kinds(d: Path) -> set[str]:
+    """A dir may be both kinds (a stage-two run next to the stage-one result it started from)."""
+    return {k for k, marker in (("stage1", "defects.json"), ("stage2", "summary.json")) if (d / marker).is_file()}
 
 
 def find_runs(root: str | Path, kind: str | None = None, recursive: bool = False) -> list[Path]:
     """Run dirs at root, else among its subfolders (one level, or all levels if recursive)."""
     root = Path(root)
-    if run_kind(root) and (kind is None or run_kind(root) == kind):
+    wanted = (lambda d: kind in run_kinds(d)) if kind else (lambda d: bool(run_kinds(d)))
+    if wanted(root):
         return [root]
     subs = sorted(p for p in (root.rglob("*") if recursive else root.glob("*")) if p.is_dir())
-    return [p for p in subs if run_kind(p) and (kind is None or run_kind(p) == kind)]
+    return [p for p in subs if wanted(p)]

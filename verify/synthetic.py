@@ -16,7 +16,7 @@ import copy
 import hashlib
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from itertools import combinations
 from pathlib import Path
 
@@ -97,7 +97,6 @@ class Stage1Fixture:
     rho: np.ndarray
     laplace_rho: np.ndarray
     data: dict
-    extra_files: dict = field(default_factory=dict)
 
     def copy(self) -> "Stage1Fixture":
         return Stage1Fixture(self.points.copy(), self.tris.copy(), self.rho.copy(), self.laplace_rho.copy(),

@@ -33,7 +33,8 @@ def _assert_results(run_name: str, results: list[cc.CheckResult]) -> None:
     print(table)
     if all(r.ok is None for r in results):
         pytest.skip("; ".join(r.detail for r in results))
-    assert not [r for r in results if r.ok is False], "\n" + table
+    if any(r.ok is False for r in results):
+        pytest.fail("\n" + table, pytrace=False)
 
 
 @pytest.mark.parametrize("group", list(cc.STAGE1_GROUPS))
