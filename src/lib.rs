@@ -16,3 +16,4 @@ pub mod rng;
 pub mod scene;
 pub mod solvers;
 pub mod stage1;
+pub mod stiffness;

@@ -465,15 +465,16 @@ def stage1_coordination(run: Stage1Run) -> list[CheckResult]:
                         f"; {near_tie} pairs within 1e-9 of the cutoff" if near_tie else ""))
 
     # Summary and defect flags recomputed from the recomputed coordinations;
-    # pentamers/hexamers/defects follow resolved.defect_rule.
+    # defects follow resolved.defect_rule; pentamers/hexamers are the Delaunay 5- and 6-fold
+    # particles whatever the rule (schema/defects.schema.json, src/artifact.rs).
     rule = run.data["resolved"]["defect_rule"]
     n_rule = hull if rule == "delaunay" else euclid
     bad = []
     expect = {
         "n_particles": len(parts),
         "n_defects": int((n_rule != 6).sum()),
-        "pentamers.count": int((n_rule == 5).sum()),
-        "hexamers.count": int((n_rule == 6).sum()),
+        "pentamers.count": int((hull == 5).sum()),
+        "hexamers.count": int((hull == 6).sum()),
     }
     got = {
         "n_particles": summary["n_particles"],

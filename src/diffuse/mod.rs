@@ -37,4 +37,5 @@
 //!   [`crate::solvers::krylov`] (GMRES(m), BiCGStab; the paper used BiCGStab(ℓ)).
 
 pub mod grid;
+pub mod init;
 pub mod isosurface;
