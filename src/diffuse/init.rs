@@ -19,7 +19,10 @@
 //! mesh's vertex field at the closest point of the mesh to `x`, `λ_k` the barycentric
 //! coordinates of that point in its triangle `(v_0, v_1, v_2)`. For a smooth closed surface this
 //! is ρ constant along the normal lines, the natural extension of a surface field into the
-//! interface band. The closest-point query is parry3d-f64's BVH point projection.
+//! interface band. The closest-point query is parry3d-f64's BVH point projection. On a polyhedral
+//! mesh of a sphere the closest point differs from the radial projection by about
+//! (distance off the surface) × (facet tilt ≈ h/R), so at a distance δ from the surface the
+//! extension differs from the exact normal extension by O(h δ / R) besides the O(h²) of P1.
 //! Points outside an optional band mask get a fill value, by default the area-weighted mean
 //! `ρ̄ = ∫_Γ ρ / |Γ|` of the P1 field on the mesh (the value far from the layer does not enter the
 //! dynamics, which is weighted by e_κ, but keeps the field bounded and smooth).

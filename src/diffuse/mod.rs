@@ -36,6 +36,8 @@
 //! - Linear systems of the implicit steps: matrix-free Krylov solvers in
 //!   [`crate::solvers::krylov`] (GMRES(m), BiCGStab; the paper used BiCGStab(ℓ)).
 
+pub mod evolution;
 pub mod grid;
 pub mod init;
 pub mod isosurface;
+pub mod spectral;

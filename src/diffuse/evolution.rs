@@ -1,0 +1,565 @@
+//! The coupled semi-implicit evolution of stage two, eqs. (6.1)–(6.5) with the signs derived in
+//! the module doc of [`crate::diffuse`], on the cell-centred grid of [`super::grid`].
+//!
+//! Double well: G(r) = r²(1 − r)² (**deviation**, see below), e_κ = κ/2|∇φ|² + κ⁻¹G(φ).
+//!
+//! One time step from (φ_m, ρ_m, μ_m):
+//! 1. φ–ω: with w = ω/κ_N = κΔφ − κ⁻¹G'(φ), G' linearised at φ_m, eliminate w and solve
+//!    γκ/τ φ + Δ(κ_N w(φ)) − b w(φ) = γκ/τ φ_m − M_V (V_m − V₀)   (+ affine parts of w),
+//!    b = κ⁻²G''(φ_m) κ_N + M_A (A_m − A₀) − ρ_m μ_m, by right-preconditioned GMRES (Jacobi).
+//!    Writing the coupling terms with w instead of ω/κ_N avoids dividing by κ_N ≈ δκ_N.
+//! 2. ρ–μ–ν on the band B = {e_κ(φ_m) > band_cut · max e_κ}: cells outside carry no unknowns, and
+//!    faces to them carry no flux (zero-flux boundary of the band), E = e_κ(φ_m) + ξ on B.
+//!    Linear stabilisation as in stage one (ρ³ explicit, S(ρ − ρ_m) implicit) gives the SPD system
+//!    E ρ + τK(sρ − 2Λρ + Λ²ρ) = E ρ_m + τ src − τK(ρ_m³ − Sρ_m), K = −∇·(E∇), Λ = E⁻¹K,
+//!    src = (κ∇·(ρ_m∇φ_m) − κ⁻¹G'(φ_m)ρ_m) D_tφ, solved by preconditioned CG; then ρ is updated
+//!    in flux form ρ = ρ_m + τE⁻¹(src − Kμ), so Σ E ρ changes only by the source term.
+//!
+//! **Double well and profile.** The paper prints G = 36r²(1 − r)² but starts from
+//! φ = ½(1 + tanh(d/(√2κ))), the stationary profile of G = r²(1 − r)²; with the printed G the layer
+//! is six times thinner and needs 216× more cells on a uniform grid. We take the pair
+//! G = r²(1 − r)², φ = ½(1 + tanh(d/(√2κ))): the profile is stationary (test
+//! `tanh_profile_is_stationary`), and with κ = 0.6 the layer 0.05 < φ < 0.95 is 4.16κ = 2.5 wide.
+//! Then A_κ = (√2/6)·area for a sharp layer; A₀ = A_κ(φ(0)) absorbs the factor in P_A.
+
+use super::grid::{Grid, GridError};
+use super::spectral::NeumannSpectral;
+use crate::solvers::krylov::{
+    gmres, FnOperator, KrylovError, KrylovInfo, KrylovParams, Preconditioner,
+};
+use rayon::prelude::*;
+
+/// G(r) = r²(1 − r)².
+pub fn g_dw(r: f64) -> f64 {
+    r * r * (1.0 - r) * (1.0 - r)
+}
+/// G'(r) = 2r(1 − r)(1 − 2r).
+pub fn dg_dw(r: f64) -> f64 {
+    2.0 * r * (1.0 - r) * (1.0 - 2.0 * r)
+}
+/// G''(r) = 2 − 12r + 12r².
+pub fn ddg_dw(r: f64) -> f64 {
+    2.0 - 12.0 * r + 12.0 * r * r
+}
+
+/// Width of the layer 0.05 < φ < 0.95 of the stationary profile: 2√2 κ atanh(0.9).
+pub fn layer_width(kappa: f64) -> f64 {
+    2.0 * 2f64.sqrt() * kappa * 0.9f64.atanh()
+}
+
+/// The stationary profile φ(d) = ½(1 + tanh(d/(√2κ))), d the signed distance (> 0 inside).
+pub fn profile(d: f64, kappa: f64) -> f64 {
+    0.5 * (1.0 + (d / (2f64.sqrt() * kappa)).tanh())
+}
+
+#[derive(Clone, Debug)]
+pub struct MorphParams {
+    pub kappa: f64,
+    pub gamma: f64,
+    pub m_a: f64,
+    pub m_v: f64,
+    pub tau: f64,
+    pub epsilon: f64,
+    /// ξ added to e_κ in (6.3)–(6.5).
+    pub xi: f64,
+    /// Band B = {e_κ > band_cut · max e_κ} for the density unknowns.
+    pub band_cut: f64,
+    /// Stabilisation S of the density step (S ≥ ε).
+    pub stabilization: f64,
+    /// Evolve ρ and couple it into the φ equation (false: pure Helfrich flow, ρ frozen).
+    pub couple_density: bool,
+    /// Relative residual of the linear solves.
+    pub solver_tol: f64,
+    pub max_iters: usize,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum MorphError {
+    #[error(transparent)]
+    Grid(#[from] GridError),
+    #[error("{system} solve at step {step}: {err:?}")]
+    Solver {
+        system: &'static str,
+        step: usize,
+        err: KrylovError,
+    },
+    #[error("blow-up at step {step} (t = {time}): {what}")]
+    BlowUp {
+        step: usize,
+        time: f64,
+        what: String,
+    },
+}
+
+/// Per-step solver statistics.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct StepStats {
+    pub phi_iterations: usize,
+    pub rho_iterations: usize,
+    pub band_cells: usize,
+}
+
+/// Fields of the diffuse evolution.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct MorphState {
+    pub phi: Vec<f64>,
+    pub rho: Vec<f64>,
+    pub mu: Vec<f64>,
+    pub time: f64,
+    pub step: usize,
+}
+
+/// Energies of a state.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct Energies {
+    pub a_kappa: f64,
+    pub v_kappa: f64,
+    pub helfrich: f64,
+    pub penalty_area: f64,
+    pub penalty_volume: f64,
+    pub pfc: f64,
+    /// Σ e_κ ρ h³ (conserved by the continuous model).
+    pub rho_mass: f64,
+}
+
+struct SpectralPrecond<'a> {
+    sp: &'a NeumannSpectral,
+    symbol: &'a (dyn Fn(f64) -> f64 + Sync),
+}
+
+impl Preconditioner for SpectralPrecond<'_> {
+    fn apply(&self, r: &[f64], z: &mut [f64]) {
+        self.sp.solve(self.symbol, r, z);
+    }
+}
+
+pub struct Morph {
+    pub grid: Grid,
+    spectral: NeumannSpectral,
+    pub p: MorphParams,
+    pub kappa_n: Vec<f64>,
+    pub a0: f64,
+    pub v0: f64,
+    pub state: MorphState,
+}
+
+fn pfc_f(r: f64, eps: f64) -> f64 {
+    0.5 * (1.0 - eps) * r * r + 0.25 * r.powi(4)
+}
+
+impl Morph {
+    /// A₀ and V₀ are taken from the initial φ (paper §7).
+    pub fn new(
+        grid: Grid,
+        p: MorphParams,
+        kappa_n: Vec<f64>,
+        phi: Vec<f64>,
+        rho: Vec<f64>,
+    ) -> Result<Self, MorphError> {
+        grid.check("kappa_n", &kappa_n)?;
+        grid.check("phi", &phi)?;
+        grid.check("rho", &rho)?;
+        let n = grid.len();
+        let mut m = Morph {
+            spectral: NeumannSpectral::new(&grid),
+            grid,
+            p,
+            kappa_n,
+            a0: 0.0,
+            v0: 0.0,
+            state: MorphState {
+                phi,
+                rho,
+                mu: vec![0.0; n],
+                time: 0.0,
+                step: 0,
+            },
+        };
+        let e = m.e_kappa(&m.state.phi)?;
+        m.a0 = m.grid.integrate(&e)?;
+        m.v0 = m.grid.integrate(&m.state.phi)?;
+        if m.p.couple_density {
+            let band = m.band(&e);
+            m.state.mu = m.chemical_potential(&m.state.rho, &m.state.rho, &band)?;
+        }
+        Ok(m)
+    }
+
+    /// e_κ(φ) = κ/2 |∇φ|² + κ⁻¹ G(φ).
+    pub fn e_kappa(&self, phi: &[f64]) -> Result<Vec<f64>, MorphError> {
+        let g2 = self.grid.grad_norm_sq(phi)?;
+        let k = self.p.kappa;
+        Ok(g2
+            .par_iter()
+            .zip(phi.par_iter())
+            .map(|(g, f)| 0.5 * k * g + g_dw(*f) / k)
+            .collect())
+    }
+
+    /// E = e_κ + ξ on the band, 0 outside.
+    pub fn band(&self, e: &[f64]) -> Vec<f64> {
+        let emax = e.iter().cloned().fold(0.0, f64::max);
+        let cut = self.p.band_cut * emax;
+        e.iter()
+            .map(|&v| if v > cut { v + self.p.xi } else { 0.0 })
+            .collect()
+    }
+
+    /// Λ-Laplacian Δ_κ u = E⁻¹ ∇·(E∇u) on the band (0 outside).
+    fn lap_e(&self, band: &[f64], u: &[f64]) -> Result<Vec<f64>, MorphError> {
+        let mut out = vec![0.0; u.len()];
+        self.grid.div_a_grad(band, u, &mut out)?;
+        for (o, b) in out.iter_mut().zip(band) {
+            *o = if *b > 0.0 { *o / b } else { 0.0 };
+        }
+        Ok(out)
+    }
+
+    /// μ = (1 − ε)ρ + S(ρ − ρ_prev) + ρ_prev³ + 2ν + Δ_κν, ν = Δ_κρ (on the band).
+    fn chemical_potential(
+        &self,
+        rho: &[f64],
+        rho_prev: &[f64],
+        band: &[f64],
+    ) -> Result<Vec<f64>, MorphError> {
+        let nu = self.lap_e(band, rho)?;
+        let lnu = self.lap_e(band, &nu)?;
+        let (eps, s) = (self.p.epsilon, self.p.stabilization);
+        Ok((0..rho.len())
+            .map(|i| {
+                if band[i] > 0.0 {
+                    (1.0 - eps) * rho[i]
+                        + s * (rho[i] - rho_prev[i])
+                        + rho_prev[i].powi(3)
+                        + 2.0 * nu[i]
+                        + lnu[i]
+                } else {
+                    0.0
+                }
+            })
+            .collect())
+    }
+
+    /// w = κΔφ − κ⁻¹G'(φ).
+    fn w_of(&self, phi: &[f64]) -> Result<Vec<f64>, MorphError> {
+        let mut lap = vec![0.0; phi.len()];
+        self.grid.laplacian(phi, &mut lap)?;
+        let k = self.p.kappa;
+        Ok(lap
+            .iter()
+            .zip(phi)
+            .map(|(l, f)| k * l - dg_dw(*f) / k)
+            .collect())
+    }
+
+    pub fn energies(&self) -> Result<Energies, MorphError> {
+        let s = &self.state;
+        let e = self.e_kappa(&s.phi)?;
+        let a = self.grid.integrate(&e)?;
+        let v = self.grid.integrate(&s.phi)?;
+        let w = self.w_of(&s.phi)?;
+        let hf: Vec<f64> = w
+            .iter()
+            .zip(&self.kappa_n)
+            .map(|(w, k)| 0.5 * k * w * w / self.p.kappa)
+            .collect();
+        let band = self.band(&e);
+        let g2 = self.grid.grad_norm_sq(&s.rho)?;
+        let lk = self.lap_e(&band, &s.rho)?;
+        let pfc: Vec<f64> = (0..e.len())
+            .map(|i| {
+                if band[i] > 0.0 {
+                    (pfc_f(s.rho[i], self.p.epsilon) - g2[i] + 0.5 * lk[i] * lk[i]) * band[i]
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let mass: Vec<f64> = (0..e.len()).map(|i| band[i] * s.rho[i]).collect();
+        Ok(Energies {
+            a_kappa: a,
+            v_kappa: v,
+            helfrich: self.grid.integrate(&hf)?,
+            penalty_area: 0.5 * self.p.m_a * (a - self.a0).powi(2),
+            penalty_volume: 0.5 * self.p.m_v * (v - self.v0).powi(2),
+            pfc: if self.p.couple_density {
+                self.grid.integrate(&pfc)?
+            } else {
+                0.0
+            },
+            rho_mass: self.grid.integrate(&mass)?,
+        })
+    }
+
+    /// One time step; returns the solver statistics.
+    pub fn step(&mut self) -> Result<StepStats, MorphError> {
+        let grid = &self.grid;
+        let n = grid.len();
+        let p = &self.p;
+        let (k, tau) = (p.kappa, p.tau);
+        let phi_m = self.state.phi.clone();
+        let e_m = self.e_kappa(&phi_m)?;
+        let a_m = grid.integrate(&e_m)?;
+        let v_m = grid.integrate(&phi_m)?;
+        let ddg: Vec<f64> = phi_m.iter().map(|f| ddg_dw(*f)).collect();
+        // Affine part of the linearised w: w(φ) = κΔφ − κ⁻¹G''_m φ + r2.
+        let r2: Vec<f64> = phi_m
+            .iter()
+            .zip(&ddg)
+            .map(|(f, d)| -(dg_dw(*f) - d * f) / k)
+            .collect();
+        let b: Vec<f64> = (0..n)
+            .map(|i| {
+                let coupling = if p.couple_density {
+                    self.state.rho[i] * self.state.mu[i]
+                } else {
+                    0.0
+                };
+                ddg[i] * self.kappa_n[i] / (k * k) + p.m_a * (a_m - self.a0) - coupling
+            })
+            .collect();
+        let c0 = p.gamma * k / tau;
+        let kn = &self.kappa_n;
+        let lin_w = |x: &[f64]| -> Vec<f64> {
+            let mut lap = vec![0.0; n];
+            grid.laplacian(x, &mut lap).expect("sizes checked");
+            (0..n).map(|i| k * lap[i] - ddg[i] * x[i] / k).collect()
+        };
+        let op = FnOperator::new(n, |x: &[f64], y: &mut [f64]| {
+            let w = lin_w(x);
+            let knw: Vec<f64> = w.iter().zip(kn).map(|(a, b)| a * b).collect();
+            grid.laplacian(&knw, y).expect("sizes checked");
+            for i in 0..n {
+                y[i] += c0 * x[i] - b[i] * w[i];
+            }
+        });
+        // rhs = c0 φ_m − M_V(V − V0) − Δ(κ_N r2) + b r2
+        let knr2: Vec<f64> = r2.iter().zip(kn).map(|(a, b)| a * b).collect();
+        let mut lap_knr2 = vec![0.0; n];
+        grid.laplacian(&knr2, &mut lap_knr2)?;
+        let rhs: Vec<f64> = (0..n)
+            .map(|i| c0 * phi_m[i] - p.m_v * (v_m - self.v0) - lap_knr2[i] + b[i] * r2[i])
+            .collect();
+        // Preconditioner: the constant-coefficient operator c0 + κ̄κ(λ + 2/κ²)², λ the eigenvalues
+        // of −Δ_h, inverted exactly by DCT; κ̄ = mean of κ_N. It is the bulk (G'' = 2) part of the
+        // operator, so iteration counts stay flat in h and τ where κ_N is smooth.
+        let kbar = kn.iter().sum::<f64>() / n as f64;
+        let shift = 2.0 / (k * k);
+        let symbol = move |lam: f64| c0 + kbar * k * (lam + shift) * (lam + shift);
+        let pre = SpectralPrecond {
+            sp: &self.spectral,
+            symbol: &symbol,
+        };
+        let params = KrylovParams {
+            rel_tol: p.solver_tol,
+            abs_tol: 0.0,
+            max_iters: p.max_iters,
+            restart: 60,
+        };
+        let mut phi = phi_m.clone();
+        let info: KrylovInfo =
+            gmres(&op, &pre, &rhs, &mut phi, &params).map_err(|err| MorphError::Solver {
+                system: "phi",
+                step: self.state.step + 1,
+                err,
+            })?;
+        let mut stats = StepStats {
+            phi_iterations: info.iterations,
+            ..Default::default()
+        };
+        if phi.iter().any(|v| !v.is_finite()) {
+            return Err(MorphError::BlowUp {
+                step: self.state.step + 1,
+                time: self.state.time + tau,
+                what: "non-finite phase field".into(),
+            });
+        }
+        if p.couple_density {
+            let (rho, mu, iters, cells) = self.density_step(&phi_m, &phi, &e_m)?;
+            self.state.rho = rho;
+            self.state.mu = mu;
+            stats.rho_iterations = iters;
+            stats.band_cells = cells;
+        }
+        self.state.phi = phi;
+        self.state.time += tau;
+        self.state.step += 1;
+        Ok(stats)
+    }
+
+    /// Density step on the band of e_κ(φ_m); returns (ρ, μ, CG iterations, band cells).
+    fn density_step(
+        &self,
+        phi_m: &[f64],
+        phi: &[f64],
+        e_m: &[f64],
+    ) -> Result<(Vec<f64>, Vec<f64>, usize, usize), MorphError> {
+        let grid = &self.grid;
+        let n = grid.len();
+        let p = &self.p;
+        let (k, tau) = (p.kappa, p.tau);
+        let band = self.band(e_m);
+        let rho_m = &self.state.rho;
+        let cells = band.iter().filter(|b| **b > 0.0).count();
+        // src = (κ∇·(ρ_m∇φ_m) − κ⁻¹G'(φ_m)ρ_m) D_tφ on the band.
+        let mut div = vec![0.0; n];
+        grid.div_a_grad_with(super::grid::FaceMean::Arithmetic, rho_m, phi_m, &mut div)?;
+        let src: Vec<f64> = (0..n)
+            .map(|i| {
+                if band[i] > 0.0 {
+                    (k * div[i] - dg_dw(phi_m[i]) * rho_m[i] / k) * (phi[i] - phi_m[i]) / tau
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let s = 1.0 - p.epsilon + p.stabilization;
+        // K u = −∇·(E∇u); Λu = E⁻¹Ku.
+        let kop = |u: &[f64]| -> Vec<f64> {
+            let mut out = vec![0.0; n];
+            grid.div_a_grad(&band, u, &mut out).expect("sizes checked");
+            out.iter_mut().for_each(|v| *v = -*v);
+            out
+        };
+        let inv = |u: &[f64]| -> Vec<f64> {
+            u.iter()
+                .zip(&band)
+                .map(|(a, b)| if *b > 0.0 { a / b } else { 0.0 })
+                .collect()
+        };
+        // B ρ = Eρ + τK(sρ − 2Λρ + Λ²ρ), applied on band cells (outside: identity, rhs 0 there).
+        let apply_b = |x: &[f64], y: &mut [f64]| {
+            let lx = inv(&kop(x));
+            let llx = inv(&kop(&lx));
+            let q: Vec<f64> = (0..n).map(|i| s * x[i] - 2.0 * lx[i] + llx[i]).collect();
+            let kq = kop(&q);
+            for i in 0..n {
+                y[i] = if band[i] > 0.0 {
+                    band[i] * x[i] + tau * kq[i]
+                } else {
+                    x[i]
+                };
+            }
+        };
+        let g: Vec<f64> = rho_m
+            .iter()
+            .zip(&band)
+            .map(|(r, b)| {
+                if *b > 0.0 {
+                    r.powi(3) - p.stabilization * r
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let kg = kop(&g);
+        let rhs: Vec<f64> = (0..n)
+            .map(|i| {
+                if band[i] > 0.0 {
+                    band[i] * rho_m[i] + tau * src[i] - tau * kg[i]
+                } else {
+                    rho_m[i]
+                }
+            })
+            .collect();
+        // Jacobi: E(1 + τ(6s/h² + 216/h⁶)) approximates the diagonal of B.
+        let h2 = grid.h * grid.h;
+        let diag: Vec<f64> = band
+            .iter()
+            .map(|b| {
+                if *b > 0.0 {
+                    b * (1.0 + tau * (6.0 * s / h2 + 216.0 / (h2 * h2 * h2)))
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        let mut x = rho_m.clone();
+        let iters = conjugate_gradient(&apply_b, &diag, &rhs, &mut x, p.solver_tol, p.max_iters)
+            .map_err(|err| MorphError::Solver {
+                system: "rho",
+                step: self.state.step + 1,
+                err,
+            })?;
+        // Flux form: ρ = ρ_m + τE⁻¹(src − Kμ).
+        let mu = self.chemical_potential(&x, rho_m, &band)?;
+        let kmu = kop(&mu);
+        let rho: Vec<f64> = (0..n)
+            .map(|i| {
+                if band[i] > 0.0 {
+                    rho_m[i] + tau * (src[i] - kmu[i]) / band[i]
+                } else {
+                    rho_m[i]
+                }
+            })
+            .collect();
+        if rho.iter().any(|v| !v.is_finite()) {
+            return Err(MorphError::BlowUp {
+                step: self.state.step + 1,
+                time: self.state.time + tau,
+                what: "non-finite density".into(),
+            });
+        }
+        Ok((rho, mu, iters, cells))
+    }
+}
+
+/// Jacobi-preconditioned conjugate gradients for the SPD density system.
+fn conjugate_gradient(
+    a: &dyn Fn(&[f64], &mut [f64]),
+    diag: &[f64],
+    b: &[f64],
+    x: &mut [f64],
+    tol: f64,
+    max_iters: usize,
+) -> Result<usize, KrylovError> {
+    let n = b.len();
+    let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
+    let bnorm = dot(b, b).sqrt();
+    if bnorm == 0.0 {
+        x.iter_mut().for_each(|v| *v = 0.0);
+        return Ok(0);
+    }
+    let mut ax = vec![0.0; n];
+    a(x, &mut ax);
+    let mut r: Vec<f64> = (0..n).map(|i| b[i] - ax[i]).collect();
+    let mut z: Vec<f64> = (0..n).map(|i| r[i] / diag[i]).collect();
+    let mut pvec = z.clone();
+    let mut rz = dot(&r, &z);
+    let mut ap = vec![0.0; n];
+    for it in 0..max_iters {
+        let rn = dot(&r, &r).sqrt();
+        if !rn.is_finite() {
+            return Err(KrylovError::NonFinite);
+        }
+        if rn <= tol * bnorm {
+            return Ok(it);
+        }
+        a(&pvec, &mut ap);
+        let pap = dot(&pvec, &ap);
+        if pap <= 0.0 {
+            return Err(KrylovError::Breakdown {
+                iterations: it,
+                rel_residual: rn / bnorm,
+                reason: "operator not positive definite",
+            });
+        }
+        let alpha = rz / pap;
+        for i in 0..n {
+            x[i] += alpha * pvec[i];
+            r[i] -= alpha * ap[i];
+            z[i] = r[i] / diag[i];
+        }
+        let rz_new = dot(&r, &z);
+        let beta = rz_new / rz;
+        rz = rz_new;
+        for i in 0..n {
+            pvec[i] = z[i] + beta * pvec[i];
+        }
+    }
+    let rn = dot(&r, &r).sqrt();
+    Err(KrylovError::NoConvergence {
+        iterations: max_iters,
+        rel_residual: rn / bnorm,
+    })
+}
