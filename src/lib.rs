@@ -16,4 +16,5 @@ pub mod rng;
 pub mod scene;
 pub mod solvers;
 pub mod stage1;
+pub mod stage2;
 pub mod stiffness;

@@ -35,6 +35,27 @@ enum Command {
         #[arg(long, default_value_t = 60.0)]
         checkpoint_seconds: f64,
     },
+    /// Stage two: the coupled diffuse evolution from a stage-one artifact.
+    Morph {
+        /// Scene file (JSON), e.g. stages/fig7_1.json.
+        #[arg(long)]
+        scene: PathBuf,
+        /// Stage-one defects.json.
+        #[arg(long)]
+        from: PathBuf,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Continue from <out>/checkpoint.json.
+        #[arg(long)]
+        resume: bool,
+        /// Wall-clock seconds between checkpoints.
+        #[arg(long, default_value_t = 120.0)]
+        checkpoint_seconds: f64,
+        /// Stop after this many steps (writing a checkpoint), e.g. to test --resume.
+        #[arg(long)]
+        stop_after: Option<usize>,
+    },
     /// Print a readable summary of a defects artifact.
     Inspect {
         /// defects.json of a stage-one run.
@@ -78,6 +99,45 @@ fn run() -> Result<()> {
                     scene.display(),
                     art.run.stop_reason
                 );
+            }
+        }
+        Command::Morph {
+            scene,
+            from,
+            out,
+            resume,
+            checkpoint_seconds,
+            stop_after,
+        } => {
+            let sc: capsid::stage2::MorphScene = scene::load(&scene)?;
+            let opts = capsid::stage2::Stage2Options {
+                resume,
+                checkpoint_seconds,
+                stop_after,
+                ..Default::default()
+            };
+            match capsid::stage2::run(&sc, &from, &out, &opts).with_context(|| format!("running scene {}", scene.display()))? {
+                capsid::stage2::Outcome::Finished(s) => {
+                    println!(
+                        "{}: {} steps, t = {}, particles {} (stage one {}), defects {} -> {}, asphericity {:.3e}, {:.3} s/step, GMRES {:.1} / CG {:.1} iterations per step, peak memory {:.0} MiB",
+                        s.scene_name,
+                        s.steps,
+                        s.simulated_time,
+                        s.particles_final,
+                        s.particles_stage1,
+                        s.defects_initial,
+                        s.defects_final,
+                        s.asphericity,
+                        s.seconds_per_step,
+                        s.mean_phi_iterations,
+                        s.mean_rho_iterations,
+                        s.peak_memory_mb
+                    );
+                    println!("wrote {}", out.join("summary.json").display());
+                }
+                capsid::stage2::Outcome::Stopped { step } => {
+                    println!("stopped after step {step}; checkpoint in {}", out.join("checkpoint.json").display());
+                }
             }
         }
         Command::Inspect { defects } => {

@@ -13,7 +13,7 @@
 //! Both conserve Σ m_i ρ_i because 1ᵀK = 0, and both have the same fixed points (steady states).
 
 use crate::assembly::SurfaceFem;
-use crate::mesh::{norm, relaxed_geodesic_points, SphereMesh};
+use crate::mesh::{add, icosahedron, norm, normalize, relaxed_geodesic_points, scale, SphereMesh};
 use crate::particles::vertex_maxima;
 use crate::rng::SplitMix64;
 use crate::scene::{Init, PfcScene, Scheme};
@@ -67,6 +67,25 @@ pub struct Simulation {
     stepper: Stepper,
 }
 
+/// Gaussian bumps of width a/4 (one density peak) at `pts`, plus seeded noise.
+fn bumps(mesh: &SphereMesh, pts: &[[f64; 3]], amplitude: f64, noise: f64, rng: &mut SplitMix64) -> Vec<f64> {
+    let sigma = lattice_spacing() / 4.0;
+    let cut = 4.0 * sigma;
+    mesh.vertices
+        .iter()
+        .map(|x| {
+            let mut v = 0.0;
+            for p in pts {
+                let d = norm(crate::mesh::sub(*x, *p));
+                if d < cut {
+                    v += amplitude * (-d * d / (2.0 * sigma * sigma)).exp();
+                }
+            }
+            v + rng.range(-noise, noise.max(0.0))
+        })
+        .collect()
+}
+
 /// Initial density for a scene on a mesh; the mean is shifted to ρ̄ exactly (lumped-mass mean).
 pub fn initial_density(scene: &PfcScene, mesh: &SphereMesh, fem: &SurfaceFem) -> Vec<f64> {
     let mut rng = SplitMix64::new(scene.seed);
@@ -77,24 +96,15 @@ pub fn initial_density(scene: &PfcScene, mesh: &SphereMesh, fem: &SurfaceFem) ->
             frequency,
             amplitude,
             noise,
-        } => {
-            let pts = relaxed_geodesic_points(*frequency, mesh.radius, 200);
-            // Bump width: a quarter of the lattice spacing, the size of one density peak.
-            let sigma = lattice_spacing() / 4.0;
-            let cut = 4.0 * sigma;
-            mesh.vertices
-                .iter()
-                .map(|x| {
-                    let mut v = 0.0;
-                    for p in &pts {
-                        let d = norm(crate::mesh::sub(*x, *p));
-                        if d < cut {
-                            v += amplitude * (-d * d / (2.0 * sigma * sigma)).exp();
-                        }
-                    }
-                    v + rng.range(-noise, noise.max(0.0))
-                })
-                .collect()
+        } => bumps(mesh, &relaxed_geodesic_points(*frequency, mesh.radius, 200), *amplitude, *noise, &mut rng),
+        Init::T3 { amplitude, noise } => {
+            let (v, f) = icosahedron();
+            let mut pts: Vec<[f64; 3]> = v.iter().map(|p| scale(*p, mesh.radius)).collect();
+            for t in &f {
+                let c = add(add(v[t[0]], v[t[1]]), v[t[2]]);
+                pts.push(scale(normalize(c), mesh.radius));
+            }
+            bumps(mesh, &pts, *amplitude, *noise, &mut rng)
         }
     };
     let mean = fem.integral(&rho) / fem.mass_lumped.iter().sum::<f64>();

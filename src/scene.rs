@@ -80,6 +80,14 @@ pub enum Init {
         #[serde(default)]
         noise: f64,
     },
+    /// The Caspar–Klug T = 3 arrangement (32 particles: the 12 icosahedron vertices, 5-fold, and
+    /// the 20 face centres, 6-fold), bumps as for `icosahedral`.
+    T3 {
+        #[serde(default = "default_bump")]
+        amplitude: f64,
+        #[serde(default)]
+        noise: f64,
+    },
 }
 
 fn default_noise() -> f64 {
@@ -281,6 +289,11 @@ impl Validate for PfcScene {
                         "init.amplitude",
                         "amplitude and noise must be finite, noise ≥ 0",
                     ));
+                }
+            }
+            Init::T3 { amplitude, noise } => {
+                if !amplitude.is_finite() || !noise.is_finite() || *noise < 0.0 {
+                    return Err(SceneError::field(file, "init.amplitude", "amplitude and noise must be finite, noise ≥ 0"));
                 }
             }
         }

@@ -291,6 +291,29 @@ impl Morph {
         })
     }
 
+    /// μ of the current state (on the band of the current φ).
+    pub fn refresh_mu(&mut self) -> Result<(), MorphError> {
+        let e = self.e_kappa(&self.state.phi)?;
+        let band = self.band(&e);
+        self.state.mu = self.chemical_potential(&self.state.rho, &self.state.rho, &band)?;
+        Ok(())
+    }
+
+    /// The paper's first step: the diffuse PFC alone (φ fixed, D_tφ = 0) for `steps` steps of `tau`.
+    pub fn relax_density(&mut self, tau: f64, steps: usize) -> Result<(), MorphError> {
+        let saved = self.p.tau;
+        self.p.tau = tau;
+        let phi = self.state.phi.clone();
+        let e = self.e_kappa(&phi)?;
+        for _ in 0..steps {
+            let (rho, mu, _, _) = self.density_step(&phi, &phi, &e)?;
+            self.state.rho = rho;
+            self.state.mu = mu;
+        }
+        self.p.tau = saved;
+        Ok(())
+    }
+
     /// One time step; returns the solver statistics.
     pub fn step(&mut self) -> Result<StepStats, MorphError> {
         let grid = &self.grid;

@@ -1,0 +1,796 @@
+//! Stage two driver: defects artifact → diffuse initial state → coupled evolution → isosurfaces,
+//! time series, summary, with checkpoints and `--resume`.
+//!
+//! - Shape: a sphere of the stage-one radius R in the box [−L, L]³, L = `box_scale`·R (the paper's
+//!   Fig 7.1 margin is 15/11.5), φ = ½(1 + tanh(d/(√2κ))), d = R − |x|.
+//! - ρ: the stage-one density extended constant along the normal (closest point on the stage-one
+//!   mesh, barycentric interpolation), on the band where e_κ > band_cut · max e_κ.
+//! - Optional first step of the paper (`relax_time` > 0): the diffuse PFC alone, φ fixed.
+//! - Particles in 3-D: cells where ρ̃ = e_κρ > 0 is a maximum over its 26 neighbours, refined by a
+//!   parabola per axis; coordination from the convex hull of their directions from the centroid.
+//! - κ_N (DDL or VBS) is built from the 3-D particles at the start and rebuilt every
+//!   `rebuild_every` steps (0: never), so it follows the particles as they move.
+
+use crate::artifact::DefectsArtifact;
+use crate::diffuse::evolution::{layer_width, profile, Energies, Morph, MorphError, MorphParams, MorphState, StepStats};
+use crate::diffuse::grid::Grid;
+use crate::diffuse::init::DensityExtension;
+use crate::diffuse::isosurface::{extract_isosurface, SurfaceMesh};
+use crate::io::{sha256_file, vtu_string, write_atomic, write_json, TriMeshData};
+use crate::mesh::{norm, normalize, sub};
+use crate::particles::coordination_delaunay;
+use crate::scene::{SceneError, Validate};
+use crate::stiffness::{Ddl, Vbs};
+use serde::{Deserialize, Serialize};
+use std::io::IsTerminal;
+use std::path::Path;
+use std::time::Instant;
+
+/// Bending-stiffness model.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum StiffnessModel {
+    /// κ_N = M_N min{min over defects |x − p_i|, a} + δκ_N.
+    Ddl {
+        m_n: f64,
+        #[serde(default = "default_delta")]
+        delta: f64,
+    },
+    /// κ_N = M_N (g̃ − min g̃) + δκ_N, g̃ the Gaussian RBF interpolant of g at the particles.
+    Vbs {
+        m_n: f64,
+        beta: f64,
+        #[serde(default = "default_delta")]
+        delta: f64,
+    },
+}
+
+fn default_delta() -> f64 {
+    1e-4
+}
+fn d_kappa() -> f64 {
+    0.6
+}
+fn d_one() -> f64 {
+    1.0
+}
+fn d_box() -> f64 {
+    15.0 / 11.5
+}
+fn d_band() -> f64 {
+    1e-3
+}
+fn d_xi() -> f64 {
+    1e-6
+}
+fn d_tol() -> f64 {
+    1e-8
+}
+fn d_iters() -> usize {
+    1000
+}
+fn d_record() -> usize {
+    10
+}
+fn d_rebuild() -> usize {
+    50
+}
+fn d_true() -> bool {
+    true
+}
+fn d_relax_tau() -> f64 {
+    1.0
+}
+
+/// Stage two scene.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MorphScene {
+    pub name: String,
+    pub stiffness: StiffnessModel,
+    /// Interface width parameter κ.
+    #[serde(default = "d_kappa")]
+    pub kappa: f64,
+    #[serde(default = "d_one")]
+    pub gamma: f64,
+    pub m_a: f64,
+    #[serde(default)]
+    pub m_v: f64,
+    pub tau: f64,
+    pub t_end: f64,
+    /// Grid spacing; the layer 0.05 < φ < 0.95 (4.16κ wide) must span ≥ 4 cells.
+    pub h: f64,
+    /// Box half-width over R.
+    #[serde(default = "d_box")]
+    pub box_scale: f64,
+    /// Times at which isosurfaces are written (0 ≤ t ≤ t_end).
+    pub output_times: Vec<f64>,
+    #[serde(default = "d_record")]
+    pub record_every: usize,
+    #[serde(default = "d_rebuild")]
+    pub rebuild_every: usize,
+    #[serde(default = "d_true")]
+    pub couple_density: bool,
+    #[serde(default = "d_band")]
+    pub band_cut: f64,
+    #[serde(default = "d_xi")]
+    pub xi: f64,
+    #[serde(default = "d_one")]
+    pub stabilization: f64,
+    #[serde(default = "d_tol")]
+    pub solver_tol: f64,
+    #[serde(default = "d_iters")]
+    pub max_iters: usize,
+    /// Diffuse PFC alone (φ fixed) for this long before the coupled run.
+    #[serde(default)]
+    pub relax_time: f64,
+    #[serde(default = "d_relax_tau")]
+    pub relax_tau: f64,
+    /// Particle count the scene is meant for (checked against the artifact when given).
+    #[serde(default)]
+    pub particles: Option<usize>,
+}
+
+fn pos(file: &str, field: &str, v: f64) -> Result<(), SceneError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(SceneError::field(file, field, format!("must be > 0 (got {v})")))
+    }
+}
+
+impl Validate for MorphScene {
+    fn validate(&self, file: &str) -> Result<(), SceneError> {
+        if self.name.is_empty() {
+            return Err(SceneError::field(file, "name", "must not be empty"));
+        }
+        pos(file, "kappa", self.kappa)?;
+        pos(file, "gamma", self.gamma)?;
+        pos(file, "tau", self.tau)?;
+        pos(file, "t_end", self.t_end)?;
+        pos(file, "h", self.h)?;
+        pos(file, "band_cut", self.band_cut)?;
+        pos(file, "xi", self.xi)?;
+        pos(file, "solver_tol", self.solver_tol)?;
+        if self.box_scale <= 1.0 || !self.box_scale.is_finite() {
+            return Err(SceneError::field(file, "box_scale", format!("must be > 1 (got {})", self.box_scale)));
+        }
+        if !(self.m_a >= 0.0 && self.m_v >= 0.0) {
+            return Err(SceneError::field(file, "m_a", "m_a and m_v must be ≥ 0"));
+        }
+        let cells = layer_width(self.kappa) / self.h;
+        if cells < 4.0 {
+            return Err(SceneError::field(
+                file,
+                "h",
+                format!(
+                    "grid too coarse for kappa = {}: the layer (width {:.3}) spans {cells:.2} cells, at least 4 are needed (h ≤ {:.4})",
+                    self.kappa,
+                    layer_width(self.kappa),
+                    layer_width(self.kappa) / 4.0
+                ),
+            ));
+        }
+        if self.stabilization <= 0.0 {
+            return Err(SceneError::field(file, "stabilization", "must be > 0"));
+        }
+        if self.record_every == 0 {
+            return Err(SceneError::field(file, "record_every", "must be ≥ 1"));
+        }
+        if self.output_times.iter().any(|t| !(0.0..=self.t_end * (1.0 + 1e-12)).contains(t)) {
+            return Err(SceneError::field(file, "output_times", format!("must lie in [0, t_end = {}]", self.t_end)));
+        }
+        if self.relax_time < 0.0 {
+            return Err(SceneError::field(file, "relax_time", "must be ≥ 0"));
+        }
+        if self.relax_time > 0.0 {
+            pos(file, "relax_tau", self.relax_tau)?;
+        }
+        match self.stiffness {
+            StiffnessModel::Ddl { m_n, delta } => {
+                if !(m_n >= 0.0 && delta > 0.0) {
+                    return Err(SceneError::field(file, "stiffness.m_n", "m_n ≥ 0 and delta > 0 required"));
+                }
+            }
+            StiffnessModel::Vbs { m_n, beta, delta } => {
+                if !(m_n >= 0.0 && delta > 0.0) {
+                    return Err(SceneError::field(file, "stiffness.m_n", "m_n ≥ 0 and delta > 0 required"));
+                }
+                pos(file, "stiffness.beta", beta)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum Stage2Error {
+    #[error(transparent)]
+    Artifact(#[from] crate::artifact::ArtifactError),
+    #[error("{path}: field `particles`: the scene is for {want} particles, the artifact has {got}")]
+    ParticleCount { path: String, want: usize, got: usize },
+    #[error("initial state: {0}")]
+    Init(#[from] crate::diffuse::init::InitError),
+    #[error("grid: {0}")]
+    Grid(#[from] crate::diffuse::grid::GridError),
+    #[error("bending stiffness: {0}")]
+    Stiffness(#[from] crate::stiffness::StiffnessError),
+    #[error("{err}; the last good state is in {checkpoint}")]
+    Evolution { err: MorphError, checkpoint: String },
+    #[error("isosurface: {0}")]
+    Iso(#[from] crate::diffuse::isosurface::IsoError),
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
+    #[error("{path}: checkpoint: {msg}")]
+    Checkpoint { path: String, msg: String },
+    #[error("energy rose from {before} to {after} (relative {rel:.3e}) at t = {time} with the density frozen; the last good state is in {checkpoint}")]
+    EnergyRise {
+        before: f64,
+        after: f64,
+        rel: f64,
+        time: f64,
+        checkpoint: String,
+    },
+}
+
+/// A particle detected in 3-D.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Particle3 {
+    pub position: [f64; 3],
+    pub coordination: usize,
+    pub g: f64,
+}
+
+/// Maxima of ρ̃ = e_κρ > 0 over the 26-neighbourhood, sub-cell by a parabola per axis, with their
+/// g = f(ρ) − |∇ρ|² − ½(Δ_κρ)² and Delaunay coordination of their directions from the centroid.
+pub fn particles_3d(m: &Morph) -> Result<Vec<Particle3>, MorphError> {
+    let g = &m.grid;
+    let s = &m.state;
+    let e = m.e_kappa(&s.phi)?;
+    let band = m.band(&e);
+    let rt: Vec<f64> = e.iter().zip(&s.rho).map(|(a, b)| a * b).collect();
+    let [nx, ny, nz] = g.n;
+    let mut found = Vec::new();
+    let grad2 = g.grad_norm_sq(&s.rho)?;
+    let mut div = vec![0.0; g.len()];
+    g.div_a_grad(&band, &s.rho, &mut div)?;
+    for k in 1..nz.saturating_sub(1) {
+        for j in 1..ny.saturating_sub(1) {
+            for i in 1..nx.saturating_sub(1) {
+                let c = g.idx(i, j, k);
+                if rt[c] <= 0.0 || band[c] <= 0.0 {
+                    continue;
+                }
+                let mut is_max = true;
+                'nb: for dk in -1i64..=1 {
+                    for dj in -1i64..=1 {
+                        for di in -1i64..=1 {
+                            if di == 0 && dj == 0 && dk == 0 {
+                                continue;
+                            }
+                            let q = g.idx((i as i64 + di) as usize, (j as i64 + dj) as usize, (k as i64 + dk) as usize);
+                            // Ties broken by index so a plateau gives one maximum.
+                            if rt[q] > rt[c] || (rt[q] == rt[c] && q < c) {
+                                is_max = false;
+                                break 'nb;
+                            }
+                        }
+                    }
+                }
+                if !is_max {
+                    continue;
+                }
+                let mut x = g.centre(i, j, k);
+                let strides = [1usize, nx, nx * ny];
+                for (ax, st) in strides.iter().enumerate() {
+                    let (a, b0, cc) = (rt[c - st], rt[c], rt[c + st]);
+                    let den = a - 2.0 * b0 + cc;
+                    if den < 0.0 {
+                        x[ax] += g.h * (0.5 * (a - cc) / den).clamp(-0.5, 0.5);
+                    }
+                }
+                let r = s.rho[c];
+                let lk = div[c] / band[c];
+                let f = 0.5 * (1.0 - m.p.epsilon) * r * r + 0.25 * r.powi(4);
+                found.push(Particle3 {
+                    position: x,
+                    coordination: 0,
+                    g: f - grad2[c] - 0.5 * lk * lk,
+                });
+            }
+        }
+    }
+    if found.len() >= 4 {
+        let n = found.len() as f64;
+        let mut cen = [0.0; 3];
+        for p in &found {
+            for a in 0..3 {
+                cen[a] += p.position[a] / n;
+            }
+        }
+        let dirs: Vec<[f64; 3]> = found.iter().map(|p| normalize(sub(p.position, cen))).collect();
+        if let Ok(c) = coordination_delaunay(&dirs) {
+            for (p, ci) in found.iter_mut().zip(c) {
+                p.coordination = ci;
+            }
+        }
+    }
+    Ok(found)
+}
+
+fn build_kappa(scene: &MorphScene, m: &Morph, parts: &[Particle3], a: f64) -> Result<Vec<f64>, Stage2Error> {
+    let g = &m.grid;
+    let centres: Vec<[f64; 3]> = (0..g.len())
+        .map(|p| {
+            let [i, j, k] = g.ijk(p);
+            g.centre(i, j, k)
+        })
+        .collect();
+    Ok(match scene.stiffness {
+        StiffnessModel::Ddl { m_n, delta } => {
+            let defects: Vec<[f64; 3]> = parts.iter().filter(|p| p.coordination != 6).map(|p| p.position).collect();
+            Ddl::new(defects, m_n, a, delta)?.kappa_many(&centres)
+        }
+        StiffnessModel::Vbs { m_n, beta, delta } => {
+            let e = m.e_kappa(&m.state.phi).map_err(|err| Stage2Error::Evolution {
+                err,
+                checkpoint: "(none)".into(),
+            })?;
+            let band = m.band(&e);
+            let band_pts: Vec<[f64; 3]> = centres.iter().zip(&band).filter(|(_, b)| **b > 0.0).map(|(c, _)| *c).collect();
+            let vbs = Vbs::new(
+                parts.iter().map(|p| p.position).collect(),
+                parts.iter().map(|p| p.g).collect(),
+                beta,
+                m_n,
+                delta,
+                &band_pts,
+            )?;
+            vbs.kappa_many(&centres)
+        }
+    })
+}
+
+/// Mean-square asphericity ⟨ΔR²⟩/R̄² of a closed surface, area-weighted over triangle centroids.
+pub fn asphericity(s: &SurfaceMesh) -> f64 {
+    let mut area = 0.0;
+    let mut rc = [0.0; 3];
+    let cents: Vec<([f64; 3], f64)> = s
+        .triangles
+        .iter()
+        .map(|t| {
+            let (a, b, c) = (s.vertices[t[0]], s.vertices[t[1]], s.vertices[t[2]]);
+            let ar = crate::mesh::triangle_area(a, b, c);
+            ([(a[0] + b[0] + c[0]) / 3.0, (a[1] + b[1] + c[1]) / 3.0, (a[2] + b[2] + c[2]) / 3.0], ar)
+        })
+        .collect();
+    for (c, a) in &cents {
+        area += a;
+        for k in 0..3 {
+            rc[k] += a * c[k];
+        }
+    }
+    if area == 0.0 {
+        return 0.0;
+    }
+    rc = rc.map(|v| v / area);
+    let rbar = cents.iter().map(|(c, a)| a * norm(sub(*c, rc))).sum::<f64>() / area;
+    cents.iter().map(|(c, a)| a * (norm(sub(*c, rc)) - rbar).powi(2)).sum::<f64>() / (area * rbar * rbar)
+}
+
+/// One row of the time series.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct TimeSeries {
+    pub time: Vec<f64>,
+    pub f_pfc: Vec<f64>,
+    pub f_helfrich: Vec<f64>,
+    pub penalty_area: Vec<f64>,
+    pub penalty_volume: Vec<f64>,
+    pub a_kappa: Vec<f64>,
+    pub v_kappa: Vec<f64>,
+    pub rho_mass: Vec<f64>,
+    /// Area and volume of the isosurface φ = ½.
+    pub area: Vec<f64>,
+    pub volume: Vec<f64>,
+    pub asphericity: Vec<f64>,
+    pub particles: Vec<usize>,
+    pub phi_iterations: Vec<usize>,
+    pub rho_iterations: Vec<usize>,
+    pub wall_s: Vec<f64>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct SurfaceRef {
+    pub file: String,
+    pub time: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct MorphSummary {
+    pub schema: String,
+    pub schema_version: u32,
+    pub scene_name: String,
+    pub scene: serde_json::Value,
+    pub from: String,
+    pub from_sha256: String,
+    pub radius: f64,
+    pub grid_spacing: f64,
+    pub grid_cells: [usize; 3],
+    pub box_half_width: f64,
+    pub area_penalty: bool,
+    pub particles_stage1: usize,
+    pub particles_initial: usize,
+    pub particles_final: usize,
+    pub defects_initial: usize,
+    pub defects_final: usize,
+    /// Unit vectors from the centroid to the final defects.
+    pub defect_directions: Vec<[f64; 3]>,
+    pub asphericity: f64,
+    pub surfaces: Vec<SurfaceRef>,
+    pub steps: usize,
+    pub simulated_time: f64,
+    pub wall_time_s: f64,
+    pub mean_phi_iterations: f64,
+    pub mean_rho_iterations: f64,
+    pub seconds_per_step: f64,
+    pub peak_memory_mb: f64,
+    pub final_energies: Energies,
+    pub final_particles: Vec<Particle3>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Checkpoint {
+    scene: serde_json::Value,
+    from_sha256: String,
+    state: MorphState,
+    kappa_n: Vec<f64>,
+    a0: f64,
+    v0: f64,
+    series: TimeSeries,
+    surfaces: Vec<SurfaceRef>,
+    next_output: usize,
+    particles_initial: usize,
+    defects_initial: usize,
+    wall_s: f64,
+    iter_sums: (usize, usize),
+}
+
+/// Peak resident memory (VmHWM) in MiB, where /proc is available.
+pub fn peak_memory_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+pub struct Stage2Options {
+    pub resume: bool,
+    pub checkpoint_seconds: f64,
+    pub progress: bool,
+    /// Stop (with a checkpoint) after this many steps of this invocation: for tests of resume.
+    pub stop_after: Option<usize>,
+}
+
+impl Default for Stage2Options {
+    fn default() -> Self {
+        Stage2Options {
+            resume: false,
+            checkpoint_seconds: 120.0,
+            progress: std::io::stderr().is_terminal() && std::env::var_os("CI").is_none(),
+            stop_after: None,
+        }
+    }
+}
+
+/// Outcome of a run: finished, or stopped early by `stop_after` (checkpoint written).
+pub enum Outcome {
+    Finished(Box<MorphSummary>),
+    Stopped { step: usize },
+}
+
+fn surface_of(m: &Morph) -> Result<SurfaceMesh, Stage2Error> {
+    Ok(extract_isosurface(&m.grid, &m.state.phi, 0.5, &[("kappa_n", &m.kappa_n), ("rho", &m.state.rho)])?)
+}
+
+/// Run a stage-two scene from a defects artifact.
+pub fn run(scene: &MorphScene, from: &Path, out_dir: &Path, opts: &Stage2Options) -> Result<Outcome, Stage2Error> {
+    let start = Instant::now();
+    let (art, mesh_path) = DefectsArtifact::load(from)?;
+    if let Some(want) = scene.particles {
+        if want != art.summary.n_particles {
+            return Err(Stage2Error::ParticleCount {
+                path: from.display().to_string(),
+                want,
+                got: art.summary.n_particles,
+            });
+        }
+    }
+    let mesh = art.load_mesh(from, &mesh_path)?;
+    let from_sha = sha256_file(from)?;
+    let scene_json = serde_json::to_value(scene).expect("scene serialises");
+    let r = art.resolved.radius;
+    let a = art.resolved.lattice_spacing;
+    let l = scene.box_scale * r;
+    // Whole cells: round the half-width up to a multiple of h.
+    let ncell = (2.0 * l / scene.h).ceil();
+    let half = 0.5 * ncell * scene.h;
+    let grid = Grid::from_box([-half; 3], [half; 3], scene.h)?;
+    let k = scene.kappa;
+    let phi = grid.sample(|x| profile(r - norm(x), k));
+    let params = MorphParams {
+        kappa: k,
+        gamma: scene.gamma,
+        m_a: scene.m_a,
+        m_v: scene.m_v,
+        tau: scene.tau,
+        epsilon: art.scene.get("epsilon").and_then(|v| v.as_f64()).unwrap_or(0.4),
+        xi: scene.xi,
+        band_cut: scene.band_cut,
+        stabilization: scene.stabilization,
+        couple_density: scene.couple_density,
+        solver_tol: scene.solver_tol,
+        max_iters: scene.max_iters,
+    };
+    let ckpt_path = out_dir.join("checkpoint.json");
+    let rho_mean = art.scene.get("rho_mean").and_then(|v| v.as_f64()).unwrap_or(-0.3);
+    let ext = DensityExtension::new(&mesh, 1.0)?.with_fill(rho_mean)?;
+    let n = grid.len();
+    let mut m = Morph::new(grid, params.clone(), vec![1.0; n], phi.clone(), vec![rho_mean; n]).map_err(|err| Stage2Error::Evolution {
+        err,
+        checkpoint: "(none)".into(),
+    })?;
+    let e0 = m.e_kappa(&phi).map_err(|err| Stage2Error::Evolution {
+        err,
+        checkpoint: "(none)".into(),
+    })?;
+    let band0 = m.band(&e0);
+    let rho0 = ext.extend(&m.grid, Some((&band0, 0.0)))?;
+    let mut series = TimeSeries::default();
+    let mut surfaces: Vec<SurfaceRef> = Vec::new();
+    let mut next_output = 0usize;
+    let mut wall_before = 0.0;
+    let mut iter_sums = (0usize, 0usize);
+    let (particles_initial, defects_initial);
+    let mut outputs: Vec<f64> = scene.output_times.clone();
+    outputs.sort_by(f64::total_cmp);
+    let evo = |err: MorphError| Stage2Error::Evolution {
+        err,
+        checkpoint: ckpt_path.display().to_string(),
+    };
+    if opts.resume && ckpt_path.exists() {
+        let text = std::fs::read_to_string(&ckpt_path).map_err(|e| Stage2Error::Checkpoint {
+            path: ckpt_path.display().to_string(),
+            msg: e.to_string(),
+        })?;
+        let c: Checkpoint = serde_json::from_str(&text).map_err(|e| Stage2Error::Checkpoint {
+            path: ckpt_path.display().to_string(),
+            msg: e.to_string(),
+        })?;
+        if c.scene != scene_json || c.from_sha256 != from_sha || c.state.phi.len() != n {
+            return Err(Stage2Error::Checkpoint {
+                path: ckpt_path.display().to_string(),
+                msg: "belongs to another scene or artifact (field `scene`); remove it or run without --resume".into(),
+            });
+        }
+        m.state = c.state;
+        m.kappa_n = c.kappa_n;
+        m.a0 = c.a0;
+        m.v0 = c.v0;
+        series = c.series;
+        surfaces = c.surfaces;
+        next_output = c.next_output;
+        particles_initial = c.particles_initial;
+        defects_initial = c.defects_initial;
+        wall_before = c.wall_s;
+        iter_sums = c.iter_sums;
+    } else {
+        m.state.rho = rho0;
+        if scene.couple_density {
+            m.refresh_mu().map_err(evo)?;
+        }
+        if scene.relax_time > 0.0 {
+            m.relax_density(scene.relax_tau, (scene.relax_time / scene.relax_tau).ceil() as usize).map_err(evo)?;
+        }
+        let parts = particles_3d(&m).map_err(evo)?;
+        particles_initial = parts.len();
+        defects_initial = parts.iter().filter(|p| p.coordination != 6).count();
+        m.kappa_n = build_kappa(scene, &m, &parts, a)?;
+    }
+    std::fs::create_dir_all(out_dir).map_err(|e| crate::io::IoError::Io {
+        path: out_dir.display().to_string(),
+        source: e,
+    })?;
+    let save = |m: &Morph, series: &TimeSeries, surfaces: &[SurfaceRef], next_output: usize, iter_sums: (usize, usize), wall: f64| {
+        let c = Checkpoint {
+            scene: scene_json.clone(),
+            from_sha256: from_sha.clone(),
+            state: m.state.clone(),
+            kappa_n: m.kappa_n.clone(),
+            a0: m.a0,
+            v0: m.v0,
+            series: series.clone(),
+            surfaces: surfaces.to_vec(),
+            next_output,
+            particles_initial,
+            defects_initial,
+            wall_s: wall,
+            iter_sums,
+        };
+        write_json(&ckpt_path, &c)
+    };
+    let steps_total = (scene.t_end / scene.tau).round() as usize;
+    let mut last_stats = StepStats::default();
+    let mut last_ckpt = Instant::now();
+    let mut steps_here = 0usize;
+    let mut last_total: Option<f64> = None;
+    let mut good = (m.state.clone(), series.clone(), surfaces.clone(), next_output, iter_sums);
+    loop {
+        let t = m.state.time;
+        let is_output = next_output < outputs.len() && t >= outputs[next_output] - 0.5 * scene.tau;
+        if m.state.step % scene.record_every == 0 || is_output || m.state.step == steps_total {
+            let already = series.time.last().is_some_and(|&lt| (lt - t).abs() < 1e-12);
+            if !already {
+                let en = m.energies().map_err(evo)?;
+                let surf = surface_of(&m)?;
+                let parts = if scene.couple_density { particles_3d(&m).map_err(evo)?.len() } else { 0 };
+                series.time.push(t);
+                series.f_pfc.push(en.pfc);
+                series.f_helfrich.push(en.helfrich);
+                series.penalty_area.push(en.penalty_area);
+                series.penalty_volume.push(en.penalty_volume);
+                series.a_kappa.push(en.a_kappa);
+                series.v_kappa.push(en.v_kappa);
+                series.rho_mass.push(en.rho_mass);
+                series.area.push(surf.area());
+                series.volume.push(surf.volume());
+                series.asphericity.push(asphericity(&surf));
+                series.particles.push(parts);
+                series.phi_iterations.push(last_stats.phi_iterations);
+                series.rho_iterations.push(last_stats.rho_iterations);
+                series.wall_s.push(wall_before + start.elapsed().as_secs_f64());
+                let total = en.helfrich + en.penalty_area + en.penalty_volume;
+                if !total.is_finite() {
+                    save(&m, &good.1, &good.2, good.3, good.4, wall_before + start.elapsed().as_secs_f64())?;
+                    return Err(evo(MorphError::BlowUp {
+                        step: m.state.step,
+                        time: t,
+                        what: "non-finite energy".into(),
+                    }));
+                }
+                // With ρ frozen the scheme is a discrete gradient flow of F_H + P_A + P_V.
+                if !scene.couple_density {
+                    if let Some(prev) = last_total {
+                        let rel = (total - prev) / prev.abs().max(1e-300);
+                        if rel > 1e-9 {
+                            let mut st = good.0.clone();
+                            std::mem::swap(&mut m.state, &mut st);
+                            save(&m, &good.1, &good.2, good.3, good.4, wall_before + start.elapsed().as_secs_f64())?;
+                            return Err(Stage2Error::EnergyRise {
+                                before: prev,
+                                after: total,
+                                rel,
+                                time: t,
+                                checkpoint: ckpt_path.display().to_string(),
+                            });
+                        }
+                    }
+                    last_total = Some(total);
+                }
+                if is_output {
+                    let file = format!("surface_{next_output:04}.vtu");
+                    let data = TriMeshData {
+                        points: surf.vertices.clone(),
+                        triangles: surf.triangles.clone(),
+                        point_data: surf.point_data.clone(),
+                    };
+                    write_atomic(&out_dir.join(&file), vtu_string(&data).as_bytes())?;
+                    surfaces.push(SurfaceRef { file, time: t });
+                    next_output += 1;
+                    while next_output < outputs.len() && outputs[next_output] <= t + 0.5 * scene.tau {
+                        next_output += 1;
+                    }
+                    write_pvd(out_dir, &surfaces)?;
+                }
+            }
+        }
+        if m.state.step >= steps_total {
+            break;
+        }
+        if let Some(stop) = opts.stop_after {
+            if steps_here >= stop {
+                save(&m, &series, &surfaces, next_output, iter_sums, wall_before + start.elapsed().as_secs_f64())?;
+                return Ok(Outcome::Stopped { step: m.state.step });
+            }
+        }
+        good = (m.state.clone(), series.clone(), surfaces.clone(), next_output, iter_sums);
+        match m.step() {
+            Ok(st) => {
+                last_stats = st;
+                iter_sums.0 += st.phi_iterations;
+                iter_sums.1 += st.rho_iterations;
+            }
+            Err(err) => {
+                let mut st = good.0.clone();
+                std::mem::swap(&mut m.state, &mut st);
+                save(&m, &good.1, &good.2, good.3, good.4, wall_before + start.elapsed().as_secs_f64())?;
+                return Err(evo(err));
+            }
+        }
+        steps_here += 1;
+        if scene.rebuild_every > 0 && m.state.step % scene.rebuild_every == 0 {
+            let parts = particles_3d(&m).map_err(evo)?;
+            if parts.len() >= 4 {
+                m.kappa_n = build_kappa(scene, &m, &parts, a)?;
+            }
+        }
+        if opts.progress {
+            eprint!(
+                "\r{}: step {}/{} t = {:.4}  iterations phi {} rho {}   ",
+                scene.name, m.state.step, steps_total, m.state.time, last_stats.phi_iterations, last_stats.rho_iterations
+            );
+        }
+        if last_ckpt.elapsed().as_secs_f64() >= opts.checkpoint_seconds {
+            save(&m, &series, &surfaces, next_output, iter_sums, wall_before + start.elapsed().as_secs_f64())?;
+            last_ckpt = Instant::now();
+        }
+    }
+    if opts.progress {
+        eprintln!();
+    }
+    let parts = particles_3d(&m).map_err(evo)?;
+    let n_p = parts.len() as f64;
+    let mut cen = [0.0; 3];
+    for p in &parts {
+        for k in 0..3 {
+            cen[k] += p.position[k] / n_p.max(1.0);
+        }
+    }
+    let defect_directions: Vec<[f64; 3]> = parts.iter().filter(|p| p.coordination != 6).map(|p| normalize(sub(p.position, cen))).collect();
+    let steps = m.state.step.max(1) as f64;
+    let wall = wall_before + start.elapsed().as_secs_f64();
+    let summary = MorphSummary {
+        schema: "capsid-morph".into(),
+        schema_version: 1,
+        scene_name: scene.name.clone(),
+        scene: scene_json.clone(),
+        from: from.display().to_string(),
+        from_sha256: from_sha.clone(),
+        radius: r,
+        grid_spacing: scene.h,
+        grid_cells: m.grid.n,
+        box_half_width: half,
+        area_penalty: scene.m_a > 0.0,
+        particles_stage1: art.summary.n_particles,
+        particles_initial,
+        particles_final: parts.len(),
+        defects_initial,
+        defects_final: defect_directions.len(),
+        defect_directions,
+        asphericity: *series.asphericity.last().unwrap_or(&0.0),
+        surfaces: surfaces.clone(),
+        steps: m.state.step,
+        simulated_time: m.state.time,
+        wall_time_s: wall,
+        mean_phi_iterations: iter_sums.0 as f64 / steps,
+        mean_rho_iterations: iter_sums.1 as f64 / steps,
+        seconds_per_step: wall / steps,
+        peak_memory_mb: peak_memory_mb(),
+        final_energies: m.energies().map_err(evo)?,
+        final_particles: parts,
+    };
+    write_json(&out_dir.join("timeseries.json"), &series)?;
+    write_json(&out_dir.join("summary.json"), &summary)?;
+    if ckpt_path.exists() {
+        let _ = std::fs::remove_file(&ckpt_path);
+    }
+    Ok(Outcome::Finished(Box::new(summary)))
+}
+
+fn write_pvd(out_dir: &Path, surfaces: &[SurfaceRef]) -> Result<(), crate::io::IoError> {
+    let mut s = String::from("<?xml version=\"1.0\"?>\n<VTKFile type=\"Collection\" version=\"0.1\">\n<Collection>\n");
+    for r in surfaces {
+        s.push_str(&format!("<DataSet timestep=\"{:?}\" part=\"0\" file=\"{}\"/>\n", r.time, r.file));
+    }
+    s.push_str("</Collection>\n</VTKFile>\n");
+    write_atomic(&out_dir.join("surfaces.pvd"), s.as_bytes())
+}
