@@ -116,7 +116,9 @@ fn run() -> Result<()> {
                 stop_after,
                 ..Default::default()
             };
-            match capsid::stage2::run(&sc, &from, &out, &opts).with_context(|| format!("running scene {}", scene.display()))? {
+            match capsid::stage2::run(&sc, &from, &out, &opts)
+                .with_context(|| format!("running scene {}", scene.display()))?
+            {
                 capsid::stage2::Outcome::Finished(s) => {
                     println!(
                         "{}: {} steps, t = {}, particles {} (stage one {}), defects {} -> {}, asphericity {:.3e}, {:.3} s/step, GMRES {:.1} / CG {:.1} iterations per step, peak memory {:.0} MiB",
@@ -136,7 +138,10 @@ fn run() -> Result<()> {
                     println!("wrote {}", out.join("summary.json").display());
                 }
                 capsid::stage2::Outcome::Stopped { step } => {
-                    println!("stopped after step {step}; checkpoint in {}", out.join("checkpoint.json").display());
+                    println!(
+                        "stopped after step {step}; checkpoint in {}",
+                        out.join("checkpoint.json").display()
+                    );
                 }
             }
         }

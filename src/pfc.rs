@@ -68,7 +68,13 @@ pub struct Simulation {
 }
 
 /// Gaussian bumps of width a/4 (one density peak) at `pts`, plus seeded noise.
-fn bumps(mesh: &SphereMesh, pts: &[[f64; 3]], amplitude: f64, noise: f64, rng: &mut SplitMix64) -> Vec<f64> {
+fn bumps(
+    mesh: &SphereMesh,
+    pts: &[[f64; 3]],
+    amplitude: f64,
+    noise: f64,
+    rng: &mut SplitMix64,
+) -> Vec<f64> {
     let sigma = lattice_spacing() / 4.0;
     let cut = 4.0 * sigma;
     mesh.vertices
@@ -96,7 +102,13 @@ pub fn initial_density(scene: &PfcScene, mesh: &SphereMesh, fem: &SurfaceFem) ->
             frequency,
             amplitude,
             noise,
-        } => bumps(mesh, &relaxed_geodesic_points(*frequency, mesh.radius, 200), *amplitude, *noise, &mut rng),
+        } => bumps(
+            mesh,
+            &relaxed_geodesic_points(*frequency, mesh.radius, 200),
+            *amplitude,
+            *noise,
+            &mut rng,
+        ),
         Init::T3 { amplitude, noise } => {
             let (v, f) = icosahedron();
             let mut pts: Vec<[f64; 3]> = v.iter().map(|p| scale(*p, mesh.radius)).collect();

@@ -293,7 +293,11 @@ impl Validate for PfcScene {
             }
             Init::T3 { amplitude, noise } => {
                 if !amplitude.is_finite() || !noise.is_finite() || *noise < 0.0 {
-                    return Err(SceneError::field(file, "init.amplitude", "amplitude and noise must be finite, noise ≥ 0"));
+                    return Err(SceneError::field(
+                        file,
+                        "init.amplitude",
+                        "amplitude and noise must be finite, noise ≥ 0",
+                    ));
                 }
             }
         }

@@ -12,7 +12,9 @@
 //!   `rebuild_every` steps (0: never), so it follows the particles as they move.
 
 use crate::artifact::DefectsArtifact;
-use crate::diffuse::evolution::{layer_width, profile, Energies, Morph, MorphError, MorphParams, MorphState, StepStats};
+use crate::diffuse::evolution::{
+    layer_width, profile, Energies, Morph, MorphError, MorphParams, MorphState, StepStats,
+};
 use crate::diffuse::grid::Grid;
 use crate::diffuse::init::DensityExtension;
 use crate::diffuse::isosurface::{extract_isosurface, SurfaceMesh};
@@ -135,7 +137,11 @@ fn pos(file: &str, field: &str, v: f64) -> Result<(), SceneError> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {
-        Err(SceneError::field(file, field, format!("must be > 0 (got {v})")))
+        Err(SceneError::field(
+            file,
+            field,
+            format!("must be > 0 (got {v})"),
+        ))
     }
 }
 
@@ -153,7 +159,11 @@ impl Validate for MorphScene {
         pos(file, "xi", self.xi)?;
         pos(file, "solver_tol", self.solver_tol)?;
         if self.box_scale <= 1.0 || !self.box_scale.is_finite() {
-            return Err(SceneError::field(file, "box_scale", format!("must be > 1 (got {})", self.box_scale)));
+            return Err(SceneError::field(
+                file,
+                "box_scale",
+                format!("must be > 1 (got {})", self.box_scale),
+            ));
         }
         if !(self.m_a >= 0.0 && self.m_v >= 0.0) {
             return Err(SceneError::field(file, "m_a", "m_a and m_v must be ≥ 0"));
@@ -177,8 +187,16 @@ impl Validate for MorphScene {
         if self.record_every == 0 {
             return Err(SceneError::field(file, "record_every", "must be ≥ 1"));
         }
-        if self.output_times.iter().any(|t| !(0.0..=self.t_end * (1.0 + 1e-12)).contains(t)) {
-            return Err(SceneError::field(file, "output_times", format!("must lie in [0, t_end = {}]", self.t_end)));
+        if self
+            .output_times
+            .iter()
+            .any(|t| !(0.0..=self.t_end * (1.0 + 1e-12)).contains(t))
+        {
+            return Err(SceneError::field(
+                file,
+                "output_times",
+                format!("must lie in [0, t_end = {}]", self.t_end),
+            ));
         }
         if self.relax_time < 0.0 {
             return Err(SceneError::field(file, "relax_time", "must be ≥ 0"));
@@ -189,12 +207,20 @@ impl Validate for MorphScene {
         match self.stiffness {
             StiffnessModel::Ddl { m_n, delta } => {
                 if !(m_n >= 0.0 && delta > 0.0) {
-                    return Err(SceneError::field(file, "stiffness.m_n", "m_n ≥ 0 and delta > 0 required"));
+                    return Err(SceneError::field(
+                        file,
+                        "stiffness.m_n",
+                        "m_n ≥ 0 and delta > 0 required",
+                    ));
                 }
             }
             StiffnessModel::Vbs { m_n, beta, delta } => {
                 if !(m_n >= 0.0 && delta > 0.0) {
-                    return Err(SceneError::field(file, "stiffness.m_n", "m_n ≥ 0 and delta > 0 required"));
+                    return Err(SceneError::field(
+                        file,
+                        "stiffness.m_n",
+                        "m_n ≥ 0 and delta > 0 required",
+                    ));
                 }
                 pos(file, "stiffness.beta", beta)?;
             }
@@ -207,8 +233,14 @@ impl Validate for MorphScene {
 pub enum Stage2Error {
     #[error(transparent)]
     Artifact(#[from] crate::artifact::ArtifactError),
-    #[error("{path}: field `particles`: the scene is for {want} particles, the artifact has {got}")]
-    ParticleCount { path: String, want: usize, got: usize },
+    #[error(
+        "{path}: field `particles`: the scene is for {want} particles, the artifact has {got}"
+    )]
+    ParticleCount {
+        path: String,
+        want: usize,
+        got: usize,
+    },
     #[error("initial state: {0}")]
     Init(#[from] crate::diffuse::init::InitError),
     #[error("grid: {0}")]
@@ -268,7 +300,11 @@ pub fn particles_3d(m: &Morph) -> Result<Vec<Particle3>, MorphError> {
                             if di == 0 && dj == 0 && dk == 0 {
                                 continue;
                             }
-                            let q = g.idx((i as i64 + di) as usize, (j as i64 + dj) as usize, (k as i64 + dk) as usize);
+                            let q = g.idx(
+                                (i as i64 + di) as usize,
+                                (j as i64 + dj) as usize,
+                                (k as i64 + dk) as usize,
+                            );
                             // Ties broken by index so a plateau gives one maximum.
                             if rt[q] > rt[c] || (rt[q] == rt[c] && q < c) {
                                 is_max = false;
@@ -301,14 +337,11 @@ pub fn particles_3d(m: &Morph) -> Result<Vec<Particle3>, MorphError> {
         }
     }
     if found.len() >= 4 {
-        let n = found.len() as f64;
-        let mut cen = [0.0; 3];
-        for p in &found {
-            for a in 0..3 {
-                cen[a] += p.position[a] / n;
-            }
-        }
-        let dirs: Vec<[f64; 3]> = found.iter().map(|p| normalize(sub(p.position, cen))).collect();
+        let cen = centroid(found.iter().map(|p| p.position));
+        let dirs: Vec<[f64; 3]> = found
+            .iter()
+            .map(|p| normalize(sub(p.position, cen)))
+            .collect();
         if let Ok(c) = coordination_delaunay(&dirs) {
             for (p, ci) in found.iter_mut().zip(c) {
                 p.coordination = ci;
@@ -318,7 +351,22 @@ pub fn particles_3d(m: &Morph) -> Result<Vec<Particle3>, MorphError> {
     Ok(found)
 }
 
-fn build_kappa(scene: &MorphScene, m: &Morph, parts: &[Particle3], a: f64) -> Result<Vec<f64>, Stage2Error> {
+/// Mean of points (origin for none).
+fn centroid(points: impl Iterator<Item = [f64; 3]>) -> [f64; 3] {
+    let (mut c, mut n) = ([0.0; 3], 0usize);
+    for p in points {
+        c = crate::mesh::add(c, p);
+        n += 1;
+    }
+    crate::mesh::scale(c, 1.0 / n.max(1) as f64)
+}
+
+fn build_kappa(
+    scene: &MorphScene,
+    m: &Morph,
+    parts: &[Particle3],
+    a: f64,
+) -> Result<Vec<f64>, Stage2Error> {
     let g = &m.grid;
     let centres: Vec<[f64; 3]> = (0..g.len())
         .map(|p| {
@@ -328,16 +376,27 @@ fn build_kappa(scene: &MorphScene, m: &Morph, parts: &[Particle3], a: f64) -> Re
         .collect();
     Ok(match scene.stiffness {
         StiffnessModel::Ddl { m_n, delta } => {
-            let defects: Vec<[f64; 3]> = parts.iter().filter(|p| p.coordination != 6).map(|p| p.position).collect();
+            let defects: Vec<[f64; 3]> = parts
+                .iter()
+                .filter(|p| p.coordination != 6)
+                .map(|p| p.position)
+                .collect();
             Ddl::new(defects, m_n, a, delta)?.kappa_many(&centres)
         }
         StiffnessModel::Vbs { m_n, beta, delta } => {
-            let e = m.e_kappa(&m.state.phi).map_err(|err| Stage2Error::Evolution {
-                err,
-                checkpoint: "(none)".into(),
-            })?;
+            let e = m
+                .e_kappa(&m.state.phi)
+                .map_err(|err| Stage2Error::Evolution {
+                    err,
+                    checkpoint: "(none)".into(),
+                })?;
             let band = m.band(&e);
-            let band_pts: Vec<[f64; 3]> = centres.iter().zip(&band).filter(|(_, b)| **b > 0.0).map(|(c, _)| *c).collect();
+            let band_pts: Vec<[f64; 3]> = centres
+                .iter()
+                .zip(&band)
+                .filter(|(_, b)| **b > 0.0)
+                .map(|(c, _)| *c)
+                .collect();
             let vbs = Vbs::new(
                 parts.iter().map(|p| p.position).collect(),
                 parts.iter().map(|p| p.g).collect(),
@@ -361,7 +420,14 @@ pub fn asphericity(s: &SurfaceMesh) -> f64 {
         .map(|t| {
             let (a, b, c) = (s.vertices[t[0]], s.vertices[t[1]], s.vertices[t[2]]);
             let ar = crate::mesh::triangle_area(a, b, c);
-            ([(a[0] + b[0] + c[0]) / 3.0, (a[1] + b[1] + c[1]) / 3.0, (a[2] + b[2] + c[2]) / 3.0], ar)
+            (
+                [
+                    (a[0] + b[0] + c[0]) / 3.0,
+                    (a[1] + b[1] + c[1]) / 3.0,
+                    (a[2] + b[2] + c[2]) / 3.0,
+                ],
+                ar,
+            )
         })
         .collect();
     for (c, a) in &cents {
@@ -374,8 +440,16 @@ pub fn asphericity(s: &SurfaceMesh) -> f64 {
         return 0.0;
     }
     rc = rc.map(|v| v / area);
-    let rbar = cents.iter().map(|(c, a)| a * norm(sub(*c, rc))).sum::<f64>() / area;
-    cents.iter().map(|(c, a)| a * (norm(sub(*c, rc)) - rbar).powi(2)).sum::<f64>() / (area * rbar * rbar)
+    let rbar = cents
+        .iter()
+        .map(|(c, a)| a * norm(sub(*c, rc)))
+        .sum::<f64>()
+        / area;
+    cents
+        .iter()
+        .map(|(c, a)| a * (norm(sub(*c, rc)) - rbar).powi(2))
+        .sum::<f64>()
+        / (area * rbar * rbar)
 }
 
 /// One row of the time series.
@@ -459,7 +533,11 @@ struct Checkpoint {
 pub fn peak_memory_mb() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
         .map_or(0.0, |kb| kb / 1024.0)
 }
 
@@ -489,11 +567,21 @@ pub enum Outcome {
 }
 
 fn surface_of(m: &Morph) -> Result<SurfaceMesh, Stage2Error> {
-    Ok(extract_isosurface(&m.grid, &m.state.phi, 0.5, &[("kappa_n", &m.kappa_n), ("rho", &m.state.rho)])?)
+    Ok(extract_isosurface(
+        &m.grid,
+        &m.state.phi,
+        0.5,
+        &[("kappa_n", &m.kappa_n), ("rho", &m.state.rho)],
+    )?)
 }
 
 /// Run a stage-two scene from a defects artifact.
-pub fn run(scene: &MorphScene, from: &Path, out_dir: &Path, opts: &Stage2Options) -> Result<Outcome, Stage2Error> {
+pub fn run(
+    scene: &MorphScene,
+    from: &Path,
+    out_dir: &Path,
+    opts: &Stage2Options,
+) -> Result<Outcome, Stage2Error> {
     let start = Instant::now();
     let (art, mesh_path) = DefectsArtifact::load(from)?;
     if let Some(want) = scene.particles {
@@ -523,19 +611,35 @@ pub fn run(scene: &MorphScene, from: &Path, out_dir: &Path, opts: &Stage2Options
         m_a: scene.m_a,
         m_v: scene.m_v,
         tau: scene.tau,
-        epsilon: art.scene.get("epsilon").and_then(|v| v.as_f64()).unwrap_or(0.4),
+        epsilon: art
+            .scene
+            .get("epsilon")
+            .and_then(|v| v.as_f64())
+            .unwrap_or(0.4),
         xi: scene.xi,
         band_cut: scene.band_cut,
         stabilization: scene.stabilization,
         couple_density: scene.couple_density,
         solver_tol: scene.solver_tol,
         max_iters: scene.max_iters,
+        printed_signs: false,
     };
     let ckpt_path = out_dir.join("checkpoint.json");
-    let rho_mean = art.scene.get("rho_mean").and_then(|v| v.as_f64()).unwrap_or(-0.3);
+    let rho_mean = art
+        .scene
+        .get("rho_mean")
+        .and_then(|v| v.as_f64())
+        .unwrap_or(-0.3);
     let ext = DensityExtension::new(&mesh, 1.0)?.with_fill(rho_mean)?;
     let n = grid.len();
-    let mut m = Morph::new(grid, params.clone(), vec![1.0; n], phi.clone(), vec![rho_mean; n]).map_err(|err| Stage2Error::Evolution {
+    let mut m = Morph::new(
+        grid,
+        params.clone(),
+        vec![1.0; n],
+        phi.clone(),
+        vec![rho_mean; n],
+    )
+    .map_err(|err| Stage2Error::Evolution {
         err,
         checkpoint: "(none)".into(),
     })?;
@@ -589,7 +693,11 @@ pub fn run(scene: &MorphScene, from: &Path, out_dir: &Path, opts: &Stage2Options
             m.refresh_mu().map_err(evo)?;
         }
         if scene.relax_time > 0.0 {
-            m.relax_density(scene.relax_tau, (scene.relax_time / scene.relax_tau).ceil() as usize).map_err(evo)?;
+            m.relax_density(
+                scene.relax_tau,
+                (scene.relax_time / scene.relax_tau).ceil() as usize,
+            )
+            .map_err(evo)?;
         }
         let parts = particles_3d(&m).map_err(evo)?;
         particles_initial = parts.len();
@@ -600,7 +708,12 @@ pub fn run(scene: &MorphScene, from: &Path, out_dir: &Path, opts: &Stage2Options
         path: out_dir.display().to_string(),
         source: e,
     })?;
-    let save = |m: &Morph, series: &TimeSeries, surfaces: &[SurfaceRef], next_output: usize, iter_sums: (usize, usize), wall: f64| {
+    let save = |m: &Morph,
+                series: &TimeSeries,
+                surfaces: &[SurfaceRef],
+                next_output: usize,
+                iter_sums: (usize, usize),
+                wall: f64| {
         let c = Checkpoint {
             scene: scene_json.clone(),
             from_sha256: from_sha.clone(),
@@ -623,7 +736,13 @@ pub fn run(scene: &MorphScene, from: &Path, out_dir: &Path, opts: &Stage2Options
     let mut last_ckpt = Instant::now();
     let mut steps_here = 0usize;
     let mut last_total: Option<f64> = None;
-    let mut good = (m.state.clone(), series.clone(), surfaces.clone(), next_output, iter_sums);
+    let mut good = (
+        m.state.clone(),
+        series.clone(),
+        surfaces.clone(),
+        next_output,
+        iter_sums,
+    );
     loop {
         let t = m.state.time;
         let is_output = next_output < outputs.len() && t >= outputs[next_output] - 0.5 * scene.tau;
@@ -632,7 +751,11 @@ pub fn run(scene: &MorphScene, from: &Path, out_dir: &Path, opts: &Stage2Options
             if !already {
                 let en = m.energies().map_err(evo)?;
                 let surf = surface_of(&m)?;
-                let parts = if scene.couple_density { particles_3d(&m).map_err(evo)?.len() } else { 0 };
+                let parts = if scene.couple_density {
+                    particles_3d(&m).map_err(evo)?.len()
+                } else {
+                    0
+                };
                 series.time.push(t);
                 series.f_pfc.push(en.pfc);
                 series.f_helfrich.push(en.helfrich);
@@ -647,10 +770,19 @@ pub fn run(scene: &MorphScene, from: &Path, out_dir: &Path, opts: &Stage2Options
                 series.particles.push(parts);
                 series.phi_iterations.push(last_stats.phi_iterations);
                 series.rho_iterations.push(last_stats.rho_iterations);
-                series.wall_s.push(wall_before + start.elapsed().as_secs_f64());
+                series
+                    .wall_s
+                    .push(wall_before + start.elapsed().as_secs_f64());
                 let total = en.helfrich + en.penalty_area + en.penalty_volume;
                 if !total.is_finite() {
-                    save(&m, &good.1, &good.2, good.3, good.4, wall_before + start.elapsed().as_secs_f64())?;
+                    save(
+                        &m,
+                        &good.1,
+                        &good.2,
+                        good.3,
+                        good.4,
+                        wall_before + start.elapsed().as_secs_f64(),
+                    )?;
                     return Err(evo(MorphError::BlowUp {
                         step: m.state.step,
                         time: t,
@@ -664,7 +796,14 @@ pub fn run(scene: &MorphScene, from: &Path, out_dir: &Path, opts: &Stage2Options
                         if rel > 1e-9 {
                             let mut st = good.0.clone();
                             std::mem::swap(&mut m.state, &mut st);
-                            save(&m, &good.1, &good.2, good.3, good.4, wall_before + start.elapsed().as_secs_f64())?;
+                            save(
+                                &m,
+                                &good.1,
+                                &good.2,
+                                good.3,
+                                good.4,
+                                wall_before + start.elapsed().as_secs_f64(),
+                            )?;
                             return Err(Stage2Error::EnergyRise {
                                 before: prev,
                                 after: total,
@@ -686,7 +825,8 @@ pub fn run(scene: &MorphScene, from: &Path, out_dir: &Path, opts: &Stage2Options
                     write_atomic(&out_dir.join(&file), vtu_string(&data).as_bytes())?;
                     surfaces.push(SurfaceRef { file, time: t });
                     next_output += 1;
-                    while next_output < outputs.len() && outputs[next_output] <= t + 0.5 * scene.tau {
+                    while next_output < outputs.len() && outputs[next_output] <= t + 0.5 * scene.tau
+                    {
                         next_output += 1;
                     }
                     write_pvd(out_dir, &surfaces)?;
@@ -698,11 +838,24 @@ pub fn run(scene: &MorphScene, from: &Path, out_dir: &Path, opts: &Stage2Options
         }
         if let Some(stop) = opts.stop_after {
             if steps_here >= stop {
-                save(&m, &series, &surfaces, next_output, iter_sums, wall_before + start.elapsed().as_secs_f64())?;
+                save(
+                    &m,
+                    &series,
+                    &surfaces,
+                    next_output,
+                    iter_sums,
+                    wall_before + start.elapsed().as_secs_f64(),
+                )?;
                 return Ok(Outcome::Stopped { step: m.state.step });
             }
         }
-        good = (m.state.clone(), series.clone(), surfaces.clone(), next_output, iter_sums);
+        good = (
+            m.state.clone(),
+            series.clone(),
+            surfaces.clone(),
+            next_output,
+            iter_sums,
+        );
         match m.step() {
             Ok(st) => {
                 last_stats = st;
@@ -712,7 +865,14 @@ pub fn run(scene: &MorphScene, from: &Path, out_dir: &Path, opts: &Stage2Options
             Err(err) => {
                 let mut st = good.0.clone();
                 std::mem::swap(&mut m.state, &mut st);
-                save(&m, &good.1, &good.2, good.3, good.4, wall_before + start.elapsed().as_secs_f64())?;
+                save(
+                    &m,
+                    &good.1,
+                    &good.2,
+                    good.3,
+                    good.4,
+                    wall_before + start.elapsed().as_secs_f64(),
+                )?;
                 return Err(evo(err));
             }
         }
@@ -726,11 +886,23 @@ pub fn run(scene: &MorphScene, from: &Path, out_dir: &Path, opts: &Stage2Options
         if opts.progress {
             eprint!(
                 "\r{}: step {}/{} t = {:.4}  iterations phi {} rho {}   ",
-                scene.name, m.state.step, steps_total, m.state.time, last_stats.phi_iterations, last_stats.rho_iterations
+                scene.name,
+                m.state.step,
+                steps_total,
+                m.state.time,
+                last_stats.phi_iterations,
+                last_stats.rho_iterations
             );
         }
         if last_ckpt.elapsed().as_secs_f64() >= opts.checkpoint_seconds {
-            save(&m, &series, &surfaces, next_output, iter_sums, wall_before + start.elapsed().as_secs_f64())?;
+            save(
+                &m,
+                &series,
+                &surfaces,
+                next_output,
+                iter_sums,
+                wall_before + start.elapsed().as_secs_f64(),
+            )?;
             last_ckpt = Instant::now();
         }
     }
@@ -738,14 +910,12 @@ pub fn run(scene: &MorphScene, from: &Path, out_dir: &Path, opts: &Stage2Options
         eprintln!();
     }
     let parts = particles_3d(&m).map_err(evo)?;
-    let n_p = parts.len() as f64;
-    let mut cen = [0.0; 3];
-    for p in &parts {
-        for k in 0..3 {
-            cen[k] += p.position[k] / n_p.max(1.0);
-        }
-    }
-    let defect_directions: Vec<[f64; 3]> = parts.iter().filter(|p| p.coordination != 6).map(|p| normalize(sub(p.position, cen))).collect();
+    let cen = centroid(parts.iter().map(|p| p.position));
+    let defect_directions: Vec<[f64; 3]> = parts
+        .iter()
+        .filter(|p| p.coordination != 6)
+        .map(|p| normalize(sub(p.position, cen)))
+        .collect();
     let steps = m.state.step.max(1) as f64;
     let wall = wall_before + start.elapsed().as_secs_f64();
     let summary = MorphSummary {
@@ -787,9 +957,14 @@ pub fn run(scene: &MorphScene, from: &Path, out_dir: &Path, opts: &Stage2Options
 }
 
 fn write_pvd(out_dir: &Path, surfaces: &[SurfaceRef]) -> Result<(), crate::io::IoError> {
-    let mut s = String::from("<?xml version=\"1.0\"?>\n<VTKFile type=\"Collection\" version=\"0.1\">\n<Collection>\n");
+    let mut s = String::from(
+        "<?xml version=\"1.0\"?>\n<VTKFile type=\"Collection\" version=\"0.1\">\n<Collection>\n",
+    );
     for r in surfaces {
-        s.push_str(&format!("<DataSet timestep=\"{:?}\" part=\"0\" file=\"{}\"/>\n", r.time, r.file));
+        s.push_str(&format!(
+            "<DataSet timestep=\"{:?}\" part=\"0\" file=\"{}\"/>\n",
+            r.time, r.file
+        ));
     }
     s.push_str("</Collection>\n</VTKFile>\n");
     write_atomic(&out_dir.join("surfaces.pvd"), s.as_bytes())

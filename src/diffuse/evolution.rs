@@ -71,6 +71,9 @@ pub struct MorphParams {
     /// Relative residual of the linear solves.
     pub solver_tol: f64,
     pub max_iters: usize,
+    /// Use the signs as printed in (4.18)/(6.1): −κ⁻²G''ω and +M_V(V − V₀). Only for the test
+    /// that shows they break energy decay; the derived signs are the default.
+    pub printed_signs: bool,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -338,7 +341,8 @@ impl Morph {
                 } else {
                     0.0
                 };
-                ddg[i] * self.kappa_n[i] / (k * k) + p.m_a * (a_m - self.a0) - coupling
+                let sg = if p.printed_signs { -1.0 } else { 1.0 };
+                sg * ddg[i] * self.kappa_n[i] / (k * k) + p.m_a * (a_m - self.a0) - coupling
             })
             .collect();
         let c0 = p.gamma * k / tau;
@@ -357,11 +361,14 @@ impl Morph {
             }
         });
         // rhs = c0 φ_m − M_V(V − V0) − Δ(κ_N r2) + b r2
+        let vol_sign = if p.printed_signs { -1.0 } else { 1.0 };
         let knr2: Vec<f64> = r2.iter().zip(kn).map(|(a, b)| a * b).collect();
         let mut lap_knr2 = vec![0.0; n];
         grid.laplacian(&knr2, &mut lap_knr2)?;
         let rhs: Vec<f64> = (0..n)
-            .map(|i| c0 * phi_m[i] - p.m_v * (v_m - self.v0) - lap_knr2[i] + b[i] * r2[i])
+            .map(|i| {
+                c0 * phi_m[i] - vol_sign * p.m_v * (v_m - self.v0) - lap_knr2[i] + b[i] * r2[i]
+            })
             .collect();
         // Preconditioner: the constant-coefficient operator c0 + κ̄κ(λ + 2/κ²)², λ the eigenvalues
         // of −Δ_h, inverted exactly by DCT; κ̄ = mean of κ_N. It is the bulk (G'' = 2) part of the
