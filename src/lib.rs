@@ -5,6 +5,7 @@
 //! ([`artifact`], [`io`]). Stage two consumes only that artifact.
 pub mod artifact;
 pub mod assembly;
+pub mod chart;
 pub mod diffuse;
 pub mod figures;
 pub mod io;

@@ -61,6 +61,11 @@ enum Command {
         /// defects.json of a stage-one run.
         defects: PathBuf,
     },
+    /// Draw Figs 7.1–7.6 from the stage-two runs under a directory (default data/fig7).
+    Fig7 {
+        #[arg(long, default_value = "data/fig7")]
+        data: PathBuf,
+    },
     /// Draw Figs 5.1–5.4 from the stage-one runs under a directory (default data/fig5).
     Fig5 {
         #[arg(long, default_value = "data/fig5")]
@@ -148,6 +153,11 @@ fn run() -> Result<()> {
         Command::Inspect { defects } => {
             let (art, _) = DefectsArtifact::load(&defects)?;
             println!("{}", stage1::describe(&art));
+        }
+        Command::Fig7 { data } => {
+            for w in capsid::figures::fig7(&data)? {
+                println!("wrote {}", w.display());
+            }
         }
         Command::Fig5 { data } => {
             let written = capsid::figures::fig5(&data)?;
