@@ -5,7 +5,10 @@ VENV := .venv
 PY := $(VENV)/bin/python
 FIG5_SCENES := n42 n92 n162 n252 n362 n73
 
-.PHONY: all build fig5 test test-rust test-verify verify bench lint clean-data
+# stage-two run : stage-one artifact it starts from (stages/fig7_s1_<n>.json)
+FIG7_RUNS := fig7_1:n32 fig7_2_n6:n6 fig7_2_n9:n9 fig7_2_n12:n12 fig7_4:n9 fig7_6_n9:n9 fig7_6_n12:n12 fig7_6_n32:n32
+
+.PHONY: all build fig5 fig7 fig7-large test test-rust test-verify verify bench lint clean-data
 
 all: build
 
@@ -19,6 +22,38 @@ fig5: build
 	  sed -n 1,3p data/fig5_$$s.log; \
 	done
 	$(BIN) fig5 --data data/fig5
+
+# Stage one then stage two for the Fig 7 scenes; a run whose output is newer than its scene (and
+# artifact) is kept, so an interrupted `make fig7` continues where it stopped.
+fig7: build
+	@mkdir -p data/fig7
+	@for pair in $(FIG7_RUNS); do \
+	  run=$${pair%%:*}; s1=$${pair##*:}; \
+	  a=data/fig7/s1_$$s1/defects.json; \
+	  if [ ! -f $$a ] || [ stages/fig7_s1_$$s1.json -nt $$a ]; then \
+	    $(BIN) pfc --scene stages/fig7_s1_$$s1.json --out data/fig7/s1_$$s1 > data/fig7/s1_$$s1.log 2>&1 || { cat data/fig7/s1_$$s1.log; exit 1; }; \
+	  fi; \
+	  o=data/fig7/$$run/summary.json; \
+	  if [ ! -f $$o ] || [ stages/$$run.json -nt $$o ] || [ $$a -nt $$o ]; then \
+	    echo "stage two: $$run (from $$a)"; \
+	    c=data/fig7/$$run/checkpoint.json; r=""; \
+	    if [ -f $$c ] && [ stages/$$run.json -nt $$c ]; then rm $$c; fi; \
+	    [ -f $$c ] && r=--resume; \
+	    $(BIN) morph --scene stages/$$run.json --from $$a --out data/fig7/$$run $$r > data/fig7/$$run.log 2>&1 || { cat data/fig7/$$run.log; exit 1; }; \
+	    tail -n 2 data/fig7/$$run.log | head -n 1; \
+	  fi; \
+	done
+	$(BIN) fig7 --data data/fig7
+
+# Opt-in, long (README states the cost): Fig 7.3 (344 particles, R = 40, box [-60, 60]^3) and the
+# 93-particle panel of Fig 7.6.
+fig7-large: build
+	@mkdir -p data/fig7
+	$(BIN) pfc --scene stages/fig7_s1_n93.json --out data/fig7/s1_n93
+	$(BIN) morph --scene stages/fig7_6_n93.json --from data/fig7/s1_n93/defects.json --out data/fig7/fig7_6_n93
+	$(BIN) pfc --scene stages/fig7_s1_n344.json --out data/fig7/s1_n344
+	$(BIN) morph --scene stages/fig7_3.json --from data/fig7/s1_n344/defects.json --out data/fig7/fig7_3
+	$(BIN) fig7 --data data/fig7
 
 $(VENV)/.installed: verify/requirements.txt
 	python3 -m venv $(VENV)

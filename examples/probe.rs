@@ -34,6 +34,7 @@ fn main() {
         couple_density: couple,
         solver_tol: 1e-8,
         max_iters: 2000,
+        restart: 60,
         printed_signs: a.get(6).is_some_and(|v| *v > 0.0),
     };
     let mut m = Morph::new(grid, p, kn, phi, rho).unwrap();

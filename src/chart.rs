@@ -11,17 +11,38 @@ mod tests {
             v.as_object_mut().unwrap().remove("particles");
             v["radius"] = r.parse::<f64>().unwrap().into();
             v["init"] = serde_json::json!({"kind":"random","amplitude":0.1});
-            v["seed"] = std::env::var("SEED").unwrap_or("1".into()).parse::<u64>().unwrap().into();
+            v["seed"] = std::env::var("SEED")
+                .unwrap_or("1".into())
+                .parse::<u64>()
+                .unwrap()
+                .into();
         }
-        if let Ok(s) = std::env::var("STAB") { v["stabilization"] = s.parse::<f64>().unwrap().into(); }
+        if let Ok(s) = std::env::var("TMIN") { v["t_min"] = s.parse::<f64>().unwrap().into(); }
+        if let Ok(s) = std::env::var("STAB") {
+            v["stabilization"] = s.parse::<f64>().unwrap().into();
+        }
         serde_json::from_value(v).unwrap()
     }
     #[test]
     #[ignore]
     fn explore() {
-        let opts = RunOptions { progress: false, ..RunOptions::default() };
-        let args: Vec<String> = std::env::var("EXP").unwrap().split(',').map(|s| s.to_string()).collect();
-        let s = sc(args[0].parse().unwrap(), args[1].parse().unwrap(), &args[2], args[3].parse().unwrap(), args[4].parse().unwrap(), args[5].parse().unwrap());
+        let opts = RunOptions {
+            progress: false,
+            ..RunOptions::default()
+        };
+        let args: Vec<String> = std::env::var("EXP")
+            .unwrap()
+            .split(',')
+            .map(|s| s.to_string())
+            .collect();
+        let s = sc(
+            args[0].parse().unwrap(),
+            args[1].parse().unwrap(),
+            &args[2],
+            args[3].parse().unwrap(),
+            args[4].parse().unwrap(),
+            args[5].parse().unwrap(),
+        );
         let dir = std::path::PathBuf::from(format!("/tmp/explore/{}", args.join("_")));
         let t = std::time::Instant::now();
         match stage1::run(&s, &dir, &opts) {

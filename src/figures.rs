@@ -275,8 +275,10 @@ fn load_morph(dir: &Path) -> Result<MorphRun> {
         std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))
     };
     Ok(MorphRun {
-        summary: serde_json::from_str(&read("summary.json")?).with_context(|| format!("parsing {}/summary.json", dir.display()))?,
-        series: serde_json::from_str(&read("timeseries.json")?).with_context(|| format!("parsing {}/timeseries.json", dir.display()))?,
+        summary: serde_json::from_str(&read("summary.json")?)
+            .with_context(|| format!("parsing {}/summary.json", dir.display()))?,
+        series: serde_json::from_str(&read("timeseries.json")?)
+            .with_context(|| format!("parsing {}/timeseries.json", dir.display()))?,
         dir: dir.to_path_buf(),
     })
 }
@@ -298,7 +300,9 @@ fn surface_view(run: &MorphRun, index: usize, colour: Colour, title: &str) -> Re
         Colour::Rho => mesh.field("rho").unwrap_or(&[]).to_vec(),
         Colour::Radius => {
             let n = mesh.points.len().max(1) as f64;
-            let c = mesh.points.iter().fold([0.0; 3], |a, p| crate::mesh::add(a, crate::mesh::scale(*p, 1.0 / n)));
+            let c = mesh.points.iter().fold([0.0; 3], |a, p| {
+                crate::mesh::add(a, crate::mesh::scale(*p, 1.0 / n))
+            });
             let r: Vec<f64> = mesh.points.iter().map(|p| norm(sub(*p, c))).collect();
             let mean = r.iter().sum::<f64>() / n;
             r.iter().map(|x| x - mean).collect()
@@ -306,17 +310,26 @@ fn surface_view(run: &MorphRun, index: usize, colour: Colour, title: &str) -> Re
     };
     let cen = {
         let n = mesh.points.len().max(1) as f64;
-        mesh.points.iter().fold([0.0; 3], |a, p| crate::mesh::add(a, crate::mesh::scale(*p, 1.0 / n)))
+        mesh.points.iter().fold([0.0; 3], |a, p| {
+            crate::mesh::add(a, crate::mesh::scale(*p, 1.0 / n))
+        })
     };
     // Final defects, pushed out to the surface along their direction so they are not hidden.
-    let rmax = mesh.points.iter().map(|p| norm(sub(*p, cen))).fold(0.0, f64::max);
+    let rmax = mesh
+        .points
+        .iter()
+        .map(|p| norm(sub(*p, cen)))
+        .fold(0.0, f64::max);
     let markers: Vec<Marker> = run
         .summary
         .final_particles
         .iter()
         .filter(|p| p.coordination != 6)
         .map(|p| Marker {
-            position: crate::mesh::add(cen, crate::mesh::scale(normalize(sub(p.position, cen)), rmax)),
+            position: crate::mesh::add(
+                cen,
+                crate::mesh::scale(normalize(sub(p.position, cen)), rmax),
+            ),
             color: match p.coordination {
                 5 => "#d62728".into(),
                 4 => "#ff7f0e".into(),
@@ -345,10 +358,22 @@ fn surface_view(run: &MorphRun, index: usize, colour: Colour, title: &str) -> Re
     }))
 }
 
-fn series_plot(title: &str, y_label: &str, runs: &[(&str, &MorphRun)], f: &dyn Fn(&crate::stage2::TimeSeries) -> Vec<f64>, log_y: bool) -> String {
+fn series_plot(
+    title: &str,
+    y_label: &str,
+    runs: &[(&str, &MorphRun)],
+    f: &dyn Fn(&crate::stage2::TimeSeries) -> Vec<f64>,
+    log_y: bool,
+) -> String {
     let series = runs
         .iter()
-        .map(|(label, r)| Series::new(*label, r.series.time.iter().cloned().zip(f(&r.series)).collect(), Style::Line))
+        .map(|(label, r)| {
+            Series::new(
+                *label,
+                r.series.time.iter().cloned().zip(f(&r.series)).collect(),
+                Style::Line,
+            )
+        })
         .collect();
     line_plot_svg(&LinePlot {
         title: title.into(),
@@ -367,7 +392,17 @@ fn series_csv(run: &MorphRun) -> String {
         let _ = writeln!(
             out,
             "{},{},{},{},{},{},{},{},{},{},{}",
-            s.time[i], s.f_pfc[i], s.f_helfrich[i], s.a_kappa[i], s.v_kappa[i], s.area[i], s.volume[i], s.asphericity[i], s.particles[i], s.phi_iterations[i], s.rho_iterations[i]
+            s.time[i],
+            s.f_pfc[i],
+            s.f_helfrich[i],
+            s.a_kappa[i],
+            s.v_kappa[i],
+            s.area[i],
+            s.volume[i],
+            s.asphericity[i],
+            s.particles[i],
+            s.phi_iterations[i],
+            s.rho_iterations[i]
         );
     }
     out
@@ -392,14 +427,36 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
         let times = [0.0, 0.01, 0.02, 1.0];
         let mut panels = Vec::new();
         for t in times {
-            if let Some(i) = r.summary.surfaces.iter().position(|s| (s.time - t).abs() < 1e-6) {
+            if let Some(i) = r
+                .summary
+                .surfaces
+                .iter()
+                .position(|s| (s.time - t).abs() < 1e-6)
+            {
                 panels.push(surface_view(r, i, Colour::KappaN, "kappa_N")?);
             }
         }
         let last = r.summary.surfaces.len() - 1;
         panels.push(surface_view(r, last, Colour::Radius, "radius deviation")?);
-        panels.push(series_plot("asphericity <dR^2>/R^2", "asphericity (dimensionless)", &[("DDL, 32 particles", r)], &|s| s.asphericity.clone(), false));
-        save(data, "fig7_1.svg", &grid_svg(&panels, 3, 520.0, 480.0, "Fig 7.1: 32 particles (12 disclinations, red), DDL"), &mut written)?;
+        panels.push(series_plot(
+            "asphericity <dR^2>/R^2",
+            "asphericity (dimensionless)",
+            &[("DDL, 32 particles", r)],
+            &|s| s.asphericity.clone(),
+            false,
+        ));
+        save(
+            data,
+            "fig7_1.svg",
+            &grid_svg(
+                &panels,
+                3,
+                520.0,
+                480.0,
+                "Fig 7.1: 32 particles (12 disclinations, red), DDL",
+            ),
+            &mut written,
+        )?;
         save(data, "fig7_1.csv", &series_csv(r), &mut written)?;
     }
     let mut panels72 = Vec::new();
@@ -407,32 +464,95 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
         if let Some(r) = get(name) {
             let last = r.summary.surfaces.len() - 1;
             let n = r.summary.particles_final;
-            panels72.push(surface_view(&r, 0, Colour::Rho, &format!("{n} particles: initial rho"))?);
-            panels72.push(surface_view(&r, last, Colour::Radius, &format!("{n}: final shape (radius deviation)"))?);
-            panels72.push(surface_view(&r, last, Colour::KappaN, &format!("{n}: final kappa_N"))?);
+            panels72.push(surface_view(
+                &r,
+                0,
+                Colour::Rho,
+                &format!("{n} particles: initial rho"),
+            )?);
+            panels72.push(surface_view(
+                &r,
+                last,
+                Colour::Radius,
+                &format!("{n}: final shape (radius deviation)"),
+            )?);
+            panels72.push(surface_view(
+                &r,
+                last,
+                Colour::KappaN,
+                &format!("{n}: final kappa_N"),
+            )?);
             save(data, &format!("{name}.csv"), &series_csv(&r), &mut written)?;
         }
     }
     if let Some(r) = &f71 {
         let last = r.summary.surfaces.len() - 1;
-        panels72.push(surface_view(r, 0, Colour::Rho, "32 particles: initial rho")?);
-        panels72.push(surface_view(r, last, Colour::Radius, "32: final shape (radius deviation)")?);
+        panels72.push(surface_view(
+            r,
+            0,
+            Colour::Rho,
+            "32 particles: initial rho",
+        )?);
+        panels72.push(surface_view(
+            r,
+            last,
+            Colour::Radius,
+            "32: final shape (radius deviation)",
+        )?);
         panels72.push(surface_view(r, last, Colour::KappaN, "32: final kappa_N")?);
     }
     if !panels72.is_empty() {
-        save(data, "fig7_2.svg", &grid_svg(&panels72, 3, 520.0, 480.0, "Fig 7.2: DDL, initial / final / kappa_N"), &mut written)?;
+        save(
+            data,
+            "fig7_2.svg",
+            &grid_svg(
+                &panels72,
+                3,
+                520.0,
+                480.0,
+                "Fig 7.2: DDL, initial / final / kappa_N",
+            ),
+            &mut written,
+        )?;
     }
     if let Some(r) = get("fig7_4") {
         let mut panels = Vec::new();
         for t in [0.0, 5.0, 30.0] {
-            if let Some(i) = r.summary.surfaces.iter().position(|s| (s.time - t).abs() < 1e-6) {
+            if let Some(i) = r
+                .summary
+                .surfaces
+                .iter()
+                .position(|s| (s.time - t).abs() < 1e-6)
+            {
                 panels.push(surface_view(&r, i, Colour::KappaN, "kappa_N (VBS)")?);
             }
         }
         let last = r.summary.surfaces.len() - 1;
         panels.push(surface_view(&r, last, Colour::Radius, "radius deviation")?);
-        save(data, "fig7_4.svg", &grid_svg(&panels, 2, 520.0, 480.0, "Fig 7.4: 9 particles (4-fold orange, 5-fold red), VBS"), &mut written)?;
-        save(data, "fig7_5.svg", &series_plot("Fig 7.5: F_PFC^kappa over time (the Fig 7.4 run)", "F_PFC^kappa (dimensionless)", &[("VBS, 9 particles", &r)], &|s| s.f_pfc.clone(), false), &mut written)?;
+        save(
+            data,
+            "fig7_4.svg",
+            &grid_svg(
+                &panels,
+                2,
+                520.0,
+                480.0,
+                "Fig 7.4: 9 particles (4-fold orange, 5-fold red), VBS",
+            ),
+            &mut written,
+        )?;
+        save(
+            data,
+            "fig7_5.svg",
+            &series_plot(
+                "Fig 7.5: F_PFC^kappa over time (the Fig 7.4 run)",
+                "F_PFC^kappa (dimensionless)",
+                &[("VBS, 9 particles", &r)],
+                &|s| s.f_pfc.clone(),
+                false,
+            ),
+            &mut written,
+        )?;
         save(data, "fig7_4_5.csv", &series_csv(&r), &mut written)?;
     }
     let mut panels76 = Vec::new();
@@ -440,12 +560,22 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
         if let Some(r) = get(name) {
             let last = r.summary.surfaces.len() - 1;
             let n = r.summary.particles_final;
-            panels76.push(surface_view(&r, last, Colour::Radius, &format!("{n} particles, final (radius deviation)"))?);
+            panels76.push(surface_view(
+                &r,
+                last,
+                Colour::Radius,
+                &format!("{n} particles, final (radius deviation)"),
+            )?);
             save(data, &format!("{name}.csv"), &series_csv(&r), &mut written)?;
         }
     }
     if !panels76.is_empty() {
-        save(data, "fig7_6.svg", &grid_svg(&panels76, 2, 520.0, 480.0, "Fig 7.6: VBS final shapes"), &mut written)?;
+        save(
+            data,
+            "fig7_6.svg",
+            &grid_svg(&panels76, 2, 520.0, 480.0, "Fig 7.6: VBS final shapes"),
+            &mut written,
+        )?;
     }
     for m in &missing {
         eprintln!("fig7: skipped {m}");

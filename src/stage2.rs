@@ -71,6 +71,9 @@ fn d_tol() -> f64 {
 fn d_iters() -> usize {
     1000
 }
+fn d_restart() -> usize {
+    100
+}
 fn d_record() -> usize {
     10
 }
@@ -123,6 +126,9 @@ pub struct MorphScene {
     pub solver_tol: f64,
     #[serde(default = "d_iters")]
     pub max_iters: usize,
+    /// GMRES restart length (Krylov vectors kept) of the φ solve.
+    #[serde(default = "d_restart")]
+    pub gmres_restart: usize,
     /// Diffuse PFC alone (φ fixed) for this long before the coupled run.
     #[serde(default)]
     pub relax_time: f64,
@@ -183,6 +189,13 @@ impl Validate for MorphScene {
         }
         if self.stabilization <= 0.0 {
             return Err(SceneError::field(file, "stabilization", "must be > 0"));
+        }
+        if self.gmres_restart == 0 || self.max_iters == 0 {
+            return Err(SceneError::field(
+                file,
+                "gmres_restart",
+                "gmres_restart and max_iters must be ≥ 1",
+            ));
         }
         if self.record_every == 0 {
             return Err(SceneError::field(file, "record_every", "must be ≥ 1"));
@@ -622,6 +635,7 @@ pub fn run(
         couple_density: scene.couple_density,
         solver_tol: scene.solver_tol,
         max_iters: scene.max_iters,
+        restart: scene.gmres_restart,
         printed_signs: false,
     };
     let ckpt_path = out_dir.join("checkpoint.json");

@@ -77,6 +77,7 @@ fn params(m_a: f64, m_v: f64, tau: f64, couple_density: bool) -> MorphParams {
         couple_density,
         solver_tol: 1e-8,
         max_iters: 1000,
+        restart: 100,
         printed_signs: false,
     }
 }
@@ -210,40 +211,78 @@ fn read_json(p: &Path) -> serde_json::Value {
 // 1. A sphere with uniform κ_N stays a sphere.
 // ---------------------------------------------------------------------------------------------
 
+/// With H₀ = 0 and uniform κ_N the sharp Helfrich energy of a sphere, κ_N/2 ∫H² dA = 8πκ_N, does
+/// not depend on R, and M_A pins the area, so nothing drives R or a non-spherical mode. What does
+/// move is the tanh profile relaxing to the curved one, which shifts the level φ = ½ once and
+/// saturates: measured ΔR = 1.71, 2.53, 2.93, 3.14, 3.27 (×10⁻³) after 10…50 steps (R = 5,
+/// h = 0.5, τ = 0.001, M_A = 15), increments shrinking geometrically (ratio ≈ 0.5–0.6) toward
+/// ≈ 3.4e-3 = 0.007 h. Bounds: |ΔR| < 0.01 h (the saturated shift with a 1.5× margin), the last
+/// 10 steps move R by < 2.5e-4 (measured 1.2e-4: stationary, not a slow shrinking), asphericity
+/// < 2e-6 (measured 9.4e-7 at t = 0, the marching-tetrahedra error of an exact sphere, and
+/// ≤ 1.05e-6 over the run; a growing non-spherical mode would exceed it quickly).
 #[test]
 fn sphere_with_uniform_stiffness_stays_a_sphere() {
     let (r, h) = (5.0, 0.5);
     let mut m = sphere(r, h, params(15.0, 0.0, 0.001, false), |_| 1.0);
     let (r0, a0) = iso_radius(&m);
-    let mut worst = (0.0f64, 0.0f64);
+    let (mut radii, mut worst_asph) = (vec![r0], a0);
     for _ in 0..5 {
         for _ in 0..10 {
             m.step().unwrap();
         }
         let (rv, asph) = iso_radius(&m);
-        worst = (worst.0.max((rv - r0).abs()), worst.1.max(asph));
+        radii.push(rv);
+        worst_asph = worst_asph.max(asph);
     }
+    let drift = radii.iter().map(|x| (x - r0).abs()).fold(0.0, f64::max);
+    let last = (radii[5] - radii[4]).abs();
     println!(
-        "sphere: isosurface radius {r0:.6} (asphericity {a0:.3e}); over 50 steps |ΔR| ≤ {:.3e}, asphericity ≤ {:.3e}",
-        worst.0, worst.1
+        "sphere R = {r}: isosurface radius {r0:.6}, radii every 10 steps {radii:.6?}; \
+         max |ΔR| = {drift:.3e} (bound {:.1e}), last 10 steps {last:.3e} (bound 2.5e-4), \
+         asphericity t=0 {a0:.3e}, max {worst_asph:.3e} (bound 2e-6)",
+        0.01 * h
     );
-    assert!(worst.0 < 0.01 * h, "radius drift {}", worst.0);
-    assert!(worst.1 < 1e-4, "asphericity {}", worst.1);
+    assert!(drift < 0.01 * h, "radius drift {drift}");
+    assert!(
+        last < 2.5e-4,
+        "radius still moving: {last} in the last 10 steps"
+    );
+    assert!(worst_asph < 2e-6, "asphericity {worst_asph}");
 }
 
 // ---------------------------------------------------------------------------------------------
 // 2. Energy decay with ρ frozen.
 // ---------------------------------------------------------------------------------------------
 
+/// With ρ frozen the φ step is a semi-implicit gradient step of F_Helfrich + P_A + P_V, so the sum
+/// must not rise beyond solver round-off (relative 1e-9, the driver's own check). Uniform κ_N and
+/// the DDL of 12 icosahedral defects (M_N = 120, κ_N from 1e-4 to 870: the hard case for the
+/// solver), M_V = 0 and M_V = 0.1 with V₀ 1 % below the initial volume so the volume force acts
+/// from the first step. Measured (10 steps, τ = 0.001): uniform 5.936 → 5.778 (M_V = 0), DDL
+/// 1442 → 1119; both must also have decreased (the check is not vacuous).
+///
+/// M_V is kept small because the volume penalty is explicit and acts on every cell of the box:
+/// its step is stable only for τ M_V |Ω| /(γκ) < 2 (here |Ω| = 14³, so M_V < 0.44); at M_V = 10
+/// the energy rises by 9 % at step 2 (see the report of this suite).
 #[test]
 fn shape_energy_decays_with_density_frozen() {
     let r = 5.0;
     let ddl = ico_ddl(r, 120.0);
-    for m_v in [0.0, 10.0] {
-        let mut m = sphere(r, 0.5, params(15.0, m_v, 0.001, false), |_| 1.0);
-        assert_energy_decays(&mut m, 10, &format!("uniform kappa_N, M_V = {m_v}"));
-        let mut m = sphere(r, 0.5, params(15.0, m_v, 0.001, false), |x| ddl.kappa(x));
-        assert_energy_decays(&mut m, 10, &format!("DDL kappa_N, M_V = {m_v}"));
+    for m_v in [0.0, 0.1] {
+        for (name, uniform) in [("uniform", true), ("DDL", false)] {
+            let p = params(15.0, m_v, 0.001, false);
+            let mut m = if uniform {
+                sphere(r, 0.5, p, |_| 1.0)
+            } else {
+                sphere(r, 0.5, p, |x| ddl.kappa(x))
+            };
+            if m_v > 0.0 {
+                m.v0 *= 0.99;
+            }
+            let what = format!("{name} kappa_N, M_V = {m_v}");
+            let (e0, e1) = assert_energy_decays(&mut m, 10, &what);
+            assert!(e1 < e0, "{what}: energy did not decrease: {e0} -> {e1}");
+        }
     }
 }
 
@@ -251,67 +290,120 @@ fn shape_energy_decays_with_density_frozen() {
 // 3. The printed signs of (4.18)/(6.1) break energy decay.
 // ---------------------------------------------------------------------------------------------
 
+/// Same setting as test 2 (M_V = 0.1, τ = 0.001, 3 steps). Measured with the printed signs:
+/// uniform κ_N: the solves converge but the energy goes 5.9358 → 5.9304 → 5.9432 → 5.9668 (rises
+/// from step 2 on, +0.6 % in two steps); DDL κ_N: the φ system is indefinite and GMRES does not
+/// converge at step 1 (relative residual ≈ 2e-3 after 1000 iterations). With the derived signs
+/// both decrease monotonically (uniform 5.9358 → 5.8560, DDL 1442 → 1157).
 #[test]
 fn printed_signs_break_energy_decay() {
+    use capsid::diffuse::evolution::MorphError;
+    use capsid::solvers::krylov::KrylovError;
     let r = 5.0;
     let ddl = ico_ddl(r, 120.0);
-    for printed in [false, true] {
-        let mut p = params(15.0, 10.0, 0.001, false);
+    let run = |printed: bool, uniform: bool| {
+        let mut p = params(15.0, 0.1, 0.001, false);
         p.printed_signs = printed;
-        let mut m = sphere(r, 0.5, p, |x| ddl.kappa(x));
-        let e0 = shape_energy(&m.energies().unwrap());
-        for s in 1..=5 {
-            match m.step() {
-                Ok(st) => {
-                    let e = shape_energy(&m.energies().unwrap());
-                    println!(
-                        "printed_signs = {printed}: step {s}: energy {e0:.6} -> {e:.6} ({} GMRES iterations)",
-                        st.phi_iterations
-                    );
-                }
-                Err(e) => {
-                    println!("printed_signs = {printed}: step {s}: {e}");
-                    break;
-                }
+        let mut m = if uniform {
+            sphere(r, 0.5, p, |_| 1.0)
+        } else {
+            sphere(r, 0.5, p, |x| ddl.kappa(x))
+        };
+        let mut e = vec![shape_energy(&m.energies().unwrap())];
+        for _ in 0..3 {
+            if let Err(err) = m.step() {
+                return (e, Some(err));
             }
+            e.push(shape_energy(&m.energies().unwrap()));
         }
+        (e, None)
+    };
+    for uniform in [true, false] {
+        let (e, err) = run(false, uniform);
+        println!("derived signs, uniform = {uniform}: energies {e:?}");
+        assert!(err.is_none(), "{err:?}");
+        assert!(e.windows(2).all(|w| w[1] < w[0]), "{e:?}");
     }
+    // Uniform κ_N: solvable, but the energy rises by more than 1e-3 relative (1e6 × the
+    // tolerance of test 2) within three steps.
+    let (e, err) = run(true, true);
+    println!("printed signs, uniform: energies {e:?}");
+    assert!(err.is_none(), "{err:?}");
+    let rise = (e[3] - e[1]) / e[1];
+    println!("printed signs, uniform: rise from step 1 to step 3 {rise:.3e} (must be > 1e-3)");
+    assert!(rise > 1e-3, "{e:?}");
+    // DDL κ_N: the φ solve of the first step fails.
+    let (e, err) = run(true, false);
+    println!("printed signs, DDL: energies {e:?}, error {err:?}");
+    assert_eq!(e.len(), 1);
+    assert!(
+        matches!(
+            err,
+            Some(MorphError::Solver {
+                system: "phi",
+                step: 1,
+                err: KrylovError::NoConvergence { .. }
+            })
+        ),
+        "{err:?}"
+    );
 }
 
 // ---------------------------------------------------------------------------------------------
 // 4. Conservation of Σ E ρ h³.
 // ---------------------------------------------------------------------------------------------
 
+/// Coupled run (ρ from the stage-one artifact, DDL κ_N of 12 icosahedral defects, M_N = 120) to
+/// t = 0.004. The density step conserves Σ E_m ρ exactly (flux form); the change of E with φ is
+/// compensated by the source term only to first order in δφ, so the drift is a time-discretisation
+/// error. Measured: relative drift 1.68e-3 with τ = 0.001 (4 steps) and 7.34e-4 with τ = 2.5e-4
+/// (16 steps), while E changing under a fixed ρ alone would move the sum by 6.9e-3 / 6.2e-3 (what
+/// a missing or wrong-signed source would leave). Bounds: drift < 2.5e-3 at τ = 0.001 (1.5×) and
+/// shrinking with τ: drift(τ/4) < 0.6 drift(τ) (measured ratio 0.44; an inconsistent source term
+/// gives a ratio near 1).
+///
+/// The density step alone (φ fixed, D_tφ = 0) must conserve Σ E ρ to round-off: measured 4e-16
+/// relative over 5 steps of τ = 1; bound 1e-12.
 #[test]
 fn density_mass_is_conserved() {
-    let (mut m, _) = morph_from_artifact(params(15.0, 0.0, 0.001, true), 0.6);
     let ddl = ico_ddl(6.3, 120.0);
-    m.kappa_n = cell_centres(&m.grid)
-        .into_iter()
-        .map(|x| ddl.kappa(x))
-        .collect();
-    let mut fixed = Morph::new(
-        m.grid.clone(),
-        m.p.clone(),
-        m.kappa_n.clone(),
-        m.state.phi.clone(),
-        m.state.rho.clone(),
-    )
-    .unwrap();
-    let q0 = m.energies().unwrap().rho_mass;
-    let mut worst = 0.0f64;
-    for _ in 0..4 {
-        let st = m.step().unwrap();
-        let q = m.energies().unwrap().rho_mass;
-        worst = worst.max(((q - q0) / q0).abs());
-        println!("coupled: {st:?} mass {q:.12}");
-    }
-    println!("coupled: Σ E ρ h³ = {q0:.12}, worst relative drift over 4 steps {worst:.3e}");
-    let f0 = fixed.energies().unwrap().rho_mass;
-    fixed.relax_density(1.0, 5).unwrap();
-    let f1 = fixed.energies().unwrap().rho_mass;
+    let drift = |tau: f64, steps: usize| {
+        let (mut m, _) = morph_from_artifact(params(15.0, 0.0, tau, true), 0.6);
+        m.kappa_n = cell_centres(&m.grid)
+            .into_iter()
+            .map(|x| ddl.kappa(x))
+            .collect();
+        let q0 = m.energies().unwrap().rho_mass;
+        let mut worst = 0.0f64;
+        for _ in 0..steps {
+            m.step().unwrap();
+            let q = m.energies().unwrap().rho_mass;
+            worst = worst.max(((q - q0) / q0).abs());
+        }
+        println!("coupled, tau = {tau}: Σ E ρ h³ = {q0:.10}, max relative drift over {steps} steps {worst:.3e}");
+        worst
+    };
+    let (d1, d4) = (drift(0.001, 4), drift(0.00025, 16));
+    println!(
+        "coupled: drift {d1:.3e} (bound 2.5e-3), ratio at τ/4 {:.3} (bound 0.6)",
+        d4 / d1
+    );
+    assert!(d1 < 2.5e-3, "{d1}");
+    assert!(d4 < 0.6 * d1, "{d4} vs {d1}");
+
+    let (mut m, _) = morph_from_artifact(params(15.0, 0.0, 0.001, true), 0.6);
+    let rho0 = m.state.rho.clone();
+    let f0 = m.energies().unwrap().rho_mass;
+    m.relax_density(1.0, 5).unwrap();
+    let f1 = m.energies().unwrap().rho_mass;
     let rel = ((f1 - f0) / f0).abs();
-    println!("relax_density: Σ E ρ h³ {f0:.15} -> {f1:.15} (relative {rel:.3e})");
+    let moved = rho0
+        .iter()
+        .zip(&m.state.rho)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    println!("relax_density: Σ E ρ h³ {f0:.15} -> {f1:.15}, relative {rel:.3e} (bound 1e-12); max |Δρ| {moved:.3e}");
+    assert!(moved > 1e-3, "the density did not move: {moved}");
     assert!(rel < 1e-12, "{rel}");
 }
 
@@ -331,20 +423,445 @@ fn particles_3d_recover_the_stage_one_particles() {
     );
     assert_eq!(parts.len(), art.summary.n_particles);
     assert!(coord.iter().all(|&c| c == 5), "{coord:?}");
+    // Each 3-D particle lies near one artifact particle (within a grid cell + the layer offset).
+    for p in &parts {
+        let d = art
+            .particles
+            .iter()
+            .map(|q| norm(std::array::from_fn(|k| p.position[k] - q.position[k])))
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            d < 1.0,
+            "3-D particle {:?} is {d} from the nearest artifact particle",
+            p.position
+        );
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// 6. A tiny end-to-end scene.
+// ---------------------------------------------------------------------------------------------
+
+/// Each directed edge exactly once and its reverse exactly once: closed and consistently oriented.
+fn closed(m: &capsid::io::TriMeshData) -> bool {
+    let mut count = std::collections::HashMap::new();
+    for t in &m.triangles {
+        for e in 0..3 {
+            *count.entry((t[e], t[(e + 1) % 3])).or_insert(0u32) += 1;
+        }
+    }
+    !count.is_empty()
+        && count
+            .iter()
+            .all(|(&(a, b), &c)| c == 1 && count.get(&(b, a)) == Some(&1))
 }
 
 #[test]
-fn zz_explore_sphere() {
-    for (m_a, kn) in [(15.0, 1.0), (0.0, 1.0), (15.0, 10.0)] {
-        let mut m = sphere(5.0, 0.5, params(m_a, 0.0, 0.001, false), |_| kn);
-        let (r0, a0) = iso_radius(&m);
-        let mut line = format!("EXPLORE M_A {m_a} kn {kn}: R0 {r0:.6} asph {a0:.3e} |");
-        for _ in 0..5 {
-            for _ in 0..10 { m.step().unwrap(); }
-            let (rv, asph) = iso_radius(&m);
-            let e = m.energies().unwrap();
-            line += &format!(" dR {:.3e} asph {asph:.2e} A {:.5} E {:.5}|", rv - r0, e.a_kappa, shape_energy(&e));
+fn end_to_end_scene_writes_consistent_outputs() {
+    let out = tmpdir("e2e");
+    let sc = morph_scene(serde_json::json!({}));
+    let s = finished(stage2::run(&sc, stage_one(), &out, &quiet()).unwrap());
+    println!(
+        "e2e: {} steps, particles {} -> {}, defects {} -> {}, asphericity {:.3e}, {:.3} s/step, \
+         GMRES {:.1}, CG {:.1} per step, energies {:?}",
+        s.steps,
+        s.particles_initial,
+        s.particles_final,
+        s.defects_initial,
+        s.defects_final,
+        s.asphericity,
+        s.seconds_per_step,
+        s.mean_phi_iterations,
+        s.mean_rho_iterations,
+        s.final_energies
+    );
+    assert_eq!(s.steps, 4);
+    assert_eq!((s.particles_stage1, s.particles_initial), (12, 12));
+    assert_eq!(s.defects_initial, 12);
+    assert!(!out.join("checkpoint.json").exists());
+    // summary.json on disk is the returned summary.
+    let back: MorphSummary =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(back, s);
+    let ts: stage2::TimeSeries =
+        serde_json::from_str(&std::fs::read_to_string(out.join("timeseries.json")).unwrap())
+            .unwrap();
+    assert_eq!(ts.time.len(), 5, "{:?}", ts.time);
+    for v in [&ts.f_helfrich, &ts.rho_mass, &ts.area, &ts.asphericity] {
+        assert_eq!(v.len(), ts.time.len());
+        assert!(v.iter().all(|x| x.is_finite()));
+    }
+    // Surfaces: three requested, each listed in the PVD, each time in the series.
+    assert_eq!(s.surfaces.len(), 3, "{:?}", s.surfaces);
+    let pvd = std::fs::read_to_string(out.join("surfaces.pvd")).unwrap();
+    let kmax = 120.0 * PFC_LATTICE_SPACING + DEFAULT_DELTA;
+    for r in &s.surfaces {
+        assert!(
+            ts.time.contains(&r.time),
+            "surface time {} not in {:?}",
+            r.time,
+            ts.time
+        );
+        assert!(pvd.contains(&format!("file=\"{}\"", r.file)), "{pvd}");
+        let mesh = capsid::io::read_vtu(&out.join(&r.file)).unwrap();
+        assert!(closed(&mesh), "{} is not closed", r.file);
+        let kn = mesh.field("kappa_n").expect("kappa_n point data");
+        let rho = mesh.field("rho").expect("rho point data");
+        assert_eq!(
+            (kn.len(), rho.len()),
+            (mesh.points.len(), mesh.points.len())
+        );
+        assert!(kn
+            .iter()
+            .all(|k| (DEFAULT_DELTA * 0.999..=kmax * 1.001).contains(k)));
+        assert!(rho.iter().all(|x| x.is_finite()));
+        println!(
+            "e2e: {} at t = {}: {} points, {} triangles",
+            r.file,
+            r.time,
+            mesh.points.len(),
+            mesh.triangles.len()
+        );
+    }
+    std::fs::remove_dir_all(out).unwrap();
+}
+
+// ---------------------------------------------------------------------------------------------
+// 7. Resume gives the same run.
+// ---------------------------------------------------------------------------------------------
+
+/// Straight 6 steps vs 3 steps + checkpoint + resume; κ_N is rebuilt every 2 steps, so a rebuild
+/// falls on each side of the break. Energies and the time series (all but wall times) must be
+/// bitwise equal, and so must the last surface file.
+#[test]
+fn resume_reproduces_the_straight_run_bitwise() {
+    let sc = morph_scene(serde_json::json!({"t_end": 0.006, "output_times": [0.0, 0.006]}));
+    let (a, b) = (tmpdir("straight"), tmpdir("split"));
+    let sa = finished(stage2::run(&sc, stage_one(), &a, &quiet()).unwrap());
+    let stop = Stage2Options {
+        stop_after: Some(3),
+        ..quiet()
+    };
+    match stage2::run(&sc, stage_one(), &b, &stop).unwrap() {
+        Outcome::Stopped { step } => assert_eq!(step, 3),
+        Outcome::Finished(_) => panic!("did not stop"),
+    }
+    assert!(b.join("checkpoint.json").exists());
+    assert!(!b.join("summary.json").exists());
+    let resume = Stage2Options {
+        resume: true,
+        ..quiet()
+    };
+    let sb = finished(stage2::run(&sc, stage_one(), &b, &resume).unwrap());
+    let bits = |e: &Energies| {
+        [
+            e.a_kappa,
+            e.v_kappa,
+            e.helfrich,
+            e.penalty_area,
+            e.penalty_volume,
+            e.pfc,
+            e.rho_mass,
+        ]
+        .map(f64::to_bits)
+    };
+    println!(
+        "resume: final energies straight {:?}\n        resumed {:?}",
+        sa.final_energies, sb.final_energies
+    );
+    assert_eq!(bits(&sa.final_energies), bits(&sb.final_energies));
+    assert_eq!(sa.steps, 6);
+    assert_eq!(sb.steps, 6);
+    assert_eq!(sa.final_particles, sb.final_particles);
+    assert_eq!(sa.surfaces, sb.surfaces);
+    assert_eq!(
+        (sa.mean_phi_iterations, sa.mean_rho_iterations),
+        (sb.mean_phi_iterations, sb.mean_rho_iterations)
+    );
+    let series = |d: &Path| {
+        let mut v = read_json(&d.join("timeseries.json"));
+        v.as_object_mut().unwrap().remove("wall_s");
+        v
+    };
+    let (ta, tb) = (series(&a), series(&b));
+    assert_eq!(ta["time"].as_array().unwrap().len(), 7);
+    assert_eq!(ta, tb);
+    let last = &sa.surfaces.last().unwrap().file;
+    assert_eq!(
+        std::fs::read(a.join(last)).unwrap(),
+        std::fs::read(b.join(last)).unwrap()
+    );
+    std::fs::remove_dir_all(a).unwrap();
+    std::fs::remove_dir_all(b).unwrap();
+}
+
+// ---------------------------------------------------------------------------------------------
+// 8. Bad input: clear errors, nothing overwritten.
+// ---------------------------------------------------------------------------------------------
+
+/// An output directory holding only a sentinel summary.json; the returned closure asserts it is
+/// still exactly that.
+fn sentinel_dir(out: &Path) -> impl Fn(&str) {
+    std::fs::create_dir_all(out).unwrap();
+    std::fs::write(out.join("summary.json"), "sentinel").unwrap();
+    let out = out.to_path_buf();
+    move |what: &str| {
+        let names: Vec<String> = std::fs::read_dir(&out)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(names, ["summary.json"], "{what}: output dir changed");
+        assert_eq!(
+            std::fs::read_to_string(out.join("summary.json")).unwrap(),
+            "sentinel",
+            "{what}: summary.json overwritten"
+        );
+    }
+}
+
+fn write_scene(path: &Path, extra: serde_json::Value) {
+    let mut v = serde_json::to_value(morph_scene(serde_json::json!({}))).unwrap();
+    for (k, x) in extra.as_object().unwrap() {
+        v[k] = x.clone();
+    }
+    std::fs::write(path, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+}
+
+#[test]
+fn bad_input_is_a_clear_error_and_overwrites_nothing() {
+    let dir = tmpdir("bad");
+    let out = dir.join("out");
+    let untouched = sentinel_dir(&out);
+    let sc = morph_scene(serde_json::json!({}));
+    let run_err = |from: &Path, sc: &MorphScene| {
+        let e = stage2::run(sc, from, &out, &quiet())
+            .err()
+            .expect("must fail");
+        let msg = e.to_string();
+        println!("bad input: {msg}");
+        (e, msg)
+    };
+    let art_copy = |name: &str| {
+        let d = dir.join(name);
+        copy_dir(stage_one().parent().unwrap(), &d);
+        d.join("defects.json")
+    };
+
+    // A missing artifact.
+    let missing = dir.join("nowhere").join("defects.json");
+    let (e, msg) = run_err(&missing, &sc);
+    assert!(matches!(e, Stage2Error::Artifact(_)), "{e:?}");
+    assert!(msg.contains(&missing.display().to_string()), "{msg}");
+    untouched("missing artifact");
+
+    // A mesh that no longer matches its checksum.
+    let json = art_copy("mesh");
+    let mesh = json.with_file_name("mesh.vtu");
+    let mut bytes = std::fs::read(&mesh).unwrap();
+    let k = bytes.len() / 2;
+    bytes[k] = if bytes[k] == b'1' { b'2' } else { b'1' };
+    std::fs::write(&mesh, bytes).unwrap();
+    let (_, msg) = run_err(&json, &sc);
+    assert!(
+        msg.contains(&json.display().to_string()) && msg.contains("mesh.sha256"),
+        "{msg}"
+    );
+    untouched("broken mesh");
+
+    // An unknown schema version.
+    let json = art_copy("schema");
+    let text = std::fs::read_to_string(&json).unwrap();
+    let text99 = text.replace("\"schema_version\": 1", "\"schema_version\": 99");
+    assert_ne!(text, text99, "schema_version not found in the artifact");
+    std::fs::write(&json, text99).unwrap();
+    let (_, msg) = run_err(&json, &sc);
+    assert!(
+        msg.contains(&json.display().to_string())
+            && msg.contains("schema_version")
+            && msg.contains("99"),
+        "{msg}"
+    );
+    untouched("schema version");
+
+    // A scene for another particle count.
+    let (e, msg) = run_err(
+        stage_one(),
+        &morph_scene(serde_json::json!({"particles": 13})),
+    );
+    assert!(
+        matches!(
+            e,
+            Stage2Error::ParticleCount {
+                want: 13,
+                got: 12,
+                ..
+            }
+        ),
+        "{e:?}"
+    );
+    assert!(
+        msg.contains("`particles`") && msg.contains(&stage_one().display().to_string()),
+        "{msg}"
+    );
+    untouched("particle count");
+
+    // Scene files: a grid too coarse for κ (layer 2.5 wide, h = 1: 2.5 cells), τ = 0 and τ < 0.
+    for (name, extra, field) in [
+        ("coarse", serde_json::json!({"h": 1.0}), "`h`"),
+        ("tau0", serde_json::json!({"tau": 0.0}), "`tau`"),
+        ("tauneg", serde_json::json!({"tau": -0.001}), "`tau`"),
+    ] {
+        let path = dir.join(format!("{name}.json"));
+        write_scene(&path, extra);
+        let msg = scene::load::<MorphScene>(&path)
+            .err()
+            .expect("must fail")
+            .to_string();
+        println!("bad scene {name}: {msg}");
+        assert!(
+            msg.contains(&path.display().to_string()) && msg.contains(field),
+            "{msg}"
+        );
+    }
+    // The good scene file loads (the failures above are the edited fields).
+    let good = dir.join("good.json");
+    write_scene(&good, serde_json::json!({}));
+    scene::load::<MorphScene>(&good).unwrap();
+
+    // The binary: non-zero exit, message on stderr, nothing written.
+    let cli = |scene_file: &Path, from: &Path| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_capsid"))
+            .args(["morph", "--scene"])
+            .arg(scene_file)
+            .arg("--from")
+            .arg(from)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr).into_owned();
+        println!("capsid morph: exit {:?}, stderr: {err}", o.status.code());
+        assert!(!o.status.success());
+        err
+    };
+    let coarse = dir.join("coarse.json");
+    let err = cli(&coarse, stage_one());
+    assert!(
+        err.contains(&coarse.display().to_string()) && err.contains("`h`"),
+        "{err}"
+    );
+    untouched("capsid morph, coarse grid");
+    let p13 = dir.join("p13.json");
+    write_scene(&p13, serde_json::json!({"particles": 13}));
+    let err = cli(&p13, stage_one());
+    assert!(err.contains("`particles`"), "{err}");
+    untouched("capsid morph, particle count");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+// ---------------------------------------------------------------------------------------------
+// 9. Blow-up ends in the documented errors with a checkpoint.
+// ---------------------------------------------------------------------------------------------
+
+/// The checkpoint holds the last good state: step 0 here, finite.
+fn assert_good_checkpoint(dir: &Path) {
+    let c = read_json(&dir.join("checkpoint.json"));
+    let st = &c["state"];
+    assert_eq!(st["step"], 0, "checkpoint step");
+    for f in ["phi", "rho"] {
+        let v = st[f].as_array().unwrap();
+        assert!(!v.is_empty() && v.iter().all(|x| x.as_f64().is_some_and(f64::is_finite)));
+    }
+    assert!(!dir.join("summary.json").exists());
+}
+
+#[test]
+fn blow_up_is_a_documented_error_with_a_checkpoint() {
+    use capsid::diffuse::evolution::MorphError;
+    use capsid::solvers::krylov::KrylovError;
+    // τ = 10 with 5 GMRES iterations: the φ solve of step 1 cannot converge.
+    let out = tmpdir("blowup-solver");
+    let sc = morph_scene(
+        serde_json::json!({"tau": 10.0, "t_end": 50.0, "max_iters": 5, "output_times": []}),
+    );
+    let e = stage2::run(&sc, stage_one(), &out, &quiet())
+        .err()
+        .expect("must fail");
+    println!("blow-up, solver: {e}");
+    let ck = out.join("checkpoint.json").display().to_string();
+    match &e {
+        Stage2Error::Evolution {
+            err:
+                MorphError::Solver {
+                    system: "phi",
+                    step: 1,
+                    err: KrylovError::NoConvergence { .. },
+                },
+            checkpoint,
+        } => assert_eq!(checkpoint, &ck),
+        other => panic!("unexpected error {other:?}"),
+    }
+    assert!(e.to_string().contains(&ck));
+    assert_good_checkpoint(&out);
+    std::fs::remove_dir_all(out).unwrap();
+
+    // τ = 1 with ρ frozen: the linearised double well is not stable at this step, the energy
+    // rises (measured: relative 4e4 at t = 1) and the driver's decay check stops the run.
+    let out = tmpdir("blowup-energy");
+    let sc = morph_scene(
+        serde_json::json!({"tau": 1.0, "t_end": 5.0, "couple_density": false, "output_times": []}),
+    );
+    let e = stage2::run(&sc, stage_one(), &out, &quiet())
+        .err()
+        .expect("must fail");
+    println!("blow-up, energy: {e}");
+    match &e {
+        Stage2Error::EnergyRise {
+            rel,
+            time,
+            checkpoint,
+            ..
+        } => {
+            assert!(*rel > 1e-9 && *time == 1.0, "{e}");
+            assert_eq!(
+                checkpoint,
+                &out.join("checkpoint.json").display().to_string()
+            );
         }
-        println!("{line}");
+        other => panic!("unexpected error {other:?}"),
+    }
+    assert_good_checkpoint(&out);
+    std::fs::remove_dir_all(out).unwrap();
+
+    // NaN in κ_N: an error of the φ solve, no panic, the state untouched.
+    let (mut m, _) = morph_from_artifact(params(15.0, 0.0, 0.001, true), 0.6);
+    let mid = m.grid.len() / 2;
+    m.kappa_n[mid] = f64::NAN;
+    let phi0 = m.state.phi.clone();
+    let e = m.step().err().expect("must fail");
+    println!("NaN kappa_N: {e}");
+    assert!(
+        matches!(
+            e,
+            MorphError::Solver {
+                system: "phi",
+                step: 1,
+                err: KrylovError::NonFinite
+            }
+        ),
+        "{e:?}"
+    );
+    assert_eq!(m.state.step, 0);
+    assert_eq!(m.state.phi, phi0);
+}
+#[test]
+fn zz_explore_mv() {
+    for m_v in [0.2, 0.3, 0.4, 0.5, 0.7, 1.0] {
+        let mut m = sphere(5.0, 0.5, params(15.0, m_v, 0.001, false), |_| 1.0);
+        m.v0 *= 0.99;
+        let mut e = vec![shape_energy(&m.energies().unwrap())];
+        for _ in 0..10 { m.step().unwrap(); e.push(shape_energy(&m.energies().unwrap())); }
+        let rises = e.windows(2).filter(|w| w[1] > w[0] * (1.0 + 1e-9)).count();
+        println!("EXPLORE m_v {m_v}: rises {rises}, e {:.4} -> {:.4}, box {}", e[0], e[10], m.grid.n[0] as f64 * m.grid.h);
     }
 }

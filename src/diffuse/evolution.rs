@@ -71,6 +71,8 @@ pub struct MorphParams {
     /// Relative residual of the linear solves.
     pub solver_tol: f64,
     pub max_iters: usize,
+    /// GMRES restart length of the φ solve.
+    pub restart: usize,
     /// Use the signs as printed in (4.18)/(6.1): −κ⁻²G''ω and +M_V(V − V₀). Only for the test
     /// that shows they break energy decay; the derived signs are the default.
     pub printed_signs: bool,
@@ -384,7 +386,7 @@ impl Morph {
             rel_tol: p.solver_tol,
             abs_tol: 0.0,
             max_iters: p.max_iters,
-            restart: 60,
+            restart: p.restart,
         };
         let mut phi = phi_m.clone();
         let info: KrylovInfo =
