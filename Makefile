@@ -4,6 +4,8 @@ BIN := target/release/capsid
 VENV := .venv
 PY := $(VENV)/bin/python
 FIG5_SCENES := n42 n92 n162 n252 n362 n73
+# Small stage-two scenes for the Python checks: run : stage-one test scene it starts from.
+TEST2_RUNS := ddl32:t32 conv_h06:t32 conv_h12:t32
 
 # stage-two run : stage-one artifact it starts from (stages/fig7_s1_<n>.json)
 FIG7_RUNS := fig7_1:n32 fig7_2_n6:n6 fig7_2_n9:n9 fig7_2_n12:n12 fig7_4:n9 fig7_6_n9:n9 fig7_6_n12:n12 fig7_6_n32:n32
@@ -17,6 +19,7 @@ build:
 
 # Stage one for the icosahedral N = 42 ... 362 and the 73-particle sphere, then the figures.
 fig5: build
+	@mkdir -p data/fig5
 	@for s in $(FIG5_SCENES); do \
 	  $(BIN) pfc --scene stages/fig5_$$s.json --out data/fig5/$$s > data/fig5_$$s.log 2>&1 || { cat data/fig5_$$s.log; exit 1; }; \
 	  sed -n 1,3p data/fig5_$$s.log; \
@@ -68,12 +71,17 @@ test-rust:
 
 # Small stage-one scenes made for testing, then the independent Python checks on their meshes.
 test-verify: build $(VENV)/.installed
-	@mkdir -p data/test/stage1
+	@rm -rf data/test && mkdir -p data/test/stage1
 	@for s in stages/test/*.json; do \
 	  n=$$(basename $$s .json); \
 	  $(BIN) pfc --scene $$s --out data/test/stage1/$$n > data/test/stage1/$$n.log 2>&1 || { cat data/test/stage1/$$n.log; exit 1; }; \
 	done
-	$(PY) -m pytest verify -q --stage1-dir data/test/stage1
+	@mkdir -p data/test/stage2
+	@for pair in $(TEST2_RUNS); do \
+	  run=$${pair%%:*}; s1=$${pair##*:}; \
+	  $(BIN) morph --scene stages/test2/$$run.json --from data/test/stage1/$$s1/defects.json --out data/test/stage2/$$run > data/test/stage2/$$run.log 2>&1 || { cat data/test/stage2/$$run.log; exit 1; }; \
+	done
+	$(PY) -m pytest verify -q --stage1-dir data/test/stage1 --stage2-dir data/test/stage2
 
 verify: $(VENV)/.installed
 	$(PY) verify/report.py data/fig5 $(wildcard data/fig7)

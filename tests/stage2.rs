@@ -262,8 +262,9 @@ fn sphere_with_uniform_stiffness_stays_a_sphere() {
 /// 1442 → 1119; both must also have decreased (the check is not vacuous).
 ///
 /// M_V is kept small because the volume penalty is explicit and acts on every cell of the box:
-/// its step is stable only for τ M_V |Ω| /(γκ) < 2 (here |Ω| = 14³, so M_V < 0.44); at M_V = 10
-/// the energy rises by 9 % at step 2 (see the report of this suite).
+/// its step is stable only for τ M_V |Ω| /(γκ) < 2 (here |Ω| = 14³, so M_V < 0.44). Measured:
+/// M_V = 0.4 decays, M_V = 0.5 rises at every step; at M_V = 10 (V₀ = V(0)) the energy rises by
+/// 9 % at step 2.
 #[test]
 fn shape_energy_decays_with_density_frozen() {
     let r = 5.0;
@@ -423,19 +424,20 @@ fn particles_3d_recover_the_stage_one_particles() {
     );
     assert_eq!(parts.len(), art.summary.n_particles);
     assert!(coord.iter().all(|&c| c == 5), "{coord:?}");
-    // Each 3-D particle lies near one artifact particle (within a grid cell + the layer offset).
+    // Each 3-D particle lies near an artifact particle. Measured: at most 0.30 away (the maximum of
+    // e_κρ is a cell centre moved by a parabola per axis; the artifact's particle is a vertex of
+    // the stage-one mesh, edge 0.7). Bound: one grid cell, h = 0.6.
+    let mut worst = 0.0f64;
     for p in &parts {
         let d = art
             .particles
             .iter()
             .map(|q| norm(std::array::from_fn(|k| p.position[k] - q.position[k])))
             .fold(f64::INFINITY, f64::min);
-        assert!(
-            d < 1.0,
-            "3-D particle {:?} is {d} from the nearest artifact particle",
-            p.position
-        );
+        worst = worst.max(d);
     }
+    println!("particles_3d: largest distance to an artifact particle {worst:.3} (bound 0.6)");
+    assert!(worst < 0.6, "{worst}");
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -714,8 +716,7 @@ fn bad_input_is_a_clear_error_and_overwrites_nothing() {
         let path = dir.join(format!("{name}.json"));
         write_scene(&path, extra);
         let msg = scene::load::<MorphScene>(&path)
-            .err()
-            .expect("must fail")
+            .expect_err("must fail")
             .to_string();
         println!("bad scene {name}: {msg}");
         assert!(
@@ -838,7 +839,7 @@ fn blow_up_is_a_documented_error_with_a_checkpoint() {
     let mid = m.grid.len() / 2;
     m.kappa_n[mid] = f64::NAN;
     let phi0 = m.state.phi.clone();
-    let e = m.step().err().expect("must fail");
+    let e = m.step().expect_err("must fail");
     println!("NaN kappa_N: {e}");
     assert!(
         matches!(
@@ -853,15 +854,4 @@ fn blow_up_is_a_documented_error_with_a_checkpoint() {
     );
     assert_eq!(m.state.step, 0);
     assert_eq!(m.state.phi, phi0);
-}
-#[test]
-fn zz_explore_mv() {
-    for m_v in [0.2, 0.3, 0.4, 0.5, 0.7, 1.0] {
-        let mut m = sphere(5.0, 0.5, params(15.0, m_v, 0.001, false), |_| 1.0);
-        m.v0 *= 0.99;
-        let mut e = vec![shape_energy(&m.energies().unwrap())];
-        for _ in 0..10 { m.step().unwrap(); e.push(shape_energy(&m.energies().unwrap())); }
-        let rises = e.windows(2).filter(|w| w[1] > w[0] * (1.0 + 1e-9)).count();
-        println!("EXPLORE m_v {m_v}: rises {rises}, e {:.4} -> {:.4}, box {}", e[0], e[10], m.grid.n[0] as f64 * m.grid.h);
-    }
 }
