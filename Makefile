@@ -88,6 +88,7 @@ verify: $(VENV)/.installed
 
 bench: build
 	$(CARGO) bench --bench stage1
+	$(CARGO) bench --bench stage2
 
 lint:
 	$(CARGO) fmt --check

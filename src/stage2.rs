@@ -341,14 +341,32 @@ pub fn particles_3d(m: &Morph) -> Result<Vec<Particle3>, MorphError> {
                 let r = s.rho[c];
                 let lk = div[c] / band[c];
                 let f = 0.5 * (1.0 - m.p.epsilon) * r * r + 0.25 * r.powi(4);
-                found.push(Particle3 {
-                    position: x,
-                    coordination: 0,
-                    g: f - grad2[c] - 0.5 * lk * lk,
-                });
+                found.push((
+                    Particle3 {
+                        position: x,
+                        coordination: 0,
+                        g: f - grad2[c] - 0.5 * lk * lk,
+                    },
+                    rt[c],
+                ));
             }
         }
     }
+    // Maxima closer than half the lattice spacing are one particle (the layer is several cells
+    // thick, so a particle can show two maxima); keep the higher ρ̃. Without this, VBS sees two
+    // nearly coincident interpolation points and its weights explode.
+    found.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let min_sep = 0.5 * crate::pfc::lattice_spacing();
+    let mut kept: Vec<(Particle3, f64)> = Vec::new();
+    for f in found {
+        if kept
+            .iter()
+            .all(|k| norm(sub(k.0.position, f.0.position)) >= min_sep)
+        {
+            kept.push(f);
+        }
+    }
+    let mut found: Vec<Particle3> = kept.into_iter().map(|k| k.0).collect();
     if found.len() >= 4 {
         let cen = centroid(found.iter().map(|p| p.position));
         let dirs: Vec<[f64; 3]> = found
@@ -743,7 +761,9 @@ pub fn run(
             wall_s: wall,
             iter_sums,
         };
-        write_json(&ckpt_path, &c)
+        write_json(&ckpt_path, &c)?;
+        // The time series up to the checkpoint, so a stopped or failed run can be inspected.
+        write_json(&out_dir.join("timeseries.json"), series)
     };
     let steps_total = (scene.t_end / scene.tau).round() as usize;
     let mut last_stats = StepStats::default();

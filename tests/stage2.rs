@@ -3,7 +3,7 @@
 //! resume, bad input, blow-up).
 //!
 //! Grids are coarse on purpose (κ = 0.6, h = 0.5–0.6: the layer 0.05 < φ < 0.95, 2.5 wide, spans
-//! 4.2–5 cells) so the whole file runs in about a minute on two cores.
+//! 4.2–5 cells) so the whole file runs in about 15 s on two cores (release build).
 
 use capsid::artifact::DefectsArtifact;
 use capsid::diffuse::evolution::{profile, Energies, Morph, MorphParams};
@@ -40,11 +40,14 @@ fn copy_dir(from: &Path, to: &Path) {
 
 /// The stage-one artifact of `stages/test/t12.json` (R = 6.3, h = 0.7, random start, seed 1:
 /// 12 particles, all 5-fold), computed once per test process; returns its `defects.json`.
-/// Tests that tamper with it work on a copy.
+/// Tests that tamper with it work on a copy. Shared by the tests, so no test removes it: it lives
+/// (176 KiB) under cargo's target/tmp, which `cargo clean` clears.
 fn stage_one() -> &'static Path {
     static ART: OnceLock<PathBuf> = OnceLock::new();
     ART.get_or_init(|| {
-        let dir = tmpdir("stage1");
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
+            .join(format!("capsid-s2-{}-stage1", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
         let sc: PfcScene = serde_json::from_value(serde_json::json!({
             "name": "t12", "radius": 6.3, "h": 0.7, "init": Init::Random { amplitude: 0.1 },
             "seed": 1, "t_min": 500, "t_max": 40000
@@ -261,15 +264,15 @@ fn sphere_with_uniform_stiffness_stays_a_sphere() {
 /// from the first step. Measured (10 steps, τ = 0.001): uniform 5.936 → 5.778 (M_V = 0), DDL
 /// 1442 → 1119; both must also have decreased (the check is not vacuous).
 ///
-/// M_V is kept small because the volume penalty is explicit and acts on every cell of the box:
-/// its step is stable only for τ M_V |Ω| /(γκ) < 2 (here |Ω| = 14³, so M_V < 0.44). Measured:
-/// M_V = 0.4 decays, M_V = 0.5 rises at every step; at M_V = 10 (V₀ = V(0)) the energy rises by
+/// M_V = 10 is far above the limit M_V < 0.44 (τ M_V |Ω| /(γκ) < 2, |Ω| = 14³) at which the
+/// former explicit volume penalty went unstable; the penalty is now implicit (rank-one term).
+/// Before that fix: M_V = 0.4 decayed, M_V = 0.5 rose at every step; at M_V = 10 (V₀ = V(0)) the energy rose by
 /// 9 % at step 2.
 #[test]
 fn shape_energy_decays_with_density_frozen() {
     let r = 5.0;
     let ddl = ico_ddl(r, 120.0);
-    for m_v in [0.0, 0.1] {
+    for m_v in [0.0, 0.1, 10.0] {
         for (name, uniform) in [("uniform", true), ("DDL", false)] {
             let p = params(15.0, m_v, 0.001, false);
             let mut m = if uniform {
@@ -293,8 +296,9 @@ fn shape_energy_decays_with_density_frozen() {
 
 /// Same setting as test 2 (M_V = 0.1, τ = 0.001, 3 steps). Measured with the printed signs:
 /// uniform κ_N: the solves converge but the energy goes 5.9358 → 5.9304 → 5.9432 → 5.9668 (rises
-/// from step 2 on, +0.6 % in two steps); DDL κ_N: the φ system is indefinite and GMRES does not
-/// converge at step 1 (relative residual ≈ 2e-3 after 1000 iterations). With the derived signs
+/// from step 2 on, +0.6 % in two steps); DDL κ_N: the φ solve of step 1 does not converge
+/// (relative residual 1.2e-3 after 1000 GMRES(100) iterations; about 50 with the derived
+/// signs: the flipped κ⁻²G''ω term is anti-diffusive where G'' > 0). With the derived signs
 /// both decrease monotonically (uniform 5.9358 → 5.8560, DDL 1442 → 1157).
 #[test]
 fn printed_signs_break_energy_decay() {

@@ -5,7 +5,7 @@
 //!
 //! One time step from (φ_m, ρ_m, μ_m):
 //! 1. φ–ω: with w = ω/κ_N = κΔφ − κ⁻¹G'(φ), G' linearised at φ_m, eliminate w and solve
-//!    γκ/τ φ + Δ(κ_N w(φ)) − b w(φ) = γκ/τ φ_m − M_V (V_m − V₀)   (+ affine parts of w),
+//!    γκ/τ φ + Δ(κ_N w(φ)) − b w(φ) + M_V h³Σφ = γκ/τ φ_m + M_V V₀   (+ affine parts of w),
 //!    b = κ⁻²G''(φ_m) κ_N + M_A (A_m − A₀) − ρ_m μ_m, by right-preconditioned GMRES (Jacobi).
 //!    Writing the coupling terms with w instead of ω/κ_N avoids dividing by κ_N ≈ δκ_N.
 //! 2. ρ–μ–ν on the band B = {e_κ(φ_m) > band_cut · max e_κ}: cells outside carry no unknowns, and
@@ -328,7 +328,6 @@ impl Morph {
         let phi_m = self.state.phi.clone();
         let e_m = self.e_kappa(&phi_m)?;
         let a_m = grid.integrate(&e_m)?;
-        let v_m = grid.integrate(&phi_m)?;
         let ddg: Vec<f64> = phi_m.iter().map(|f| ddg_dw(*f)).collect();
         // Affine part of the linearised w: w(φ) = κΔφ − κ⁻¹G''_m φ + r2.
         let r2: Vec<f64> = phi_m
@@ -348,6 +347,7 @@ impl Morph {
             })
             .collect();
         let c0 = p.gamma * k / tau;
+        let vol_sign = if p.printed_signs { -1.0 } else { 1.0 };
         let kn = &self.kappa_n;
         let lin_w = |x: &[f64]| -> Vec<f64> {
             let mut lap = vec![0.0; n];
@@ -358,26 +358,32 @@ impl Morph {
             let w = lin_w(x);
             let knw: Vec<f64> = w.iter().zip(kn).map(|(a, b)| a * b).collect();
             grid.laplacian(&knw, y).expect("sizes checked");
+            // Implicit volume penalty: the rank-one term M_V h³ Σφ (explicit, it is unstable once
+            // τ M_V |Ω| / (γκ) > 2, |Ω| the whole box).
+            let vol = vol_sign * p.m_v * grid.cell_volume() * x.iter().sum::<f64>();
             for i in 0..n {
-                y[i] += c0 * x[i] - b[i] * w[i];
+                y[i] += c0 * x[i] - b[i] * w[i] + vol;
             }
         });
-        // rhs = c0 φ_m − M_V(V − V0) − Δ(κ_N r2) + b r2
-        let vol_sign = if p.printed_signs { -1.0 } else { 1.0 };
+        // rhs = c0 φ_m + M_V V0 − Δ(κ_N r2) + b r2
         let knr2: Vec<f64> = r2.iter().zip(kn).map(|(a, b)| a * b).collect();
         let mut lap_knr2 = vec![0.0; n];
         grid.laplacian(&knr2, &mut lap_knr2)?;
         let rhs: Vec<f64> = (0..n)
-            .map(|i| {
-                c0 * phi_m[i] - vol_sign * p.m_v * (v_m - self.v0) - lap_knr2[i] + b[i] * r2[i]
-            })
+            .map(|i| c0 * phi_m[i] + vol_sign * p.m_v * self.v0 - lap_knr2[i] + b[i] * r2[i])
             .collect();
         // Preconditioner: the constant-coefficient operator c0 + κ̄κ(λ + 2/κ²)², λ the eigenvalues
         // of −Δ_h, inverted exactly by DCT; κ̄ = mean of κ_N. It is the bulk (G'' = 2) part of the
         // operator, so iteration counts stay flat in h and τ where κ_N is smooth.
         let kbar = kn.iter().sum::<f64>() / n as f64;
         let shift = 2.0 / (k * k);
-        let symbol = move |lam: f64| c0 + kbar * k * (lam + shift) * (lam + shift);
+        // λ = 0 is exactly the constant mode, which alone feels the rank-one volume term.
+        let box_volume = grid.cell_volume() * n as f64;
+        let m_v = p.m_v.max(0.0);
+        let symbol = move |lam: f64| {
+            c0 + kbar * k * (lam + shift) * (lam + shift)
+                + if lam == 0.0 { m_v * box_volume } else { 0.0 }
+        };
         let pre = SpectralPrecond {
             sp: &self.spectral,
             symbol: &symbol,

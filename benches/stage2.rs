@@ -1,0 +1,50 @@
+//! `make bench` (stage two): the Fig 7.1 scene (32 particles, R = 11.5, h = 0.6, τ = 0.001) for
+//! 50 steps: seconds per step, GMRES and CG iterations per step, peak memory, and the projected
+//! time of the full T = 1 run. Absolute times are noisy on shared machines.
+
+use capsid::scene::{self, PfcScene};
+use capsid::stage1::{self, RunOptions};
+use capsid::stage2::{self, MorphScene, Outcome, Stage2Options};
+use std::path::Path;
+
+fn main() {
+    let tmp = std::env::temp_dir().join(format!("capsid-bench2-{}", std::process::id()));
+    let s1: PfcScene = scene::load(Path::new("stages/fig7_s1_n32.json")).expect("stage-one scene");
+    stage1::run(
+        &s1,
+        &tmp.join("s1"),
+        &RunOptions {
+            progress: false,
+            ..Default::default()
+        },
+    )
+    .expect("stage one");
+    let mut sc: MorphScene = scene::load(Path::new("stages/fig7_1.json")).expect("stage-two scene");
+    let steps = 50;
+    sc.t_end = steps as f64 * sc.tau;
+    sc.output_times = vec![0.0, sc.t_end];
+    let opts = Stage2Options {
+        progress: false,
+        ..Default::default()
+    };
+    let t0 = std::time::Instant::now();
+    let out =
+        stage2::run(&sc, &tmp.join("s1/defects.json"), &tmp.join("s2"), &opts).expect("stage two");
+    let wall = t0.elapsed().as_secs_f64();
+    if let Outcome::Finished(s) = out {
+        println!("| scene | cells | steps | s/step | GMRES it/step | CG it/step | peak memory [MiB] | projected T = 1 [min] |");
+        println!("|---|---|---|---|---|---|---|---|");
+        println!(
+            "| fig7_1 (first {steps} steps) | {} | {} | {:.3} | {:.1} | {:.1} | {:.0} | {:.1} |",
+            s.grid_cells.iter().product::<usize>(),
+            s.steps,
+            s.seconds_per_step,
+            s.mean_phi_iterations,
+            s.mean_rho_iterations,
+            s.peak_memory_mb,
+            s.seconds_per_step * 1000.0 / 60.0
+        );
+        println!("(wall {wall:.1} s including set-up)");
+    }
+    let _ = std::fs::remove_dir_all(tmp);
+}
