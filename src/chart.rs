@@ -87,6 +87,9 @@ struct Plan {
     h_coarse: Vec<f64>,
     h_lin: Vec<f64>,
     h_ref: f64,
+    /// Orders are fitted over 2·h_ref ≤ h ≤ h_fit_max and τ ≤ tau_fit_max (asymptotic range).
+    h_fit_max: f64,
+    tau_fit_max: f64,
     tau_h: f64,
     /// Steady τ-series at this h; reference: stabilised at `tau_steady_ref`.
     h_tau: f64,
@@ -118,6 +121,8 @@ impl Plan {
                 h_coarse: vec![],
                 h_lin: vec![1.1],
                 h_ref: 0.4,
+                h_fit_max: f64::INFINITY,
+                tau_fit_max: f64::INFINITY,
                 tau_h: 1.0,
                 h_tau: 1.1,
                 tau_stab: vec![4.0, 2.0, 1.0],
@@ -137,14 +142,16 @@ impl Plan {
                 radii: vec![4.0, 6.0, 8.0, 10.0, 12.0],
                 seeds: vec![1],
                 h_neighbours: 0.8,
-                betas: (-10..=1).map(|k| 10f64.powf(k as f64 / 2.0)).collect(),
+                betas: with_paper_betas((-10..=1).map(|k| 10f64.powf(k as f64 / 2.0)).collect()),
             }
         } else {
             Plan {
                 h_stab: vec![1.1, 0.9, 0.75, 0.6, 0.45, 0.3, 0.2],
                 h_coarse: vec![1.5, 1.2],
                 h_lin: vec![1.1, 1.0, 0.9],
-                h_ref: 0.12,
+                h_ref: 0.08,
+                h_fit_max: 0.6,
+                tau_fit_max: 0.5,
                 tau_h: 1.0,
                 h_tau: 0.9,
                 tau_stab: vec![8.0, 4.0, 2.0, 1.0, 0.5, 0.25],
@@ -165,10 +172,17 @@ impl Plan {
                 radii: (0..=16).map(|k| 4.0 + 0.5 * k as f64).collect(),
                 seeds: vec![1, 2, 3],
                 h_neighbours: 0.8,
-                betas: (-20..=2).map(|k| 10f64.powf(k as f64 / 4.0)).collect(),
+                betas: with_paper_betas((-20..=2).map(|k| 10f64.powf(k as f64 / 4.0)).collect()),
             }
         }
     }
+}
+
+/// The β of the paper's Figs 7.4 and 7.6 (0.06, 0.03) added to a grid, sorted.
+fn with_paper_betas(mut b: Vec<f64>) -> Vec<f64> {
+    b.extend([0.03, 0.06]);
+    b.sort_by(f64::total_cmp);
+    b
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -512,6 +526,9 @@ pub struct NeighbourPoint {
     pub defect_mismatch_fraction: f64,
     pub delaunay_charge: i64,
     pub euclid_charge: i64,
+    /// Mean nearest-neighbour distance over a: the rule counts second neighbours once their
+    /// distance (√3 times this on a flat lattice) falls below 1.5a, i.e. below ≈ 0.87a.
+    pub nn_distance_over_a: f64,
 }
 
 fn neighbour_point(radius: f64, seed: u64, art: &DefectsArtifact) -> NeighbourPoint {
@@ -537,7 +554,29 @@ fn neighbour_point(radius: f64, seed: u64, art: &DefectsArtifact) -> NeighbourPo
         defect_mismatch_fraction: ddiff as f64 / n,
         delaunay_charge: p.iter().map(|q| 6 - q.coordination as i64).sum(),
         euclid_charge: p.iter().map(|q| 6 - q.coordination_euclid as i64).sum(),
+        nn_distance_over_a: mean_nn_distance(&p.iter().map(|q| q.position).collect::<Vec<_>>())
+            / lattice_spacing(),
     }
+}
+
+/// Mean over the points of the distance to the nearest other point (NaN for fewer than two).
+fn mean_nn_distance(points: &[[f64; 3]]) -> f64 {
+    if points.len() < 2 {
+        return f64::NAN;
+    }
+    let sum: f64 = points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            points
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| *j != i)
+                .map(|(_, q)| norm(crate::mesh::sub(*p, *q)))
+                .fold(f64::INFINITY, f64::min)
+        })
+        .sum();
+    sum / points.len() as f64
 }
 
 /// Unique edges (i < j) of the convex hull of points on a sphere: the particles' Delaunay edges.
@@ -604,8 +643,10 @@ fn range_of(v: &[f64]) -> f64 {
 }
 
 /// A smooth reference with the structure of the measured g: the hexamer mean plus a Gaussian
-/// dip of the pentamer−hexamer difference and width a at each pentamer,
-/// g_ref(x) = ḡ_h + (ḡ_p − ḡ_h) Σ_k exp(−|x − P_k|² / (2a²)).
+/// dip of the pentamer−hexamer difference and width σ = a/2 at each pentamer,
+/// g_ref(x) = ḡ_h + (ḡ_p − ḡ_h) Σ_k exp(−|x − P_k|² / (2σ²)). (σ = a makes the 12 dips overlap
+/// into a near-constant at N = 42; σ = a/2 leaves a dip of 0.27 of the difference at the
+/// hexamers next to a pentamer, smooth on the particle scale.)
 fn pentamer_reference(art: &DefectsArtifact) -> impl Fn(&[f64; 3]) -> f64 {
     let gp = art.summary.pentamers.mean_g.unwrap_or(0.0);
     let gh = art.summary.hexamers.mean_g.unwrap_or(gp);
@@ -615,12 +656,12 @@ fn pentamer_reference(art: &DefectsArtifact) -> impl Fn(&[f64; 3]) -> f64 {
         .filter(|p| p.coordination == 5)
         .map(|p| p.position)
         .collect();
-    let a2 = lattice_spacing().powi(2);
+    let s2 = (0.5 * lattice_spacing()).powi(2);
     move |x: &[f64; 3]| {
         gh + (gp - gh)
             * pent
                 .iter()
-                .map(|p| (-norm(crate::mesh::sub(*x, *p)).powi(2) / (2.0 * a2)).exp())
+                .map(|p| (-norm(crate::mesh::sub(*x, *p)).powi(2) / (2.0 * s2)).exp())
                 .sum::<f64>()
     }
 }
@@ -917,6 +958,8 @@ struct Summary {
     h_series: Vec<SteadyPoint>,
     h_coarse: Vec<SteadyPoint>,
     tau_series: Vec<SteadyPoint>,
+    /// The steady point at (h_tau, τ = 2) and the same run held to t_min = `drift_t`.
+    drift: Option<(SteadyPoint, SteadyPoint)>,
     transient: Vec<TransientPoint>,
     /// Fitted orders: quantity → scheme → order.
     order_h: BTreeMap<String, BTreeMap<String, Option<f64>>>,
@@ -972,6 +1015,34 @@ pub fn chart(out: &Path, opts: &ChartOptions) -> Result<ChartReport> {
     for &t in &plan.tau_lin {
         tau_series.extend(ctx.steady(Scheme::Linearized, plan.h_tau, t, None)?);
     }
+    // After F is steady the hexamer values still creep: measure how much by holding the run on.
+    let drift_t = if opts.quick { 1000.0 } else { 4000.0 };
+    let drift = match ctx.steady(Scheme::Stabilized, plan.h_tau, 2.0, None)? {
+        Some(early) => {
+            let mut sc = ico42_scene(
+                plan.h_tau,
+                2.0,
+                Scheme::Stabilized,
+                1.0,
+                4,
+                STEADY_TOLERANCE,
+            )?;
+            sc.t_min = drift_t;
+            sc.t_max = 2.0 * drift_t;
+            sc.validate("chart drift scene")?;
+            match steady_run(&sc, &out.join("runs").join("drift"), false) {
+                Ok(late) => Some((early, late)),
+                Err(e) => {
+                    ctx.failures.push(Failure {
+                        what: "drift run".into(),
+                        error: e.to_string(),
+                    });
+                    None
+                }
+            }
+        }
+        None => None,
+    };
     let reference_transient = ctx.transient(
         Scheme::Stabilized,
         plan.h_tau,
@@ -1109,7 +1180,9 @@ pub fn chart(out: &Path, opts: &ChartOptions) -> Result<ChartReport> {
                 Some(r) => h_series
                     .iter()
                     // Points within 2× of the reference carry its error: left out of the fit.
-                    .filter(|p| p.scheme == scheme && p.h_mean >= 2.0 * h_ref_mean)
+                    .filter(|p| {
+                        p.scheme == scheme && p.h_mean >= 2.0 * h_ref_mean && p.h <= plan.h_fit_max
+                    })
                     .map(|p| (p.h_mean, rel_err(p.values[k], r.values[k])))
                     .collect(),
                 None => Vec::new(),
@@ -1123,7 +1196,7 @@ pub fn chart(out: &Path, opts: &ChartOptions) -> Result<ChartReport> {
         let pts: Vec<(f64, f64)> = match &reference_transient {
             Some(r) => transient
                 .iter()
-                .filter(|p| p.scheme == scheme)
+                .filter(|p| p.scheme == scheme && p.tau <= plan.tau_fit_max)
                 .map(|p| (p.tau, rel_err(p.energy_per_area, r.energy_per_area)))
                 .collect(),
             None => Vec::new(),
@@ -1152,6 +1225,7 @@ pub fn chart(out: &Path, opts: &ChartOptions) -> Result<ChartReport> {
         h_series,
         h_coarse,
         tau_series,
+        drift,
         transient,
         order_h,
         order_tau_transient,
@@ -1187,7 +1261,7 @@ pub fn chart(out: &Path, opts: &ChartOptions) -> Result<ChartReport> {
 fn scheme_label(s: Scheme) -> &'static str {
     match s {
         Scheme::Linearized => "linearized (paper)",
-        Scheme::Stabilized => "stabilized (default)",
+        Scheme::Stabilized => "stabilized",
     }
 }
 
@@ -1610,9 +1684,34 @@ fn draw_charts(out: &Path, cmd: &str, s: &Summary, files: &mut Vec<PathBuf>) -> 
                 charge,
             ),
             cmd,
-            data,
+            data.clone(),
             files,
         )?;
+        let pts: Vec<(f64, f64)> = s
+            .neighbours
+            .iter()
+            .map(|p| (p.nn_distance_over_a, p.mismatch_fraction))
+            .collect();
+        let th = 1.5 / 3f64.sqrt();
+        let mut thl = Series::new(
+            "d = 1.5a/√3 (flat lattice: second neighbours counted below)",
+            vec![(th, 0.0), (th, 1.0)],
+            Style::Line,
+        );
+        thl.color = Some("#7f7f7f".into());
+        let plot = LinePlot {
+            title: "Random starts: Euclidean misclassification against particle spacing".into(),
+            x_label: "mean nearest-neighbour distance d / a [dimensionless]".into(),
+            y_label: "fraction of particles whose count differs [dimensionless]".into(),
+            series: vec![
+                Series::new("runs (R = 4 … 12, all seeds)", pts, Style::Markers),
+                thl,
+            ],
+            width: 760.0,
+            height: 480.0,
+            ..LinePlot::default()
+        };
+        write_chart(out, "neighbours_vs_spacing", &plot, cmd, data, files)?;
     }
 
     // 3b. VBS.
@@ -1651,7 +1750,7 @@ fn draw_charts(out: &Path, cmd: &str, s: &Summary, files: &mut Vec<PathBuf>) -> 
             series.push(lim);
         }
         let data = json!({"source": s.vbs_source, "points": s.vbs,
-            "smooth_reference": "g_ref(x) = mean_hex(g) + (mean_pent(g) - mean_hex(g)) * sum_k exp(-|x - P_k|^2 / (2 a^2)), P_k the pentamers",
+            "smooth_reference": "g_ref(x) = mean_hex(g) + (mean_pent(g) - mean_hex(g)) * sum_k exp(-|x - P_k|^2 / (2 sigma^2)), sigma = a/2, P_k the pentamers",
             "midpoints": "midpoints of the Delaunay (convex hull) edges of the particles, projected onto the sphere"});
         write_chart(
             out,
@@ -1798,9 +1897,14 @@ fn readme_text(s: &Summary) -> String {
         };
         let _ = writeln!(
             t,
-            "\nAt h = {} (the Fig 5 scenes use h = 0.9) the relative errors are: F per area {}, \
+            "\nAt h = {}{} the relative errors are: F per area {}, \
              e pentamer {}, e hexamer {}, g pentamer {}, g hexamer {}.",
             plan.h_tau,
+            if plan.h_tau == 0.9 {
+                " (the h of the Fig 5 scenes)"
+            } else {
+                ""
+            },
             fe(worst(0, plan.h_tau)),
             fe(worst(1, plan.h_tau)),
             fe(worst(2, plan.h_tau)),
@@ -1832,6 +1936,24 @@ fn readme_text(s: &Summary) -> String {
         f3(s.order_tau_transient["stabilized"]),
         f3(s.order_tau_transient["linearized"])
     );
+    if let Some((a, b)) = &s.drift {
+        let ch: Vec<String> = QUANTITIES
+            .iter()
+            .zip(a.values.iter().zip(&b.values))
+            .map(|(q, (x, y))| format!("{q} {:.1e}", rel_err(*y, *x)))
+            .collect();
+        let _ = writeln!(
+            t,
+            "After F is steady the particle values still creep (a slow mode of almost no energy): \
+             holding the h = {}, τ = 2 run from t = {} to t = {} changes F by {:.1e} but {}; this \
+             bounds how well the steady e and g are defined.\n",
+            plan.h_tau,
+            a.simulated_time,
+            b.simulated_time,
+            rel_err(b.energy, a.energy),
+            ch[1..].join(", ")
+        );
+    }
     // Transient error constants at τ = 1.
     if let Some(r) = &s.reference_transient {
         let at = |sch: Scheme, tau: f64| {
@@ -1847,6 +1969,41 @@ fn readme_text(s: &Summary) -> String {
                  (linearised, {:.2} s): the stabilisation term S(ρ − ρ_m) costs accuracy in the \
                  transient, the LU costs time.\n",
                 a.0, a.1, b.0, b.1
+            );
+        }
+        // Equal transient accuracy: the cheapest stabilised run at least as accurate as each
+        // linearised one.
+        let err = |p: &TransientPoint| rel_err(p.energy_per_area, r.energy_per_area);
+        let lines: Vec<String> = s
+            .transient
+            .iter()
+            .filter(|p| p.scheme == Scheme::Linearized)
+            .filter_map(|l| {
+                s.transient
+                    .iter()
+                    .filter(|p| p.scheme == Scheme::Stabilized && err(p) <= err(l))
+                    .min_by(|a, b| a.wall_time_s.total_cmp(&b.wall_time_s))
+                    .map(|st| {
+                        format!(
+                            "linearised τ = {} ({:.1e}, {:.2} s) vs stabilised τ = {} ({:.1e}, \
+                             {:.2} s): {:.0}×",
+                            l.tau,
+                            err(l),
+                            l.wall_time_s,
+                            st.tau,
+                            err(st),
+                            st.wall_time_s,
+                            l.wall_time_s / st.wall_time_s.max(1e-9)
+                        )
+                    })
+            })
+            .collect();
+        if !lines.is_empty() {
+            let _ = writeln!(
+                t,
+                "At equal transient accuracy (`transient_error_vs_wall.svg`), the cheapest \
+                 stabilised run at least as accurate: {}.\n",
+                lines.join("; ")
             );
         }
     }
@@ -1928,6 +2085,7 @@ fn readme_text(s: &Summary) -> String {
                 )
             });
         let s_txt = match r.scheme {
+            Scheme::Stabilized if r.stabilization == 1.0 => "1 (default)".to_string(),
             Scheme::Stabilized => format!("{}", r.stabilization),
             Scheme::Linearized => "-".into(),
         };
@@ -1963,9 +2121,9 @@ fn readme_text(s: &Summary) -> String {
     );
     let _ = writeln!(
         t,
-        "| R | N | count differs | defect status differs | Σ(6 − n) Euclidean |"
+        "| R | N | count differs | defect status differs | Σ(6 − n) Euclidean | d/a |"
     );
-    let _ = writeln!(t, "|---|---|---|---|---|");
+    let _ = writeln!(t, "|---|---|---|---|---|---|");
     for &r in &plan.radii {
         let v: Vec<&NeighbourPoint> = s.neighbours.iter().filter(|p| p.radius == r).collect();
         if v.is_empty() {
@@ -1977,42 +2135,88 @@ fn readme_text(s: &Summary) -> String {
         };
         let _ = writeln!(
             t,
-            "| {r} | {} | {} | {} | {} |",
+            "| {r} | {} | {} | {} | {} | {} |",
             join(&|p| p.n_particles.to_string()),
             join(&|p| format!("{:.2}", p.mismatch_fraction)),
             join(&|p| format!("{:.2}", p.defect_mismatch_fraction)),
-            join(&|p| p.euclid_charge.to_string())
+            join(&|p| p.euclid_charge.to_string()),
+            join(&|p| format!("{:.3}", p.nn_distance_over_a))
         );
     }
-    let all_ok_above = plan
+    let bad: Vec<&NeighbourPoint> = s
+        .neighbours
+        .iter()
+        .filter(|p| p.mismatch_fraction > 0.0)
+        .collect();
+    let good: Vec<&NeighbourPoint> = s
+        .neighbours
+        .iter()
+        .filter(|p| p.mismatch_fraction == 0.0)
+        .collect();
+    let exact_r: Vec<f64> = plan
         .radii
         .iter()
-        .rev()
+        .copied()
+        .filter(|&r| {
+            let v: Vec<&&NeighbourPoint> = good.iter().filter(|p| p.radius == r).collect();
+            !v.is_empty() && v.len() == s.neighbours.iter().filter(|p| p.radius == r).count()
+        })
+        .collect();
+    let undetected = bad.iter().filter(|p| p.euclid_charge == 12).count();
+    let all_bad_up_to = plan
+        .radii
+        .iter()
         .take_while(|&&r| {
             let v: Vec<&NeighbourPoint> = s.neighbours.iter().filter(|p| p.radius == r).collect();
-            !v.is_empty() && v.iter().all(|p| p.mismatch_fraction == 0.0)
+            !v.is_empty() && v.iter().all(|p| p.mismatch_fraction == 1.0)
         })
         .last()
         .copied();
-    let charge_ok = s
-        .neighbours
+    let max_r_bad = bad.iter().map(|p| p.radius).fold(f64::NAN, f64::max);
+    let d_bad = bad
         .iter()
-        .filter(|p| p.euclid_charge == 12)
-        .count();
+        .map(|p| p.nn_distance_over_a)
+        .fold(f64::NAN, f64::max);
+    let d_good = good
+        .iter()
+        .map(|p| p.nn_distance_over_a)
+        .fold(f64::NAN, f64::min);
     let _ = writeln!(
         t,
-        "\n{} Σ(6 − n) = 12 holds for the Euclidean counts in {} of {} runs.{}\n",
-        match all_ok_above {
-            Some(r) => format!(
-                "The Euclidean rule agrees with Delaunay for every particle at R ≥ {r} and \
-                 misclassifies below."
-            ),
-            None => "The Euclidean rule misclassifies some particles at every R measured; it is \
-                     exact nowhere in this range."
-                .to_string(),
-        },
-        charge_ok,
+        "\nThe Euclidean rule misclassifies particles in {} of {} runs, up to the largest R \
+         measured ({}); it is exact for every seed only at R = {}. Misclassification is not \
+         monotone in R: it follows the packing. With mean nearest-neighbour distance d, second \
+         neighbours (at ≈ √3 d) are counted once √3 d < 1.5a, i.e. d < 0.87a; the largest d of a \
+         misclassifying run is {:.3}a, the smallest d of an exact run {:.3}a \
+         (`neighbours_vs_spacing.svg`). {}Σ(6 − n) = 12 holds for the Euclidean counts in {} of {} runs, and in {} of the {} \
+         misclassifying runs, so the Euler check flags {}.{}\n",
+        bad.len(),
         s.neighbours.len(),
+        if max_r_bad.is_finite() {
+            format!("R = {max_r_bad}")
+        } else {
+            "-".into()
+        },
+        if exact_r.is_empty() {
+            "none".to_string()
+        } else {
+            fmt_list(&exact_r)
+        },
+        d_bad,
+        d_good,
+        match all_bad_up_to {
+            Some(r) => format!("Up to R = {r} every particle of every run is misclassified. "),
+            None => String::new(),
+        },
+        good.iter().filter(|p| p.euclid_charge == 12).count() + undetected,
+        s.neighbours.len(),
+        undetected,
+        bad.len(),
+        if undetected == 0 {
+            "every misclassifying run here"
+        } else {
+            "only some of them"
+        },
         if s.neighbour_failures.is_empty() {
             String::new()
         } else {
@@ -2044,7 +2248,7 @@ fn readme_text(s: &Summary) -> String {
         "**VBS interpolation** (`vbs_condition.svg`, `vbs_error.svg`): the {} particles of the \
          stabilised h = {} run, β = {:.0e} … {:.1}. Errors are max-norm, relative to the range \
          of the values: for a smooth reference with the structure of the measured g, \
-         g_ref(x) = ḡ_hex + (ḡ_pent − ḡ_hex) Σ_k exp(−|x − P_k|²/2a²) over the pentamers P_k, \
+         g_ref(x) = ḡ_hex + (ḡ_pent − ḡ_hex) Σ_k exp(−|x − P_k|²/2σ²), σ = a/2, over the pentamers P_k, \
          sampled at the particles and compared at the Delaunay edge midpoints and leave-one-out; \
          and leave-one-out for the measured g itself.\n",
         s.vbs_source
@@ -2087,6 +2291,39 @@ fn readme_text(s: &Summary) -> String {
             .unwrap_or_else(|| "none refused".into()),
         1.0 / lattice_spacing().powi(2)
     );
+    let paper: Vec<String> = s
+        .vbs
+        .iter()
+        .filter(|p| p.beta == 0.03 || p.beta == 0.06)
+        .map(|p| {
+            format!(
+                "β = {} (condition {:.2}, midpoint error {}, LOO of g {})",
+                p.beta,
+                p.condition,
+                fe(p.midpoint_error_smooth),
+                fe(p.loo_error_g)
+            )
+        })
+        .collect();
+    let loo_min = acc
+        .iter()
+        .filter_map(|p| p.loo_error_g)
+        .fold(f64::INFINITY, f64::min);
+    if !paper.is_empty() {
+        let _ = writeln!(
+            t,
+            "The paper's values: {}. The smallest leave-one-out error of the measured g over all \
+             accepted β is {:.2} of its range{}.\n",
+            paper.join("; "),
+            loo_min,
+            if loo_min > 0.5 {
+                ": a pentamer's g cannot be predicted from its hexamer neighbours, so g̃ between \
+                 the particles is a modelling choice, not the approximation of a smooth field"
+            } else {
+                ""
+            }
+        );
+    }
     if !s.failures.is_empty() {
         let _ = writeln!(t, "Runs that failed unexpectedly:\n");
         for f in &s.failures {

@@ -191,7 +191,8 @@ impl PfcScene {
     }
 }
 
-fn positive(file: &str, field: &str, v: f64) -> Result<(), SceneError> {
+/// `field` must be finite and > 0.
+pub fn positive(file: &str, field: &str, v: f64) -> Result<(), SceneError> {
     if v.is_finite() && v > 0.0 {
         Ok(())
     } else {

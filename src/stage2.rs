@@ -21,7 +21,7 @@ use crate::diffuse::isosurface::{extract_isosurface, SurfaceMesh};
 use crate::io::{sha256_file, vtu_string, write_atomic, write_json, TriMeshData};
 use crate::mesh::{norm, normalize, sub};
 use crate::particles::coordination_delaunay;
-use crate::scene::{SceneError, Validate};
+use crate::scene::{positive as pos, SceneError, Validate};
 use crate::stiffness::{Ddl, Vbs};
 use serde::{Deserialize, Serialize};
 use std::io::IsTerminal;
@@ -137,18 +137,6 @@ pub struct MorphScene {
     /// Particle count the scene is meant for (checked against the artifact when given).
     #[serde(default)]
     pub particles: Option<usize>,
-}
-
-fn pos(file: &str, field: &str, v: f64) -> Result<(), SceneError> {
-    if v.is_finite() && v > 0.0 {
-        Ok(())
-    } else {
-        Err(SceneError::field(
-            file,
-            field,
-            format!("must be > 0 (got {v})"),
-        ))
-    }
 }
 
 impl Validate for MorphScene {

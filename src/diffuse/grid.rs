@@ -503,19 +503,7 @@ mod tests {
     use super::*;
     use std::f64::consts::PI;
 
-    struct SplitMix64(u64);
-    impl SplitMix64 {
-        fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        }
-        fn range(&mut self, a: f64, b: f64) -> f64 {
-            a + (b - a) * ((self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64))
-        }
-    }
+    use crate::rng::SplitMix64;
 
     /// Box [0, 2] × [−0.5, 1] × [0.25, 1.25]: unequal lengths and cell counts, non-zero origin.
     const LO: [f64; 3] = [0.0, -0.5, 0.25];
@@ -644,7 +632,7 @@ mod tests {
     #[test]
     fn diagonal_matches_the_operator() {
         let g = Grid::new([5, 4, 3], 0.3, [0.0; 3]).unwrap();
-        let mut rng = SplitMix64(5);
+        let mut rng = SplitMix64::new(5);
         let a: Vec<f64> = (0..g.len()).map(|_| rng.range(0.1, 3.0)).collect();
         let mut diag = vec![0.0; g.len()];
         g.div_a_grad_diagonal(FaceMean::Harmonic, &a, &mut diag)
@@ -660,7 +648,7 @@ mod tests {
     }
 
     fn random_fields(g: &Grid, seed: u64) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
-        let mut rng = SplitMix64(seed);
+        let mut rng = SplitMix64::new(seed);
         // Coefficients over five decades, like e_κ + ξ across an interface.
         let a = (0..g.len())
             .map(|_| 10f64.powf(rng.range(-5.0, 1.0)))

@@ -570,19 +570,7 @@ mod tests {
     use super::*;
     use std::f64::consts::PI;
 
-    struct SplitMix64(u64);
-    impl SplitMix64 {
-        fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        }
-        fn range(&mut self, a: f64, b: f64) -> f64 {
-            a + (b - a) * ((self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64))
-        }
-    }
+    use crate::rng::SplitMix64;
 
     fn tanh_profile(dist: f64, w: f64) -> f64 {
         0.5 * (1.0 + (dist / w).tanh())
@@ -620,7 +608,7 @@ mod tests {
     fn case_table_orients_normals_toward_decreasing_phi() {
         let tets = freudenthal_tets();
         let table = case_table();
-        let mut rng = SplitMix64(42);
+        let mut rng = SplitMix64::new(42);
         let mut checked = [0usize; 16];
         for _ in 0..4000 {
             let vals: [f64; 8] = std::array::from_fn(|_| rng.range(-1.0, 1.0));

@@ -671,26 +671,7 @@ pub fn bicgstab<A: LinearOperator + ?Sized, P: Preconditioner + ?Sized>(
 mod tests {
     use super::*;
 
-    /// SplitMix64, enough for seeded test matrices.
-    struct SplitMix64(u64);
-    impl SplitMix64 {
-        fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        }
-        fn uniform(&mut self) -> f64 {
-            (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
-        }
-        fn range(&mut self, a: f64, b: f64) -> f64 {
-            a + (b - a) * self.uniform()
-        }
-        fn below(&mut self, n: usize) -> usize {
-            (self.next_u64() % n as u64) as usize
-        }
-    }
+    use crate::rng::SplitMix64;
 
     /// Compressed sparse rows, the test operator.
     struct Csr {
@@ -728,7 +709,7 @@ mod tests {
     /// Nonsymmetric, strictly row-diagonally dominant, `nnz_row` random off-diagonals per row,
     /// rows scaled by a log-uniform factor in [1, row_scale] (so that Jacobi matters).
     fn random_dd(n: usize, nnz_row: usize, row_scale: f64, seed: u64) -> Csr {
-        let mut rng = SplitMix64(seed);
+        let mut rng = SplitMix64::new(seed);
         let (mut ptr, mut col, mut val) = (vec![0], Vec::new(), Vec::new());
         for i in 0..n {
             let scale = row_scale.powf(rng.uniform());
@@ -795,7 +776,7 @@ mod tests {
             for seed in 1..=4u64 {
                 for &(n, scale) in &[(60usize, 1.0), (500, 1e3)] {
                     let a = random_dd(n, 7, scale, seed);
-                    let mut rng = SplitMix64(seed ^ 0xABCD);
+                    let mut rng = SplitMix64::new(seed ^ 0xABCD);
                     let x_true: Vec<f64> = (0..n).map(|_| rng.range(-1.0, 1.0)).collect();
                     let mut b = vec![0.0; n];
                     a.apply(&x_true, &mut b);
