@@ -101,8 +101,8 @@ struct Plan {
     tau_tr_stab: Vec<f64>,
     tau_tr_lin: Vec<f64>,
     tau_tr_ref: f64,
-    /// (scheme, S, h values) of the stability map.
-    stability: Vec<(Scheme, f64, Vec<f64>)>,
+    /// Rows of the stability map.
+    stability: Vec<StabilityConfig>,
     tau_search: (f64, f64),
     tau_ratio: f64,
     /// Random starts for the neighbour-count study.
@@ -110,6 +110,25 @@ struct Plan {
     seeds: Vec<u64>,
     h_neighbours: f64,
     betas: Vec<f64>,
+}
+
+/// One curve of the stability map.
+#[derive(Clone, Debug, Serialize)]
+struct StabilityConfig {
+    scheme: Scheme,
+    stabilization: f64,
+    /// `None`: the icosahedral N = 42 start; `Some(seed)`: a random start at the same R.
+    random_seed: Option<u64>,
+    h: Vec<f64>,
+}
+
+fn cfg(scheme: Scheme, stabilization: f64, random_seed: Option<u64>, h: &[f64]) -> StabilityConfig {
+    StabilityConfig {
+        scheme,
+        stabilization,
+        random_seed,
+        h: h.to_vec(),
+    }
 }
 
 impl Plan {
@@ -133,9 +152,10 @@ impl Plan {
                 tau_tr_lin: vec![2.0, 1.0],
                 tau_tr_ref: pow2(-5),
                 stability: vec![
-                    (Scheme::Linearized, 1.0, vec![1.1]),
-                    (Scheme::Stabilized, 1.0, vec![1.1]),
-                    (Scheme::Stabilized, 0.4, vec![1.1]),
+                    cfg(Scheme::Linearized, 1.0, None, &[1.1]),
+                    cfg(Scheme::Stabilized, 1.0, None, &[1.1]),
+                    cfg(Scheme::Stabilized, 0.4, None, &[1.1]),
+                    cfg(Scheme::Stabilized, 1.0, Some(1), &[1.1]),
                 ],
                 tau_search: (0.25, 1e4),
                 tau_ratio: 1.3,
@@ -162,10 +182,11 @@ impl Plan {
                 tau_tr_lin: (-3..=1).rev().map(pow2).collect(),
                 tau_tr_ref: pow2(-9),
                 stability: vec![
-                    (Scheme::Linearized, 1.0, vec![1.1, 1.0, 0.9]),
-                    (Scheme::Stabilized, 1.0, vec![1.1, 0.9, 0.6, 0.45, 0.3]),
-                    (Scheme::Stabilized, 0.7, vec![1.1, 0.9, 0.6, 0.45, 0.3]),
-                    (Scheme::Stabilized, 0.4, vec![1.1, 0.9, 0.6, 0.45, 0.3]),
+                    cfg(Scheme::Linearized, 1.0, None, &[1.1, 1.0, 0.9]),
+                    cfg(Scheme::Stabilized, 1.0, None, &[1.1, 0.9, 0.6, 0.45, 0.3]),
+                    cfg(Scheme::Stabilized, 0.7, None, &[1.1, 0.9, 0.6, 0.45, 0.3]),
+                    cfg(Scheme::Stabilized, 0.4, None, &[1.1, 0.9, 0.6, 0.45, 0.3]),
+                    cfg(Scheme::Stabilized, 1.0, Some(1), &[1.1, 0.9, 0.6]),
                 ],
                 tau_search: (0.25, 1e4),
                 tau_ratio: 1.05,
@@ -227,6 +248,32 @@ pub fn ico42_scene(
     }))
 }
 
+/// A probe scene of the stability map: the icosahedral start, or a random one (amplitude 0.1)
+/// at the same R; the energy is checked every step.
+fn stability_scene(
+    h: f64,
+    tau: f64,
+    scheme: Scheme,
+    stabilization: f64,
+    random_seed: Option<u64>,
+) -> Result<PfcScene> {
+    match random_seed {
+        None => ico42_scene(h, tau, scheme, stabilization, 1, 1e-7),
+        Some(seed) => make_scene(json!({
+            "name": format!("chart_random42_{}_h{h}_tau{tau}", scheme_name(scheme)),
+            "particles": 42,
+            "h": h,
+            "init": {"kind": "random", "amplitude": 0.1},
+            "seed": seed,
+            "tau": tau,
+            "scheme": scheme_name(scheme),
+            "stabilization": stabilization,
+            "check_interval": 1,
+            "t_max": 5000.0,
+        })),
+    }
+}
+
 fn quiet() -> RunOptions {
     RunOptions {
         progress: false,
@@ -258,6 +305,9 @@ pub struct SteadyPoint {
     pub area: f64,
     /// [`QUANTITIES`]: F / area, mean e and g over pentamers and over hexamers.
     pub values: [f64; 5],
+    /// (t, F) at the first check with t ≥ 100 (when most runs are already steady), to show a
+    /// late drift.
+    pub energy_t100: Option<(f64, f64)>,
 }
 
 /// Measure a stage-one artifact.
@@ -289,6 +339,12 @@ fn steady_point(scene: &PfcScene, art: &DefectsArtifact) -> SteadyPoint {
             v(s.pentamers.mean_g),
             v(s.hexamers.mean_g),
         ],
+        energy_t100: art
+            .run
+            .energy_history
+            .iter()
+            .find(|(t, _)| *t >= 100.0)
+            .copied(),
     }
 }
 
@@ -500,6 +556,8 @@ pub fn probe(scene: &PfcScene, dir: &Path) -> Probe {
 pub struct StabilityRow {
     pub scheme: Scheme,
     pub stabilization: f64,
+    /// `icosahedral` or `random seed <k>`.
+    pub start: String,
     pub h: f64,
     pub h_mean: f64,
     pub limit: StabilityLimit,
@@ -787,6 +845,15 @@ fn guide(pts: &[(f64, f64)], p: f64, label: &str) -> Option<Series> {
     Some(s)
 }
 
+/// "first…last" of a list (or its only element).
+fn span(v: &[f64]) -> String {
+    match (v.first(), v.last()) {
+        (Some(a), Some(b)) if v.len() > 1 => format!("{a}…{b}"),
+        (Some(a), _) => format!("{a}"),
+        _ => "-".into(),
+    }
+}
+
 fn fmt_list(v: &[f64]) -> String {
     v.iter()
         .map(|x| format!("{x}"))
@@ -844,8 +911,8 @@ fn log_plot(title: &str, x_label: &str, y_label: &str, series: Vec<Series>) -> L
         series,
         log_x: true,
         log_y: true,
-        width: 760.0,
-        height: 480.0,
+        width: 860.0,
+        height: 500.0,
         ..LinePlot::default()
     }
 }
@@ -1059,16 +1126,26 @@ pub fn chart(out: &Path, opts: &ChartOptions) -> Result<ChartReport> {
 
     // ---- 2. stability map -----------------------------------------------------------------
     let mut stability = Vec::new();
-    for (scheme, s, hs) in &plan.stability {
-        for &h in hs {
+    for c in &plan.stability {
+        let (scheme, s) = (&c.scheme, &c.stabilization);
+        let start_name = match c.random_seed {
+            None => "icosahedral".to_string(),
+            Some(k) => format!("random seed {k}"),
+        };
+        for &h in &c.h {
             let mut probes = Vec::new();
-            let tag = format!("{}_S{s}_h{h}", scheme_name(*scheme));
+            let tag = format!(
+                "{}_S{s}_h{h}{}",
+                scheme_name(*scheme),
+                c.random_seed
+                    .map_or(String::new(), |k| format!("_random{k}"))
+            );
             let mut err = None;
             let (limit, _) = largest_stable(
                 plan.tau_search.0,
                 plan.tau_search.1,
                 plan.tau_ratio,
-                |tau| match ico42_scene(h, tau, *scheme, *s, 1, 1e-7) {
+                |tau| match stability_scene(h, tau, *scheme, *s, c.random_seed) {
                     Ok(sc) => {
                         let p = probe(
                             &sc,
@@ -1097,6 +1174,7 @@ pub fn chart(out: &Path, opts: &ChartOptions) -> Result<ChartReport> {
             stability.push(StabilityRow {
                 scheme: *scheme,
                 stabilization: *s,
+                start: start_name.clone(),
                 h,
                 h_mean: SphereMesh::with_edge_length(r, h).edge_stats().mean,
                 limit,
@@ -1287,11 +1365,10 @@ fn draw_charts(out: &Path, cmd: &str, s: &Summary, files: &mut Vec<PathBuf>) -> 
                     .collect();
                 series.push(Series::new(
                     format!(
-                        "{}: h = {} (τ = {}), vs h = {}",
+                        "{}: h = {}, τ = {}",
                         scheme_name(sch),
-                        fmt_list(&hs),
-                        plan.tau_h,
-                        plan.h_ref
+                        span(&hs),
+                        plan.tau_h
                     ),
                     pts,
                     Style::LineMarkers,
@@ -1314,11 +1391,10 @@ fn draw_charts(out: &Path, cmd: &str, s: &Summary, files: &mut Vec<PathBuf>) -> 
                     .collect();
                 series.push(Series::new(
                     format!(
-                        "{}: τ = {} (h = {}), vs τ = {}",
+                        "{}: τ = {}, h = {}",
                         scheme_name(sch),
-                        fmt_list(&ts),
-                        plan.h_tau,
-                        plan.tau_steady_ref
+                        span(&ts),
+                        plan.h_tau
                     ),
                     pts,
                     Style::Markers,
@@ -1326,7 +1402,10 @@ fn draw_charts(out: &Path, cmd: &str, s: &Summary, files: &mut Vec<PathBuf>) -> 
             }
         }
         let plot = log_plot(
-            &format!("Stage one, N = 42 icosahedral: steady {q}, error against wall time"),
+            &format!(
+                "Steady {q} (N = 42) vs wall time; references h = {}, τ = {}",
+                plan.h_ref, plan.tau_steady_ref
+            ),
             "wall time to steady state [s]",
             &format!("relative error of {q} [dimensionless]"),
             series,
@@ -1362,7 +1441,11 @@ fn draw_charts(out: &Path, cmd: &str, s: &Summary, files: &mut Vec<PathBuf>) -> 
             if k == 0 {
                 first = pts.clone();
             }
-            let ord = s.order_h[*q][scheme_name(Scheme::Stabilized)];
+            let ord = s
+                .order_h
+                .get(*q)
+                .and_then(|m| m.get(scheme_name(Scheme::Stabilized)).copied())
+                .flatten();
             series.push(Series::new(
                 format!(
                     "{q}, stabilized (order {})",
@@ -1432,7 +1515,11 @@ fn draw_charts(out: &Path, cmd: &str, s: &Summary, files: &mut Vec<PathBuf>) -> 
                 if first.is_empty() {
                     first = pts.clone();
                 }
-                let ord = s.order_tau_transient[scheme_name(sch)];
+                let ord = s
+                    .order_tau_transient
+                    .get(scheme_name(sch))
+                    .copied()
+                    .flatten();
                 series.push(Series::new(
                     format!(
                         "{}: F(t = {}) (order {})",
@@ -1533,17 +1620,18 @@ fn draw_charts(out: &Path, cmd: &str, s: &Summary, files: &mut Vec<PathBuf>) -> 
     // 2. stability map.
     {
         let mut series = Vec::new();
-        let mut configs: Vec<(Scheme, f64)> = Vec::new();
+        let mut configs: Vec<(Scheme, f64, String)> = Vec::new();
         for r in &s.stability {
-            if !configs.contains(&(r.scheme, r.stabilization)) {
-                configs.push((r.scheme, r.stabilization));
+            let k = (r.scheme, r.stabilization, r.start.clone());
+            if !configs.contains(&k) {
+                configs.push(k);
             }
         }
-        for (sch, st) in configs {
+        for (sch, st, start) in configs {
             let rows: Vec<&StabilityRow> = s
                 .stability
                 .iter()
-                .filter(|r| r.scheme == sch && r.stabilization == st)
+                .filter(|r| r.scheme == sch && r.stabilization == st && r.start == start)
                 .collect();
             let pts: Vec<(f64, f64)> = rows
                 .iter()
@@ -1553,8 +1641,8 @@ fn draw_charts(out: &Path, cmd: &str, s: &Summary, files: &mut Vec<PathBuf>) -> 
                 .iter()
                 .all(|r| matches!(r.limit, StabilityLimit::AtLeast { .. }));
             let name = match sch {
-                Scheme::Linearized => "linearized".to_string(),
-                Scheme::Stabilized => format!("stabilized, S = {st}"),
+                Scheme::Linearized => format!("linearized, {start}"),
+                Scheme::Stabilized => format!("stabilized, S = {st}, {start}"),
             };
             series.push(Series::new(
                 if capped {
@@ -1580,7 +1668,7 @@ fn draw_charts(out: &Path, cmd: &str, s: &Summary, files: &mut Vec<PathBuf>) -> 
             series.push(cap);
         }
         let mut plot = log_plot(
-            "Stage one, N = 42 icosahedral start: stability map (energy checked every step)",
+            "Stage one, R = 12.34 (N = 42): stability map (energy checked every step)",
             &format!("mean edge length h [{LENGTH_UNIT}]"),
             &format!("largest stable time step τ [{TIME_UNIT}]"),
             series,
@@ -1694,7 +1782,7 @@ fn draw_charts(out: &Path, cmd: &str, s: &Summary, files: &mut Vec<PathBuf>) -> 
             .collect();
         let th = 1.5 / 3f64.sqrt();
         let mut thl = Series::new(
-            "d = 1.5a/√3 (flat lattice: second neighbours counted below)",
+            "d = 1.5a/√3 ≈ 0.87a (flat-lattice threshold)",
             vec![(th, 0.0), (th, 1.0)],
             Style::Line,
         );
@@ -1709,6 +1797,7 @@ fn draw_charts(out: &Path, cmd: &str, s: &Summary, files: &mut Vec<PathBuf>) -> 
             ],
             width: 760.0,
             height: 480.0,
+            legend: crate::plot::LegendPos::TopRight,
             ..LinePlot::default()
         };
         write_chart(out, "neighbours_vs_spacing", &plot, cmd, data, files)?;
@@ -1833,17 +1922,27 @@ fn readme_text(s: &Summary) -> String {
             .unwrap_or("data/chart")
     );
 
+    let _ = writeln!(t, "{}", summary_bullets(s));
     // Orders.
     let _ = writeln!(t, "### Observed orders\n");
     let _ = writeln!(
         t,
         "h-convergence of the steady state at τ = {} against h = {} (stabilised, mean edge {}), \
-         least-squares slope over h ≥ 2 h_ref (`order_h.svg`):\n",
+         least-squares slope of log error against log h over {} (`order_h.svg`; local orders \
+         between neighbouring h):\n",
         plan.tau_h,
         plan.h_ref,
         s.reference_h
             .as_ref()
-            .map_or("-".into(), |r| format!("{:.3}", r.h_mean))
+            .map_or("-".into(), |r| format!("{:.3}", r.h_mean)),
+        if plan.h_fit_max.is_finite() {
+            format!(
+                "2 h_ref ≤ h ≤ {} (coarser meshes are pre-asymptotic)",
+                plan.h_fit_max
+            )
+        } else {
+            "h ≥ 2 h_ref".to_string()
+        }
     );
     let _ = writeln!(
         t,
@@ -1853,7 +1952,7 @@ fn readme_text(s: &Summary) -> String {
     );
     let _ = writeln!(t, "|---|---|---|---|---|");
     for (k, q) in QUANTITIES.iter().enumerate() {
-        let o = &s.order_h[*q];
+        let o = s.order_h.get(*q).cloned().unwrap_or_default();
         let (local, diff) = match &s.reference_h {
             Some(r) => {
                 let pts: Vec<(f64, f64)> = s
@@ -1884,7 +1983,7 @@ fn readme_text(s: &Summary) -> String {
             s.reference_h
                 .as_ref()
                 .map_or("-".into(), |r| format!("{:.6}", r.values[k])),
-            f3(o["stabilized"]),
+            f3(o.get("stabilized").copied().flatten()),
             fe(diff)
         );
     }
@@ -1918,7 +2017,7 @@ fn readme_text(s: &Summary) -> String {
          over τ = {} (stabilised) and {} (linearised) the largest relative deviation from τ = {} is \
          {} for F per area and {} for e/g (the steady-state rule, tolerance {STEADY_TOLERANCE:e}, \
          checks every {CHECK_EVERY} time units). The transient F(t = {}) against τ = {} (stabilised) \
-         shows the time order: {} for the stabilised and {} for the linearised scheme \
+         shows the time order{}: {} for the stabilised and {} for the linearised scheme \
          (`order_tau.svg`, expected 1).\n",
         plan.h_tau,
         fmt_list(&plan.tau_stab),
@@ -1933,8 +2032,13 @@ fn readme_text(s: &Summary) -> String {
             .reduce(f64::max)),
         plan.t_transient,
         plan.tau_tr_ref,
-        f3(s.order_tau_transient["stabilized"]),
-        f3(s.order_tau_transient["linearized"])
+        if plan.tau_fit_max.is_finite() {
+            format!(" (fit over τ ≤ {})", plan.tau_fit_max)
+        } else {
+            String::new()
+        },
+        f3(s.order_tau_transient.get("stabilized").copied().flatten()),
+        f3(s.order_tau_transient.get("linearized").copied().flatten())
     );
     if let Some((a, b)) = &s.drift {
         let ch: Vec<String> = QUANTITIES
@@ -2034,19 +2138,37 @@ fn readme_text(s: &Summary) -> String {
         );
     }
     if !s.h_coarse.is_empty() {
-        let _ = writeln!(t, "Coarse meshes: ");
-        for p in &s.h_coarse {
-            let _ = writeln!(
-                t,
-                "- h = {} ({} vertices): stopped at t = {} ({}), F = {:.4}, N = {};",
-                p.h, p.vertices, p.simulated_time, p.stop_reason, p.energy, p.n_particles
-            );
-        }
+        let items: Vec<String> = s
+            .h_coarse
+            .iter()
+            .map(|p| {
+                format!(
+                    "h = {} ({} vertices) {} at t = {}{}, F = {:.4} at the end{}",
+                    p.h,
+                    p.vertices,
+                    if p.converged {
+                        "meets the steady-state rule only"
+                    } else {
+                        "is still not steady"
+                    },
+                    p.simulated_time,
+                    if p.converged {
+                        String::new()
+                    } else {
+                        format!(" ({})", p.stop_reason)
+                    },
+                    p.energy,
+                    p.energy_t100
+                        .map_or(String::new(), |(t, e)| format!(" (F = {e:.4} at t = {t})"))
+                )
+            })
+            .collect();
         let _ = writeln!(
             t,
-            "at h ≥ 1.2 (≤ 6 vertices per lattice spacing) the icosahedral state is not a steady \
-             state of the discrete problem (it drifts to a distorted, lower-energy state), so these \
-             points are not fitted.\n"
+            "Coarse meshes (`order_h.svg`, not fitted): {}; at h ≤ 1.1 every run is steady by \
+             t ≈ 100. With ≤ 6 mesh points per lattice spacing a the icosahedral state is not a \
+             steady state of the discrete problem: it drifts slowly to a lower-energy state.\n",
+            items.join("; ")
         );
     }
 
@@ -2058,8 +2180,8 @@ fn readme_text(s: &Summary) -> String {
          by bisection in log τ over [{}, {}] to a ratio {}:\n",
         plan.tau_search.0, plan.tau_search.1, plan.tau_ratio
     );
-    let _ = writeln!(t, "| scheme | S | h (mean edge) | largest stable τ | smallest unstable τ | failure at the unstable τ |");
-    let _ = writeln!(t, "|---|---|---|---|---|---|");
+    let _ = writeln!(t, "| scheme | S | start | h (mean edge) | largest stable τ | smallest unstable τ | failure at the unstable τ |");
+    let _ = writeln!(t, "|---|---|---|---|---|---|---|");
     for r in &s.stability {
         let (st, un) = match r.limit {
             StabilityLimit::Bracketed { stable, unstable } => {
@@ -2091,8 +2213,9 @@ fn readme_text(s: &Summary) -> String {
         };
         let _ = writeln!(
             t,
-            "| {} | {s_txt} | {} ({:.3}) | {st} | {un} | {fail} |",
+            "| {} | {s_txt} | {} | {} ({:.3}) | {st} | {un} | {fail} |",
             scheme_label(r.scheme),
+            r.start,
             r.h,
             r.h_mean
         );
@@ -2105,6 +2228,39 @@ fn readme_text(s: &Summary) -> String {
          failed probe). Tests: `chart::tests::stabilized_scheme_with_minimal_stabilization_is_a_clear_error`, \
          `tests/stage1.rs::unstable_time_step_is_a_clear_error_with_checkpoint`.\n"
     );
+
+    // Failure kinds seen over all probes.
+    let mut kinds: BTreeMap<String, (usize, usize, String)> = BTreeMap::new();
+    for p in s
+        .stability
+        .iter()
+        .flat_map(|r| &r.probes)
+        .filter(|p| !p.stable)
+    {
+        let e = kinds
+            .entry(p.kind.clone())
+            .or_insert((0, 0, p.message.clone()));
+        e.0 += 1;
+        e.1 += usize::from(p.checkpoint.is_some());
+    }
+    for (k, (n, ck, msg)) in &kinds {
+        let _ = writeln!(
+            t,
+            "- `{k}`: {n} failed probes, {ck} with `checkpoint.json`; e.g. \"{}\"",
+            msg.chars().take(260).collect::<String>()
+        );
+    }
+    if kinds.contains_key("particles") {
+        let _ = writeln!(
+            t,
+            "\nThe `particles` failures are not instabilities: from a random start a huge τ damps \
+             the density to the uniform state in a few steps, the steady-state rule \
+             (|ΔF|/(|F| Δt) with Δt = τ·check_interval) is met at once, and the particle analysis \
+             then finds no maxima. That error comes after the time loop, where the driver writes no \
+             checkpoint."
+        );
+    }
+    let _ = writeln!(t);
 
     // Neighbours.
     let _ = writeln!(t, "### Where methods fail\n");
@@ -2183,17 +2339,17 @@ fn readme_text(s: &Summary) -> String {
         .fold(f64::NAN, f64::min);
     let _ = writeln!(
         t,
-        "\nThe Euclidean rule misclassifies particles in {} of {} runs, up to the largest R \
-         measured ({}); it is exact for every seed only at R = {}. Misclassification is not \
+        "\nThe Euclidean rule misclassifies particles in {} of {} runs (largest such R: \
+         {}); it is exact for every seed only at R = {}. Misclassification is not \
          monotone in R: it follows the packing. With mean nearest-neighbour distance d, second \
          neighbours (at ≈ √3 d) are counted once √3 d < 1.5a, i.e. d < 0.87a; the largest d of a \
-         misclassifying run is {:.3}a, the smallest d of an exact run {:.3}a \
+         misclassifying run is {:.3}a, the smallest d of an exact run {:.3}a{} \
          (`neighbours_vs_spacing.svg`). {}Σ(6 − n) = 12 holds for the Euclidean counts in {} of {} runs, and in {} of the {} \
          misclassifying runs, so the Euler check flags {}.{}\n",
         bad.len(),
         s.neighbours.len(),
         if max_r_bad.is_finite() {
-            format!("R = {max_r_bad}")
+            format!("{max_r_bad}")
         } else {
             "-".into()
         },
@@ -2204,6 +2360,12 @@ fn readme_text(s: &Summary) -> String {
         },
         d_bad,
         d_good,
+        if d_bad < d_good {
+            ": the mean spacing separates them"
+        } else {
+            ": they overlap, so local crowding (a few particles closer than the mean), not the \
+             mean spacing, decides"
+        },
         match all_bad_up_to {
             Some(r) => format!("Up to R = {r} every particle of every run is misclassified. "),
             None => String::new(),
@@ -2331,6 +2493,136 @@ fn readme_text(s: &Summary) -> String {
         }
     }
     t
+}
+
+/// The short list at the top of the README section.
+fn summary_bullets(s: &Summary) -> String {
+    let mut b = String::new();
+    let fits: Vec<f64> = s
+        .order_h
+        .values()
+        .filter_map(|m| m.get("stabilized").copied().flatten())
+        .collect();
+    let (lo, hi) = fits
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, c), &x| {
+            (a.min(x), c.max(x))
+        });
+    let tau = |k: &str| f3(s.order_tau_transient.get(k).copied().flatten());
+    let _ = writeln!(
+        b,
+        "- **Orders**: ≈ 2 in h for F per area and for e, g at pentamer and hexamer centres \
+         (fitted {lo:.2}–{hi:.2}); ≈ 1 in τ for the transient (stabilised {}, linearised {}); the \
+         steady state does not depend on τ.",
+        tau("stabilized"),
+        tau("linearized")
+    );
+    let find = |sch: Scheme, h: f64| s.h_series.iter().find(|p| p.scheme == sch && p.h == h);
+    if let (Some(a), Some(l)) = (
+        find(Scheme::Stabilized, s.plan.h_tau),
+        find(Scheme::Linearized, s.plan.h_tau),
+    ) {
+        let _ = writeln!(
+            b,
+            "- **Speed**: at h = {} the stabilised scheme reaches the same steady state {:.0}× \
+             faster ({:.2} s against {:.2} s).",
+            s.plan.h_tau,
+            l.wall_time_s / a.wall_time_s.max(1e-9),
+            a.wall_time_s,
+            l.wall_time_s
+        );
+    }
+    let lim = |sch: Scheme, st: f64, start: &str| -> String {
+        let v: Vec<&StabilityRow> = s
+            .stability
+            .iter()
+            .filter(|r| r.scheme == sch && r.stabilization == st && r.start == start)
+            .collect();
+        if v.is_empty() {
+            return "-".into();
+        }
+        if v.iter()
+            .all(|r| matches!(r.limit, StabilityLimit::AtLeast { .. }))
+        {
+            return format!("never unstable up to τ = {}", s.plan.tau_search.1);
+        }
+        let st: Vec<f64> = v.iter().filter_map(|r| r.limit.largest_stable()).collect();
+        let (a, c) = st
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, c), &x| {
+                (a.min(x), c.max(x))
+            });
+        if (c - a).abs() <= 1e-12 * c.abs() {
+            format!("stable up to τ = {a:.2} at every h")
+        } else {
+            format!("stable up to τ = {a:.2}–{c:.2} over h")
+        }
+    };
+    let _ = writeln!(
+        b,
+        "- **Stability** (N = 42 icosahedral start): linearised {}; stabilised S = 1 (default) {}, \
+         S = 0.7 {}, S = 0.4 (the smallest admissible, S ≥ ε) {}. From a random start the \
+         stabilised S = 1 run {} (a false steady state, see below).",
+        lim(Scheme::Linearized, 1.0, "icosahedral"),
+        lim(Scheme::Stabilized, 1.0, "icosahedral"),
+        lim(Scheme::Stabilized, 0.7, "icosahedral"),
+        lim(Scheme::Stabilized, 0.4, "icosahedral"),
+        lim(Scheme::Stabilized, 1.0, "random seed 1")
+    );
+    let bad = s
+        .neighbours
+        .iter()
+        .filter(|p| p.mismatch_fraction > 0.0)
+        .count();
+    let all_bad_up_to = s
+        .plan
+        .radii
+        .iter()
+        .take_while(|&&r| {
+            let v: Vec<&NeighbourPoint> = s.neighbours.iter().filter(|p| p.radius == r).collect();
+            !v.is_empty() && v.iter().all(|p| p.mismatch_fraction == 1.0)
+        })
+        .last()
+        .copied();
+    let undetected = s
+        .neighbours
+        .iter()
+        .filter(|p| p.mismatch_fraction > 0.0 && p.euclid_charge == 12)
+        .count();
+    let _ = writeln!(
+        b,
+        "- **Euclidean 1.5a rule**: misclassifies particles in {bad} of {} random-start runs at \
+         R = {}{}; {}.",
+        s.neighbours.len(),
+        span(&s.plan.radii),
+        all_bad_up_to.map_or(String::new(), |r| format!(", every particle for R ≤ {r}")),
+        if undetected == 0 {
+            "its Σ(6 − n) = 12 fails in every misclassifying run, so the Euler check catches it"
+                .to_string()
+        } else {
+            format!("{undetected} misclassifying runs still give Σ(6 − n) = 12")
+        }
+    );
+    let acc = s
+        .vbs
+        .iter()
+        .filter(|p| p.accepted)
+        .map(|p| p.beta)
+        .fold(f64::INFINITY, f64::min);
+    if acc.is_finite() {
+        let _ = writeln!(
+            b,
+            "- **VBS**: `Vbs::new` refuses β < {acc:.1e} on the 42 particles with \
+             `StiffnessError::IllConditioned` (condition > {VBS_MAX_CONDITION:e}); at β ≳ 0.06 \
+             the Gaussians are too narrow and g̃ sags between the particles."
+        );
+    }
+    let _ = writeln!(
+        b,
+        "\nWall times were measured on the 2-core machine while other jobs shared it; ratios \
+         between schemes are more reliable than absolute seconds."
+    );
+    b
 }
 
 fn fe(x: Option<f64>) -> String {

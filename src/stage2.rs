@@ -1,8 +1,9 @@
 //! Stage two driver: defects artifact → diffuse initial state → coupled evolution → isosurfaces,
 //! time series, summary, with checkpoints and `--resume`.
 //!
-//! - Shape: a sphere of the stage-one radius R in the box [−L, L]³, L = `box_scale`·R (the paper's
-//!   Fig 7.1 margin is 15/11.5), φ = ½(1 + tanh(d/(√2κ))), d = R − |x|.
+//! - Shape: a sphere of the stage-one radius R in the box [−L, L]³, L = `box_half_width`, or
+//!   `box_scale`·R (the paper's Fig 7.1 margin is 15/11.5); L − R must exceed the layer width.
+//!   φ = ½(1 + tanh(d/(√2κ))), d = R − |x|.
 //! - ρ: the stage-one density extended constant along the normal (closest point on the stage-one
 //!   mesh, barycentric interpolation), on the band where e_κ > band_cut · max e_κ.
 //! - Optional first step of the paper (`relax_time` > 0): the diffuse PFC alone, φ fixed.
@@ -105,9 +106,12 @@ pub struct MorphScene {
     pub t_end: f64,
     /// Grid spacing; the layer 0.05 < φ < 0.95 (4.16κ wide) must span ≥ 4 cells.
     pub h: f64,
-    /// Box half-width over R.
+    /// Box half-width over R (used when `box_half_width` is absent).
     #[serde(default = "d_box")]
     pub box_scale: f64,
+    /// Box half-width L (overrides `box_scale`). The margin L − R must hold the layer.
+    #[serde(default)]
+    pub box_half_width: Option<f64>,
     /// Times at which isosurfaces are written (0 ≤ t ≤ t_end).
     pub output_times: Vec<f64>,
     #[serde(default = "d_record")]
@@ -152,6 +156,9 @@ impl Validate for MorphScene {
         pos(file, "band_cut", self.band_cut)?;
         pos(file, "xi", self.xi)?;
         pos(file, "solver_tol", self.solver_tol)?;
+        if let Some(l) = self.box_half_width {
+            pos(file, "box_half_width", l)?;
+        }
         if self.box_scale <= 1.0 || !self.box_scale.is_finite() {
             return Err(SceneError::field(
                 file,
@@ -234,6 +241,13 @@ impl Validate for MorphScene {
 pub enum Stage2Error {
     #[error(transparent)]
     Artifact(#[from] crate::artifact::ArtifactError),
+    #[error("field `box_half_width`/`box_scale`: the box half-width {half} leaves a margin {margin:.3} around R = {radius}, less than the interface layer ({layer:.3}); enlarge the box")]
+    BoxTooSmall {
+        half: f64,
+        margin: f64,
+        radius: f64,
+        layer: f64,
+    },
     #[error(
         "{path}: field `particles`: the scene is for {want} particles, the artifact has {got}"
     )]
@@ -617,7 +631,15 @@ pub fn run(
     let scene_json = serde_json::to_value(scene).expect("scene serialises");
     let r = art.resolved.radius;
     let a = art.resolved.lattice_spacing;
-    let l = scene.box_scale * r;
+    let l = scene.box_half_width.unwrap_or(scene.box_scale * r);
+    if l - r < layer_width(scene.kappa) {
+        return Err(Stage2Error::BoxTooSmall {
+            half: l,
+            margin: l - r,
+            radius: r,
+            layer: layer_width(scene.kappa),
+        });
+    }
     // Whole cells: round the half-width up to a multiple of h.
     let ncell = (2.0 * l / scene.h).ceil();
     let half = 0.5 * ncell * scene.h;

@@ -155,14 +155,14 @@ fn assert_energy_decays(m: &mut Morph, steps: usize, what: &str) -> (f64, f64) {
     (e0, prev)
 }
 
-/// A Morph on the driver's grid for the stage-one artifact (R = 6.3, box_scale 1.3, h = 0.6)
+/// A Morph on the driver's grid for the stage-one artifact (R = 6.3, box_scale 1.45, h = 0.6)
 /// with ρ extended from the artifact's mesh as `stage2::run` does.
 fn morph_from_artifact(p: MorphParams, h: f64) -> (Morph, DefectsArtifact) {
     let json = stage_one();
     let (art, mesh_path) = DefectsArtifact::load(json).unwrap();
     let mesh = art.load_mesh(json, &mesh_path).unwrap();
     let r = art.resolved.radius;
-    let g = cube(r, h, 1.3);
+    let g = cube(r, h, 1.45);
     let phi = g.sample(|x| profile(r - norm(x), KAPPA));
     let n = g.len();
     let mut m = Morph::new(g, p, vec![1.0; n], phi, vec![-0.3; n]).unwrap();
@@ -183,7 +183,7 @@ fn morph_from_artifact(p: MorphParams, h: f64) -> (Morph, DefectsArtifact) {
 fn morph_scene(extra: serde_json::Value) -> MorphScene {
     let mut v = serde_json::json!({
         "name": "tiny", "stiffness": {"kind": "ddl", "m_n": 120.0}, "m_a": 15.0,
-        "tau": 0.001, "t_end": 0.004, "h": 0.6, "box_scale": 1.3,
+        "tau": 0.001, "t_end": 0.004, "h": 0.6, "box_scale": 1.45,
         "output_times": [0.0, 0.002, 0.004], "record_every": 1, "rebuild_every": 2
     });
     for (k, x) in extra.as_object().unwrap() {
@@ -858,4 +858,22 @@ fn blow_up_is_a_documented_error_with_a_checkpoint() {
     );
     assert_eq!(m.state.step, 0);
     assert_eq!(m.state.phi, phi0);
+}
+
+/// A box whose margin L − R cannot hold the interface layer (2.5 wide at κ = 0.6) is refused,
+/// naming the fields, before anything is written.
+#[test]
+fn box_too_small_for_the_layer_is_refused() {
+    let dir = tmpdir("smallbox");
+    let sc = morph_scene(serde_json::json!({"box_scale": 1.3}));
+    let err = stage2::run(&sc, stage_one(), &dir, &quiet())
+        .err()
+        .expect("must fail")
+        .to_string();
+    println!("{err}");
+    assert!(
+        err.contains("box_half_width") && err.contains("box_scale"),
+        "{err}"
+    );
+    assert!(!dir.exists() || std::fs::read_dir(&dir).unwrap().next().is_none());
 }
