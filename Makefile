@@ -10,7 +10,7 @@ TEST2_RUNS := ddl32:t32 conv_h06:t32 conv_h12:t32
 # stage-two run : stage-one artifact it starts from (stages/fig7_s1_<n>.json)
 FIG7_RUNS := fig7_1:n32 fig7_2_n6:n6 fig7_2_n9:n9 fig7_2_n12:n12 fig7_4:n9 fig7_6_n9:n9 fig7_6_n12:n12 fig7_6_n32:n32
 
-.PHONY: all build fig5 fig7 fig7-large test test-rust test-verify verify bench lint clean-data
+.PHONY: all build fig5 fig7 fig7-large chart test test-rust test-verify verify bench lint clean-data
 
 all: build
 
@@ -58,6 +58,10 @@ fig7-large: build
 	$(BIN) morph --scene stages/fig7_3.json --from data/fig7/s1_n344/defects.json --out data/fig7/fig7_3
 	$(BIN) fig7 --data data/fig7
 
+# Speed-versus-accuracy charts, stability map, failure modes: data/chart/*.svg + *.json (~3 min on 2 cores).
+chart: build
+	$(BIN) chart --out data/chart
+
 $(VENV)/.installed: verify/requirements.txt
 	python3 -m venv $(VENV)
 	$(VENV)/bin/pip install --quiet --upgrade pip
@@ -95,4 +99,4 @@ lint:
 	$(CARGO) clippy --all-targets -- -D warnings
 
 clean-data:
-	rm -rf data/fig5 data/test
+	rm -rf data/fig5 data/fig7 data/test data/chart

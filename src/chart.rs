@@ -1797,7 +1797,7 @@ fn draw_charts(out: &Path, cmd: &str, s: &Summary, files: &mut Vec<PathBuf>) -> 
             ],
             width: 760.0,
             height: 480.0,
-            legend: crate::plot::LegendPos::TopRight,
+            legend: crate::plot::LegendPos::BottomLeft,
             ..LinePlot::default()
         };
         write_chart(out, "neighbours_vs_spacing", &plot, cmd, data, files)?;
@@ -2441,7 +2441,7 @@ fn readme_text(s: &Summary) -> String {
         t,
         "\nThe smallest accepted β is {:.2e}{}. Below it `Vbs::new` returns \
          `StiffnessError::IllConditioned` (condition > VBS_MAX_CONDITION = {VBS_MAX_CONDITION:e}), \
-         e.g. \"{}\"; stage two then stops with that error instead of using meaningless weights. \
+         e.g. \"{}\"; stage two (`capsid morph`) then stops with `Stage2Error::Stiffness` (\"bending stiffness: …\") instead of using meaningless weights. \
          Large β (narrow Gaussians, β ≫ 1/a² ≈ {:.3}) is well conditioned but g̃ sags towards 0 \
          between the particles.\n",
         bmin,
@@ -2498,24 +2498,37 @@ fn readme_text(s: &Summary) -> String {
 /// The short list at the top of the README section.
 fn summary_bullets(s: &Summary) -> String {
     let mut b = String::new();
-    let fits: Vec<f64> = s
-        .order_h
-        .values()
-        .filter_map(|m| m.get("stabilized").copied().flatten())
-        .collect();
-    let (lo, hi) = fits
+    let fits: Vec<(String, Option<f64>)> = QUANTITIES
         .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, c), &x| {
-            (a.min(x), c.max(x))
-        });
-    let tau = |k: &str| f3(s.order_tau_transient.get(k).copied().flatten());
+        .map(|q| {
+            (
+                q.to_string(),
+                s.order_h
+                    .get(*q)
+                    .and_then(|m| m.get("stabilized").copied().flatten()),
+            )
+        })
+        .collect();
+    let near2 = fits
+        .iter()
+        .all(|(_, o)| o.is_some_and(|o| (1.6..=2.6).contains(&o)));
+    let tau_o = |k: &str| s.order_tau_transient.get(k).copied().flatten();
+    let near1 = ["stabilized", "linearized"]
+        .iter()
+        .all(|k| tau_o(k).is_some_and(|o| (0.8..=1.3).contains(&o)));
     let _ = writeln!(
         b,
-        "- **Orders**: ≈ 2 in h for F per area and for e, g at pentamer and hexamer centres \
-         (fitted {lo:.2}–{hi:.2}); ≈ 1 in τ for the transient (stabilised {}, linearised {}); the \
-         steady state does not depend on τ.",
-        tau("stabilized"),
-        tau("linearized")
+        "- **Orders**: in h{} ({}); in τ{}, for the transient F(t = {}) (stabilised {}, \
+         linearised {}); the steady state does not depend on τ.",
+        if near2 { " ≈ 2" } else { "" },
+        fits.iter()
+            .map(|(q, o)| format!("{q} {}", f3(*o)))
+            .collect::<Vec<_>>()
+            .join(", "),
+        if near1 { " ≈ 1" } else { "" },
+        s.plan.t_transient,
+        f3(tau_o("stabilized")),
+        f3(tau_o("linearized"))
     );
     let find = |sch: Scheme, h: f64| s.h_series.iter().find(|p| p.scheme == sch && p.h == h);
     if let (Some(a), Some(l)) = (
@@ -2532,19 +2545,19 @@ fn summary_bullets(s: &Summary) -> String {
             l.wall_time_s
         );
     }
-    let lim = |sch: Scheme, st: f64, start: &str| -> String {
+    let lim = |sch: Scheme, st: f64, start: &str| -> Option<String> {
         let v: Vec<&StabilityRow> = s
             .stability
             .iter()
             .filter(|r| r.scheme == sch && r.stabilization == st && r.start == start)
             .collect();
         if v.is_empty() {
-            return "-".into();
+            return None;
         }
         if v.iter()
             .all(|r| matches!(r.limit, StabilityLimit::AtLeast { .. }))
         {
-            return format!("never unstable up to τ = {}", s.plan.tau_search.1);
+            return Some(format!("never unstable up to τ = {}", s.plan.tau_search.1));
         }
         let st: Vec<f64> = v.iter().filter_map(|r| r.limit.largest_stable()).collect();
         let (a, c) = st
@@ -2552,22 +2565,35 @@ fn summary_bullets(s: &Summary) -> String {
             .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, c), &x| {
                 (a.min(x), c.max(x))
             });
-        if (c - a).abs() <= 1e-12 * c.abs() {
+        Some(if (c - a).abs() <= 1e-12 * c.abs() {
             format!("stable up to τ = {a:.2} at every h")
         } else {
             format!("stable up to τ = {a:.2}–{c:.2} over h")
-        }
+        })
     };
+    let mut parts = Vec::new();
+    for (sch, st, name) in [
+        (Scheme::Linearized, 1.0, "linearised"),
+        (Scheme::Stabilized, 1.0, "stabilised S = 1 (default)"),
+        (Scheme::Stabilized, 0.7, "stabilised S = 0.7"),
+        (
+            Scheme::Stabilized,
+            0.4,
+            "stabilised S = 0.4 (the smallest admissible, S ≥ ε)",
+        ),
+    ] {
+        if let Some(l) = lim(sch, st, "icosahedral") {
+            parts.push(format!("{name} {l}"));
+        }
+    }
     let _ = writeln!(
         b,
-        "- **Stability** (N = 42 icosahedral start): linearised {}; stabilised S = 1 (default) {}, \
-         S = 0.7 {}, S = 0.4 (the smallest admissible, S ≥ ε) {}. From a random start the \
-         stabilised S = 1 run {} (a false steady state, see below).",
-        lim(Scheme::Linearized, 1.0, "icosahedral"),
-        lim(Scheme::Stabilized, 1.0, "icosahedral"),
-        lim(Scheme::Stabilized, 0.7, "icosahedral"),
-        lim(Scheme::Stabilized, 0.4, "icosahedral"),
-        lim(Scheme::Stabilized, 1.0, "random seed 1")
+        "- **Stability** (N = 42 icosahedral start): {}.{}",
+        parts.join("; "),
+        lim(Scheme::Stabilized, 1.0, "random seed 1").map_or(String::new(), |l| format!(
+            " From a random start the stabilised S = 1 run is {l}; beyond, it stops at a false \
+             steady state (see below)."
+        ))
     );
     let bad = s
         .neighbours
@@ -2766,22 +2792,6 @@ mod tests {
         // Narrow Gaussians sag between the particles: worse than a moderate β.
         assert!(sweep[2].midpoint_error_smooth.unwrap() > sweep[1].midpoint_error_smooth.unwrap());
         assert!(vbs_sweep(&pts, &g[..3], 10.0, &[0.1], &smooth).is_err());
-    }
-
-    #[test]
-    #[ignore]
-    fn run_chart() {
-        let out = PathBuf::from(std::env::var("CHART_OUT").unwrap_or("data/chart".into()));
-        let quick = std::env::var("CHART_QUICK").is_ok();
-        let r = chart(
-            &out,
-            &ChartOptions {
-                quick,
-                progress: true,
-            },
-        )
-        .unwrap();
-        println!("{}\nwall {:.1} s", r.readme, r.wall_time_s);
     }
 
     #[test]

@@ -61,6 +61,15 @@ enum Command {
         /// defects.json of a stage-one run.
         defects: PathBuf,
     },
+    /// Speed-versus-accuracy charts, stability map and failure modes of stage one (SVG + JSON).
+    Chart {
+        /// Output directory.
+        #[arg(long, default_value = "data/chart")]
+        out: PathBuf,
+        /// Fewer points (about 15 s), to test the pipeline.
+        #[arg(long)]
+        quick: bool,
+    },
     /// Draw Figs 7.1–7.6 from the stage-two runs under a directory (default data/fig7).
     Fig7 {
         #[arg(long, default_value = "data/fig7")]
@@ -153,6 +162,19 @@ fn run() -> Result<()> {
         Command::Inspect { defects } => {
             let (art, _) = DefectsArtifact::load(&defects)?;
             println!("{}", stage1::describe(&art));
+        }
+        Command::Chart { out, quick } => {
+            use std::io::IsTerminal;
+            let opts = capsid::chart::ChartOptions {
+                quick,
+                progress: std::io::stderr().is_terminal() && std::env::var_os("CI").is_none(),
+            };
+            let report = capsid::chart::chart(&out, &opts)
+                .with_context(|| format!("capsid chart --out {}", out.display()))?;
+            for f in &report.files {
+                println!("wrote {}", f.display());
+            }
+            println!("chart: {:.0} s", report.wall_time_s);
         }
         Command::Fig7 { data } => {
             for w in capsid::figures::fig7(&data)? {

@@ -228,17 +228,32 @@ pub fn run(
         eprintln!();
     }
     let wall = wall_before + start.elapsed().as_secs_f64();
-    let art = build_artifact(
+    let built = build_artifact(
         scene,
-        scene_json,
+        scene_json.clone(),
         &sim,
-        history,
+        history.clone(),
         converged,
         stop_reason,
         mass_initial,
         wall,
         out_dir,
-    )?;
+    );
+    // A failed analysis (e.g. no particles left) keeps the final state for inspection.
+    let art = match built {
+        Ok(a) => a,
+        Err(e) => {
+            good = (
+                sim.rho.clone(),
+                sim.time,
+                sim.steps,
+                history.len(),
+                prev_maxima.clone(),
+            );
+            save(&good, &history, wall)?;
+            return Err(e);
+        }
+    };
     if ckpt_path.exists() {
         let _ = std::fs::remove_file(&ckpt_path);
     }

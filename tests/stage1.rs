@@ -210,3 +210,17 @@ fn unstable_time_step_is_a_clear_error_with_checkpoint() {
     assert!(!dir.join("defects.json").exists());
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+#[test]
+fn failed_particle_analysis_keeps_the_final_state() {
+    // A huge τ damps a random start to the uniform state in a few steps; the steady-state rule is
+    // met and the analysis finds no particles (measured by `capsid chart`: τ > ~350 at R = 12).
+    let dir = tmpdir("noparticles");
+    let mut sc = scene(6.3, 0.8, Init::Random { amplitude: 0.1 }, 1);
+    sc.tau = 5000.0;
+    let err = stage1::run(&sc, &dir, &quiet()).unwrap_err().to_string();
+    assert!(err.contains("particles"), "{err}");
+    assert!(dir.join("checkpoint.json").exists());
+    assert!(!dir.join("defects.json").exists());
+    std::fs::remove_dir_all(dir).unwrap();
+}
