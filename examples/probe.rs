@@ -1,3 +1,7 @@
+//! Timing and memory probe of the stage-two step without a stage-one artifact:
+//! a sphere of radius R in [−L, L]³ with a DDL κ_N from 12 icosahedral defects and a synthetic
+//! density. Used for the Fig 7.3 estimate in the README:
+//! `/usr/bin/time -v target/release/examples/probe 23 30 0.6 0.01 3 1` (R L h τ steps couple [printed_signs]).
 use capsid::diffuse::evolution::*;
 use capsid::diffuse::grid::Grid;
 use capsid::stiffness::Ddl;
