@@ -829,6 +829,13 @@ def stage2_asphericity(run: Stage2Run) -> list[CheckResult]:
 
 
 def stage2_icosahedral(run: Stage2Run) -> list[CheckResult]:
+    # The icosahedral faceting is the claim of the DDL scenes (Fig 7.1); VBS shapes are not
+    # expected to be icosahedral, so the check applies to DDL runs with 12 defects only.
+    scene = run.summary.get("scene")
+    kind = scene.get("stiffness", {}).get("kind") if isinstance(scene, dict) else None
+    if kind is not None and kind != "ddl":
+        return [CheckResult("icosahedral", "-", "only for DDL scenes", None,
+                            f"stiffness kind {kind!r}: not a DDL scene")]
     dirs = run.summary.get("defect_directions")
     if not dirs or len(dirs) != 12:
         n = 0 if not dirs else len(dirs)
