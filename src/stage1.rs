@@ -6,8 +6,8 @@
 //! maxima are the same vertices as at the previous check. A run that reaches t_max first is
 //! written with `converged: false`. A non-finite density or an energy rise beyond round-off
 //! (relative 1e-9 between checks) stops the run with an error, and the state of the last check
-//! that passed is written to `checkpoint.json` (resume with `--resume`, e.g. after lowering τ is
-//! not allowed since the scene must match: it is for inspection and for interrupted runs).
+//! that passed is written to `checkpoint.json`, for inspection. `--resume` continues an
+//! interrupted run from it; the checkpoint must belong to the same scene (a changed τ is refused).
 
 use crate::artifact::*;
 use crate::io::{write_atomic, write_json, IoError, TriMeshData};
