@@ -10,7 +10,7 @@
 //! - Particles in 3-D: cells where ρ̃ = e_κρ > 0 is a maximum over its 26 neighbours, refined by a
 //!   parabola per axis; coordination from the convex hull of their directions from the centroid.
 //! - κ_N (DDL or VBS) is built from the 3-D particles at the start and rebuilt every
-//!   `rebuild_every` steps (0: never), so it follows the particles as they move.
+//!   `rebuild_every` steps (default 50 for DDL, 0 = never for VBS), so it follows the particles.
 
 use crate::artifact::DefectsArtifact;
 use crate::diffuse::evolution::{
@@ -78,9 +78,6 @@ fn d_restart() -> usize {
 fn d_record() -> usize {
     10
 }
-fn d_rebuild() -> usize {
-    50
-}
 fn d_true() -> bool {
     true
 }
@@ -116,8 +113,10 @@ pub struct MorphScene {
     pub output_times: Vec<f64>,
     #[serde(default = "d_record")]
     pub record_every: usize,
-    #[serde(default = "d_rebuild")]
-    pub rebuild_every: usize,
+    /// Steps between κ_N rebuilds from re-detected particles (0: never). Default: 50 for DDL,
+    /// 0 for VBS (rebuilt VBS κ_N made F_Helfrich jump 5–12×; README).
+    #[serde(default)]
+    pub rebuild_every: Option<usize>,
     #[serde(default = "d_true")]
     pub couple_density: bool,
     #[serde(default = "d_band")]
@@ -248,6 +247,12 @@ pub enum Stage2Error {
         radius: f64,
         layer: f64,
     },
+    #[error("initial state: {found} particles detected in 3-D, and they could not be triangulated (need ≥ 4 with Σ(6 − n) = 12); check the artifact and `band_cut`")]
+    Particles { found: usize },
+    #[error("field `stabilization`: must be ≥ epsilon = {epsilon} of the artifact so that the density matrix is SPD (got {got})")]
+    Stabilization { epsilon: f64, got: f64 },
+    #[error("field `h`: the grid would have {cells} cells, more than the limit {limit}")]
+    GridTooLarge { cells: usize, limit: usize },
     #[error(
         "{path}: field `particles`: the scene is for {want} particles, the artifact has {got}"
     )]
@@ -643,6 +648,29 @@ pub fn run(
     // Whole cells: round the half-width up to a multiple of h.
     let ncell = (2.0 * l / scene.h).ceil();
     let half = 0.5 * ncell * scene.h;
+    const MAX_CELLS: usize = 50_000_000;
+    let cells = (ncell as usize).pow(3);
+    if cells > MAX_CELLS {
+        return Err(Stage2Error::GridTooLarge {
+            cells,
+            limit: MAX_CELLS,
+        });
+    }
+    let epsilon = art
+        .scene
+        .get("epsilon")
+        .and_then(|v| v.as_f64())
+        .unwrap_or(0.4);
+    if scene.couple_density && scene.stabilization < epsilon {
+        return Err(Stage2Error::Stabilization {
+            epsilon,
+            got: scene.stabilization,
+        });
+    }
+    let rebuild_every = scene.rebuild_every.unwrap_or(match scene.stiffness {
+        StiffnessModel::Ddl { .. } => 50,
+        StiffnessModel::Vbs { .. } => 0,
+    });
     let grid = Grid::from_box([-half; 3], [half; 3], scene.h)?;
     let k = scene.kappa;
     let phi = grid.sample(|x| profile(r - norm(x), k));
@@ -742,6 +770,9 @@ pub fn run(
             .map_err(evo)?;
         }
         let parts = particles_3d(&m).map_err(evo)?;
+        if parts.len() < 4 || parts.iter().any(|p| p.coordination == 0) {
+            return Err(Stage2Error::Particles { found: parts.len() });
+        }
         particles_initial = parts.len();
         defects_initial = parts.iter().filter(|p| p.coordination != 6).count();
         m.kappa_n = build_kappa(scene, &m, &parts, a)?;
@@ -775,17 +806,24 @@ pub fn run(
         // The time series up to the checkpoint, so a stopped or failed run can be inspected.
         write_json(&out_dir.join("timeseries.json"), series)
     };
+    // A fresh run replaces the results of an earlier one: drop its summary first, so the directory
+    // never pairs an old summary with new surfaces (bad input has been rejected by now).
+    if !opts.resume {
+        let _ = std::fs::remove_file(out_dir.join("summary.json"));
+    }
     let steps_total = (scene.t_end / scene.tau).round() as usize;
     let mut last_stats = StepStats::default();
     let mut last_ckpt = Instant::now();
     let mut steps_here = 0usize;
     let mut last_total: Option<f64> = None;
+    // The state (and κ_N) after the last step that passed, restored into the checkpoint on failure.
     let mut good = (
         m.state.clone(),
         series.clone(),
         surfaces.clone(),
         next_output,
         iter_sums,
+        m.kappa_n.clone(),
     );
     loop {
         let t = m.state.time;
@@ -819,6 +857,8 @@ pub fn run(
                     .push(wall_before + start.elapsed().as_secs_f64());
                 let total = en.helfrich + en.penalty_area + en.penalty_volume;
                 if !total.is_finite() {
+                    m.state = good.0.clone();
+                    m.kappa_n = good.5.clone();
                     save(
                         &m,
                         &good.1,
@@ -838,8 +878,8 @@ pub fn run(
                     if let Some(prev) = last_total {
                         let rel = (total - prev) / prev.abs().max(1e-300);
                         if rel > 1e-9 {
-                            let mut st = good.0.clone();
-                            std::mem::swap(&mut m.state, &mut st);
+                            m.state = good.0.clone();
+                            m.kappa_n = good.5.clone();
                             save(
                                 &m,
                                 &good.1,
@@ -899,6 +939,7 @@ pub fn run(
             surfaces.clone(),
             next_output,
             iter_sums,
+            m.kappa_n.clone(),
         );
         match m.step() {
             Ok(st) => {
@@ -907,8 +948,8 @@ pub fn run(
                 iter_sums.1 += st.rho_iterations;
             }
             Err(err) => {
-                let mut st = good.0.clone();
-                std::mem::swap(&mut m.state, &mut st);
+                m.state = good.0.clone();
+                m.kappa_n = good.5.clone();
                 save(
                     &m,
                     &good.1,
@@ -921,10 +962,13 @@ pub fn run(
             }
         }
         steps_here += 1;
-        if scene.rebuild_every > 0 && m.state.step % scene.rebuild_every == 0 {
+        if rebuild_every > 0 && m.state.step % rebuild_every == 0 {
             let parts = particles_3d(&m).map_err(evo)?;
-            if parts.len() >= 4 {
+            // Keep the previous κ_N when the particles cannot be triangulated (coordination 0).
+            if parts.len() >= 4 && parts.iter().all(|p| p.coordination > 0) {
                 m.kappa_n = build_kappa(scene, &m, &parts, a)?;
+                // κ_N changed without a gradient step: the energy reference starts anew.
+                last_total = None;
             }
         }
         if opts.progress {

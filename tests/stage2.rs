@@ -877,3 +877,20 @@ fn box_too_small_for_the_layer_is_refused() {
     );
     assert!(!dir.exists() || std::fs::read_dir(&dir).unwrap().next().is_none());
 }
+
+/// S < ε would make the density matrix indefinite: refused up front, naming the field.
+#[test]
+fn stabilization_below_epsilon_is_refused() {
+    let dir = tmpdir("stab");
+    let sc = morph_scene(serde_json::json!({"stabilization": 0.2}));
+    let err = stage2::run(&sc, stage_one(), &dir, &quiet())
+        .err()
+        .expect("must fail")
+        .to_string();
+    println!("{err}");
+    assert!(
+        err.contains("`stabilization`") && err.contains("0.4"),
+        "{err}"
+    );
+    assert!(!dir.exists() || std::fs::read_dir(&dir).unwrap().next().is_none());
+}

@@ -5,7 +5,7 @@
 //! (≈ 1 inside the capsid, ≈ 0 outside, transition layer of width ~κ) and the protein density ρ.
 //!
 //! ```text
-//! G(r) = 36 r²(1 − r)²,   e_κ(φ) = κ/2 |∇φ|² + κ⁻¹ G(φ),   A_κ = ∫ e_κ,   V_κ = ∫ φ
+//! G(r) = r²(1 − r)² (the paper prints 36 r²(1 − r)²; see `evolution` for why),   e_κ(φ) = κ/2 |∇φ|² + κ⁻¹ G(φ),   A_κ = ∫ e_κ,   V_κ = ∫ φ
 //! f(ρ) = ½(1 − ε) ρ² + ¼ ρ⁴
 //!
 //! ω = κ_N(ρ) (κ Δφ − κ⁻¹ G'(φ))                                               (4.19)
