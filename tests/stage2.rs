@@ -860,37 +860,36 @@ fn blow_up_is_a_documented_error_with_a_checkpoint() {
     assert_eq!(m.state.phi, phi0);
 }
 
-/// A box whose margin L − R cannot hold the interface layer (2.5 wide at κ = 0.6) is refused,
-/// naming the fields, before anything is written.
-#[test]
-fn box_too_small_for_the_layer_is_refused() {
-    let dir = tmpdir("smallbox");
-    let sc = morph_scene(serde_json::json!({"box_scale": 1.3}));
+/// Run a scene that must be refused before anything is written; returns the message.
+fn refused(name: &str, extra: serde_json::Value) -> String {
+    let dir = tmpdir(name);
+    let sc = morph_scene(extra);
     let err = stage2::run(&sc, stage_one(), &dir, &quiet())
         .err()
         .expect("must fail")
         .to_string();
     println!("{err}");
+    assert!(!dir.exists() || std::fs::read_dir(&dir).unwrap().next().is_none());
+    err
+}
+
+/// A box whose margin L − R cannot hold the interface layer (2.5 wide at κ = 0.6) is refused,
+/// naming the fields, before anything is written.
+#[test]
+fn box_too_small_for_the_layer_is_refused() {
+    let err = refused("smallbox", serde_json::json!({"box_scale": 1.3}));
     assert!(
         err.contains("box_half_width") && err.contains("box_scale"),
         "{err}"
     );
-    assert!(!dir.exists() || std::fs::read_dir(&dir).unwrap().next().is_none());
 }
 
 /// S < ε would make the density matrix indefinite: refused up front, naming the field.
 #[test]
 fn stabilization_below_epsilon_is_refused() {
-    let dir = tmpdir("stab");
-    let sc = morph_scene(serde_json::json!({"stabilization": 0.2}));
-    let err = stage2::run(&sc, stage_one(), &dir, &quiet())
-        .err()
-        .expect("must fail")
-        .to_string();
-    println!("{err}");
+    let err = refused("stab", serde_json::json!({"stabilization": 0.2}));
     assert!(
         err.contains("`stabilization`") && err.contains("0.4"),
         "{err}"
     );
-    assert!(!dir.exists() || std::fs::read_dir(&dir).unwrap().next().is_none());
 }
