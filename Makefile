@@ -58,9 +58,11 @@ fig7-large: build
 	$(BIN) morph --scene stages/fig7_3.json --from data/fig7/s1_n344/defects.json --out data/fig7/fig7_3
 	$(BIN) fig7 --data data/fig7
 
-# Speed-versus-accuracy charts, stability map, failure modes: data/chart/*.svg + *.json (~3 min on 2 cores).
+# Speed-versus-accuracy charts, stability map, failure modes: data/chart/*.svg + *.json
+# (stage one ~3 min, stage two ~12 min on 2 cores).
 chart: build
 	$(BIN) chart --out data/chart
+	$(BIN) chart --stage2 --out data/chart
 
 $(VENV)/.installed: verify/requirements.txt
 	python3 -m venv $(VENV)

@@ -862,7 +862,7 @@ fn fmt_list(v: &[f64]) -> String {
 }
 
 /// Write `<name>.svg` and `<name>.json` (every plotted point, the command, and `data`).
-fn write_chart(
+pub(crate) fn write_chart(
     out: &Path,
     name: &str,
     plot: &LinePlot,

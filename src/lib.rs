@@ -6,6 +6,7 @@
 pub mod artifact;
 pub mod assembly;
 pub mod chart;
+pub mod chart2;
 pub mod diffuse;
 pub mod figures;
 pub mod io;

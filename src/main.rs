@@ -69,6 +69,9 @@ enum Command {
         /// Fewer points (about 15 s), to test the pipeline.
         #[arg(long)]
         quick: bool,
+        /// The stage-two chart (grid spacings, band and box) instead of the stage-one charts.
+        #[arg(long)]
+        stage2: bool,
     },
     /// Draw Figs 7.1–7.6 from the stage-two runs under a directory (default data/fig7).
     Fig7 {
@@ -163,7 +166,16 @@ fn run() -> Result<()> {
             let (art, _) = DefectsArtifact::load(&defects)?;
             println!("{}", stage1::describe(&art));
         }
-        Command::Chart { out, quick } => {
+        Command::Chart {
+            out,
+            quick,
+            stage2: true,
+        } => {
+            for f in capsid::chart2::chart_stage2(&out, quick)? {
+                println!("wrote {}", f.display());
+            }
+        }
+        Command::Chart { out, quick, .. } => {
             use std::io::IsTerminal;
             let opts = capsid::chart::ChartOptions {
                 quick,
