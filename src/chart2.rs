@@ -206,3 +206,25 @@ pub fn chart_stage2(out: &Path, quick: bool) -> Result<Vec<PathBuf>> {
     )?;
     Ok(files)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sphere(r: f64) -> crate::io::TriMeshData {
+        let m = crate::mesh::SphereMesh::geodesic(8, r);
+        crate::io::TriMeshData {
+            points: m.vertices,
+            triangles: m.triangles,
+            point_data: vec![],
+        }
+    }
+
+    #[test]
+    fn hausdorff_of_concentric_spheres_is_the_radius_gap() {
+        let d = hausdorff(&sphere(1.0), &sphere(1.1)).unwrap();
+        // Vertices lie on the spheres and the flat triangles sit at most ~1 % inside them.
+        assert!((d - 0.1).abs() < 0.012, "{d}");
+        assert!(hausdorff(&sphere(1.0), &sphere(1.0)).unwrap() < 1e-12);
+    }
+}
