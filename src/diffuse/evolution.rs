@@ -601,3 +601,55 @@ fn conjugate_gradient(
         rel_residual: rn / bnorm,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// max |κΔφ − κ⁻¹G'(φ)| / max |κ⁻¹G'(φ)| for the planar profile φ(x) on a grid of spacing h.
+    fn residual(h: f64, kappa: f64) -> f64 {
+        let l = 6.0;
+        let n = (2.0 * l / h).round() as usize;
+        let grid = Grid::new([n, 2, 2], h, [-l, 0.0, 0.0]).unwrap();
+        let phi = grid.sample(|x| profile(x[0], kappa));
+        let mut lap = vec![0.0; phi.len()];
+        grid.laplacian(&phi, &mut lap).unwrap();
+        // Interior cells only: the walls (6κ away) see the tail of the profile.
+        let (mut r, mut s) = (0.0f64, 0.0f64);
+        for (i, (&f, &lp)) in phi.iter().zip(&lap).enumerate() {
+            let [ix, _, _] = grid.ijk(i);
+            if ix > 2 && ix + 3 < n {
+                r = r.max((kappa * lp - dg_dw(f) / kappa).abs());
+                s = s.max((dg_dw(f) / kappa).abs());
+            }
+        }
+        r / s
+    }
+
+    /// The pair G = r²(1 − r)², φ = ½(1 + tanh(d/(√2κ))) is stationary for the area functional:
+    /// w = κΔφ − κ⁻¹G'(φ) vanishes up to the O(h²) discretisation error.
+    #[test]
+    fn tanh_profile_is_stationary() {
+        let kappa = 0.6;
+        let (r1, r2) = (residual(0.2, kappa), residual(0.1, kappa));
+        println!("relative residual {r1:.3e} (h = 0.2), {r2:.3e} (h = 0.1)");
+        assert!(r1 < 0.05, "{r1}");
+        let order = (r1 / r2).log2();
+        assert!(order > 1.8, "order {order}");
+        // The printed G = 36 r²(1 − r)² with this profile is far from stationary.
+        let grid = Grid::new([60, 2, 2], 0.2, [-6.0, 0.0, 0.0]).unwrap();
+        let phi = grid.sample(|x| profile(x[0], kappa));
+        let mut lap = vec![0.0; phi.len()];
+        grid.laplacian(&phi, &mut lap).unwrap();
+        let w36 = phi
+            .iter()
+            .zip(&lap)
+            .map(|(f, l)| (kappa * l - 36.0 * dg_dw(*f) / kappa).abs())
+            .fold(0.0, f64::max);
+        let g36 = phi
+            .iter()
+            .map(|f| (36.0 * dg_dw(*f) / kappa).abs())
+            .fold(0.0, f64::max);
+        assert!(w36 / g36 > 0.5, "{}", w36 / g36);
+    }
+}
