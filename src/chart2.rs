@@ -189,11 +189,15 @@ pub fn chart_stage2(out: &Path, quick: bool) -> Result<Vec<PathBuf>> {
         out,
         "stage2_error_vs_wall",
         &LinePlot {
-            title: format!("Stage two, DDL 32 particles (R = 9.5, T = 0.1): error against wall time, reference h = {h_ref}"),
+            title: format!("Stage two, DDL 32 (R = 9.5, T = 0.1), reference h = {h_ref}"),
             x_label: "wall time [s]".into(),
-            y_label: "error (Hausdorff: length units; asphericity: relative, dimensionless)".into(),
+            y_label: "error (length / relative)".into(),
             series: vec![
-                Series::new("Hausdorff distance to the reference shape", pts_h, Style::LineMarkers),
+                Series::new(
+                    "Hausdorff distance to the reference shape",
+                    pts_h,
+                    Style::LineMarkers,
+                ),
                 Series::new("relative asphericity error", pts_a, Style::LineMarkers),
             ],
             log_x: true,
