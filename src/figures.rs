@@ -295,24 +295,15 @@ enum Colour {
 fn surface_view(run: &MorphRun, index: usize, colour: Colour, title: &str) -> Result<String> {
     let sref = &run.summary.surfaces[index];
     let mesh = crate::io::read_vtu(&run.dir.join(&sref.file))?;
+    let cen = crate::stage2::centroid(mesh.points.iter().copied());
     let values: Vec<f64> = match colour {
         Colour::KappaN => mesh.field("kappa_n").unwrap_or(&[]).to_vec(),
         Colour::Rho => mesh.field("rho").unwrap_or(&[]).to_vec(),
         Colour::Radius => {
-            let n = mesh.points.len().max(1) as f64;
-            let c = mesh.points.iter().fold([0.0; 3], |a, p| {
-                crate::mesh::add(a, crate::mesh::scale(*p, 1.0 / n))
-            });
-            let r: Vec<f64> = mesh.points.iter().map(|p| norm(sub(*p, c))).collect();
-            let mean = r.iter().sum::<f64>() / n;
+            let r: Vec<f64> = mesh.points.iter().map(|p| norm(sub(*p, cen))).collect();
+            let mean = r.iter().sum::<f64>() / r.len().max(1) as f64;
             r.iter().map(|x| x - mean).collect()
         }
-    };
-    let cen = {
-        let n = mesh.points.len().max(1) as f64;
-        mesh.points.iter().fold([0.0; 3], |a, p| {
-            crate::mesh::add(a, crate::mesh::scale(*p, 1.0 / n))
-        })
     };
     // Final defects, pushed out to the surface along their direction so they are not hidden.
     let rmax = mesh

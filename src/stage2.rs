@@ -49,7 +49,7 @@ pub enum StiffnessModel {
 }
 
 fn default_delta() -> f64 {
-    1e-4
+    crate::stiffness::DEFAULT_DELTA
 }
 fn d_kappa() -> f64 {
     0.6
@@ -390,7 +390,7 @@ pub fn particles_3d(m: &Morph) -> Result<Vec<Particle3>, MorphError> {
 }
 
 /// Mean of points (origin for none).
-fn centroid(points: impl Iterator<Item = [f64; 3]>) -> [f64; 3] {
+pub fn centroid(points: impl Iterator<Item = [f64; 3]>) -> [f64; 3] {
     let (mut c, mut n) = ([0.0; 3], 0usize);
     for p in points {
         c = crate::mesh::add(c, p);
