@@ -15,6 +15,7 @@
 use crate::artifact::DefectsArtifact;
 use crate::diffuse::evolution::{
     layer_width, profile, Energies, Morph, MorphError, MorphParams, MorphState, StepStats,
+    TensionScheme,
 };
 use crate::diffuse::grid::Grid;
 use crate::diffuse::init::DensityExtension;
@@ -132,6 +133,9 @@ pub struct MorphScene {
     /// GMRES restart length (Krylov vectors kept) of the φ solve.
     #[serde(default = "d_restart")]
     pub gmres_restart: usize,
+    /// Time discretisation of the tension term: "split" (default, σ⁻ explicit) or "implicit".
+    #[serde(default)]
+    pub tension: TensionScheme,
     /// Diffuse PFC alone (φ fixed) for this long before the coupled run.
     #[serde(default)]
     pub relax_time: f64,
@@ -508,6 +512,10 @@ pub struct TimeSeries {
     pub particles: Vec<usize>,
     pub phi_iterations: Vec<usize>,
     pub rho_iterations: Vec<usize>,
+    /// Profile stability margin of the last step ([`crate::diffuse::evolution::profile_margin`];
+    /// null: no negative tension in the layer, or no step yet).
+    #[serde(default)]
+    pub profile_margin: Vec<Option<f64>>,
     pub wall_s: Vec<f64>,
 }
 
@@ -692,6 +700,7 @@ pub fn run(
         solver_tol: scene.solver_tol,
         max_iters: scene.max_iters,
         restart: scene.gmres_restart,
+        tension: scene.tension,
         printed_signs: false,
     };
     let ckpt_path = out_dir.join("checkpoint.json");
@@ -852,6 +861,9 @@ pub fn run(
                 series.particles.push(parts);
                 series.phi_iterations.push(last_stats.phi_iterations);
                 series.rho_iterations.push(last_stats.rho_iterations);
+                series
+                    .profile_margin
+                    .push(Some(last_stats.profile_margin).filter(|v| v.is_finite() && *v > 0.0));
                 series
                     .wall_s
                     .push(wall_before + start.elapsed().as_secs_f64());

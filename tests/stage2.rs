@@ -6,7 +6,7 @@
 //! 4.2–5 cells) so the whole file runs in about 15 s on two cores (release build).
 
 use capsid::artifact::DefectsArtifact;
-use capsid::diffuse::evolution::{profile, Energies, Morph, MorphParams};
+use capsid::diffuse::evolution::{profile, Energies, Morph, MorphParams, TensionScheme};
 use capsid::diffuse::grid::Grid;
 use capsid::diffuse::init::DensityExtension;
 use capsid::diffuse::isosurface::extract_isosurface;
@@ -81,6 +81,7 @@ fn params(m_a: f64, m_v: f64, tau: f64, couple_density: bool) -> MorphParams {
         solver_tol: 1e-8,
         max_iters: 1000,
         restart: 100,
+        tension: TensionScheme::default(),
         printed_signs: false,
     }
 }
@@ -892,4 +893,83 @@ fn stabilization_below_epsilon_is_refused() {
         err.contains("`stabilization`") && err.contains("0.4"),
         "{err}"
     );
+}
+
+// ---------------------------------------------------------------------------------------------
+// Tension: split against implicit, and the profile-stability margin.
+// ---------------------------------------------------------------------------------------------
+
+/// Steps until `steps` or the first error; returns (steps done, the error, max φ iterations).
+fn run_steps(m: &mut Morph, steps: usize) -> (usize, Option<String>, usize) {
+    let mut it = 0;
+    for s in 0..steps {
+        match m.step() {
+            Ok(st) => it = it.max(st.phi_iterations),
+            Err(e) => return (s, Some(e.to_string()), it),
+        }
+    }
+    (steps, None, it)
+}
+
+/// At τ = 0.1 with the density coupled, the tension σ = M_A(A − A₀) − ρμ is negative in parts of
+/// the layer (ρμ ≈ 9 at the start) and the bending term with a soft κ_N = 10⁻² cannot hold the
+/// backward diffusion −σw: the implicit σ makes the φ operator indefinite and GMRES stalls
+/// (measured: relative residual 1.1e-3 after 1000 iterations at step 1), the split scheme
+/// (σ⁻ explicit) converges (measured: ≤ 24 iterations per step).
+#[test]
+fn split_tension_converges_where_implicit_stalls() {
+    let mut results = Vec::new();
+    for tension in [TensionScheme::Implicit, TensionScheme::Split] {
+        let mut p = params(1.0, 0.0, 0.1, true);
+        p.tension = tension;
+        p.max_iters = 1000;
+        let (mut m, _) = morph_from_artifact(p, 0.6);
+        m.kappa_n.iter_mut().for_each(|k| *k = 1e-2);
+        let res = run_steps(&mut m, 3);
+        println!("{tension:?}: {res:?}");
+        results.push(res);
+    }
+    let (imp, split) = (&results[0], &results[1]);
+    assert!(
+        imp.1.as_deref().is_some_and(|e| e.contains("phi solve")),
+        "implicit: {imp:?}"
+    );
+    assert_eq!(split.0, 3, "split: {split:?}");
+    assert!(split.2 < 150, "split: {split:?}");
+}
+
+/// The profile margin κ_N/((2/3)κ²|σ⁻|) predicts where the interface profile itself becomes
+/// unstable: with uniform κ_N = 10⁻³ (margin ≪ 1) the split scheme runs φ out of [−1, 2] and
+/// the run stops with the documented blow-up naming the margin (measured: at step 51, after the
+/// margin fell from ~0.05 to 3e-5); with κ_N = 20 (margin > 1 over the run, measured 6.0) the
+/// same steps keep φ in [−0.1, 1.1].
+#[test]
+fn profile_margin_predicts_the_profile_blow_up() {
+    let mut p = params(1.0, 0.0, 0.1, true);
+    p.tension = TensionScheme::Split;
+    let (mut soft, _) = morph_from_artifact(p.clone(), 0.6);
+    soft.kappa_n.iter_mut().for_each(|k| *k = 1e-3);
+    let res = run_steps(&mut soft, 100);
+    println!("kappa_N = 1e-3: {res:?}");
+    let err = res.1.expect("soft interface must blow up");
+    assert!(err.contains("phase field left"), "{err}");
+    assert!(err.contains("profile margin"), "{err}");
+
+    let (mut stiff, _) = morph_from_artifact(p, 0.6);
+    stiff.kappa_n.iter_mut().for_each(|k| *k = 20.0);
+    let mut min_margin = f64::INFINITY;
+    for s in 0..res.0 + 1 {
+        let st = stiff
+            .step()
+            .unwrap_or_else(|e| panic!("stiff step {s}: {e}"));
+        min_margin = min_margin.min(st.profile_margin);
+    }
+    let (lo, hi) = stiff
+        .state
+        .phi
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
+    println!("kappa_N = 20: margin {min_margin:.3}, phi in [{lo:.4}, {hi:.4}]");
+    assert!(min_margin > 1.0, "{min_margin}");
+    assert!(lo > -0.1 && hi < 1.1, "[{lo}, {hi}]");
 }

@@ -6,7 +6,8 @@
 //! One time step from (φ_m, ρ_m, μ_m):
 //! 1. φ–ω: with w = ω/κ_N = κΔφ − κ⁻¹G'(φ), G' linearised at φ_m, eliminate w and solve
 //!    γκ/τ φ + Δ(κ_N w(φ)) − b w(φ) + M_V h³Σφ = γκ/τ φ_m + M_V V₀   (+ affine parts of w),
-//!    b = κ⁻²G''(φ_m) κ_N + M_A (A_m − A₀) − ρ_m μ_m, by right-preconditioned GMRES (Jacobi).
+//!    b = κ⁻²G''(φ_m) κ_N + σ, σ = M_A (A_m − A₀) − ρ_m μ_m, by right-preconditioned GMRES
+//!    (DCT preconditioner); the negative part of σ is explicit by default ([`TensionScheme`]).
 //!    Writing the coupling terms with w instead of ω/κ_N avoids dividing by κ_N ≈ δκ_N.
 //! 2. ρ–μ–ν on the band B = {e_κ(φ_m) > band_cut · max e_κ}: cells outside carry no unknowns, and
 //!    faces to them carry no flux (zero-flux boundary of the band), E = e_κ(φ_m) + ξ on B.
@@ -52,6 +53,10 @@ pub fn profile(d: f64, kappa: f64) -> f64 {
     0.5 * (1.0 + (d / (2f64.sqrt() * kappa)).tanh())
 }
 
+/// A step that leaves these bounds is a blow-up (φ ∈ [0, 1] and |ρ| ≲ 1 in a sound run).
+pub const PHI_BOUNDS: (f64, f64) = (-1.0, 2.0);
+pub const RHO_BOUND: f64 = 10.0;
+
 #[derive(Clone, Debug)]
 pub struct MorphParams {
     pub kappa: f64,
@@ -73,9 +78,29 @@ pub struct MorphParams {
     pub max_iters: usize,
     /// GMRES restart length of the φ solve.
     pub restart: usize,
+    /// How the tension σ = M_A(A − A₀) − ρμ (the coefficient of −w) enters the φ step.
+    pub tension: TensionScheme,
     /// Use the signs as printed in (4.18)/(6.1): −κ⁻²G''ω and +M_V(V − V₀). Only for the test
     /// that shows they break energy decay; the derived signs are the default.
     pub printed_signs: bool,
+}
+
+/// Time discretisation of the tension term −σw, σ = M_A(A_m − A₀) − ρ_mμ_m.
+///
+/// σ acts as a local surface tension: where σ < 0 the term is backward diffusion of φ, held in
+/// check only by the bending term Δ(κ_N w), which is weak where κ_N ≈ δκ_N. Implicit, it makes
+/// the φ operator indefinite once τ|σ|κλ_max > γκ (λ_max = 12/h² the largest eigenvalue of −Δ_h),
+/// and GMRES stalls. `Split` keeps σ⁺ = max(σ, 0) implicit and moves σ⁻ = min(σ, 0) to the
+/// right-hand side at φ_m, so the operator keeps the sign of c₀ + bending + σ⁺ (a convex–concave
+/// split in the sense of Eyre). Test: `split_tension_converges_where_implicit_stalls`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TensionScheme {
+    /// σ implicit (linearised at φ_m), as in the paper's (6.1).
+    Implicit,
+    /// σ⁺ implicit, σ⁻ explicit (default).
+    #[default]
+    Split,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -102,6 +127,24 @@ pub struct StepStats {
     pub phi_iterations: usize,
     pub rho_iterations: usize,
     pub band_cells: usize,
+    /// min over the layer of κ_N / ((2/3)κ²|σ⁻|) at φ_m (∞ without negative tension). Below 1
+    /// the interface profile itself is unstable there, see [`profile_margin`].
+    pub profile_margin: f64,
+}
+
+/// Stability margin of the interface profile under negative tension.
+///
+/// For the planar profile the second variation of F_H + σA along a normal mode u with
+/// Hu = ηu, H = −κ∂² + κ⁻¹G''(φ), is κ_N η²/κ + ση. H has the eigenvalues 0 (translation: the
+/// shape moves), 3/(2κ) (the profile's own bound state; Pöschl–Teller with ℓ = 2) and the
+/// continuum from 2/κ. So with σ < 0 the profile is unstable iff κ_N < (2/3)κ²|σ|; there φ runs
+/// out of [0, 1] within a few steps (measured: VBS M_N = 300, δκ_N = 10⁻⁴, σ ≈ −2). The margin is
+/// min κ_N / ((2/3)κ²|σ|) over the cells with e > cut.
+pub fn profile_margin(kappa: f64, kappa_n: &[f64], sigma: &[f64], e: &[f64], cut: f64) -> f64 {
+    (0..kappa_n.len())
+        .filter(|&i| e[i] > cut && sigma[i] < 0.0)
+        .map(|i| kappa_n[i] / (2.0 / 3.0 * kappa * kappa * -sigma[i]))
+        .fold(f64::INFINITY, f64::min)
 }
 
 /// Fields of the diffuse evolution.
@@ -335,6 +378,9 @@ impl Morph {
             .zip(&ddg)
             .map(|(f, d)| -(dg_dw(*f) - d * f) / k)
             .collect();
+        // b = κ⁻²G''κ_N + σ (implicit part), σ_exp the explicit part of the tension.
+        let mut sigma_exp = vec![0.0; n];
+        let mut sigma_all = vec![0.0; n];
         let b: Vec<f64> = (0..n)
             .map(|i| {
                 let coupling = if p.couple_density {
@@ -343,9 +389,21 @@ impl Morph {
                     0.0
                 };
                 let sg = if p.printed_signs { -1.0 } else { 1.0 };
-                sg * ddg[i] * self.kappa_n[i] / (k * k) + p.m_a * (a_m - self.a0) - coupling
+                let mut sigma = p.m_a * (a_m - self.a0) - coupling;
+                sigma_all[i] = sigma;
+                if p.tension == TensionScheme::Split && sigma < 0.0 {
+                    sigma_exp[i] = sigma;
+                    sigma = 0.0;
+                }
+                sg * ddg[i] * self.kappa_n[i] / (k * k) + sigma
             })
             .collect();
+        let w_m = self.w_of(&phi_m)?;
+        // Implicit area penalty: A(φ) ≈ A_m − h³⟨w_m, φ − φ_m⟩ (δA/δφ = −w) in M_A(A − A₀)w adds
+        // the symmetric rank-one term M_A h³ w_m⟨w_m, φ⟩. With A lagged alone, A oscillated with
+        // growing amplitude once τ M_A h³|w|²/(γκ) > 2 (VBS M_N = 300, τ = 0.1).
+        let area_rank_one = p.m_a * grid.cell_volume();
+        let wm_phim: f64 = w_m.iter().zip(&phi_m).map(|(a, b)| a * b).sum();
         let c0 = p.gamma * k / tau;
         let vol_sign = if p.printed_signs { -1.0 } else { 1.0 };
         let kn = &self.kappa_n;
@@ -361,16 +419,22 @@ impl Morph {
             // Implicit volume penalty: the rank-one term M_V h³ Σφ (explicit, it is unstable once
             // τ M_V |Ω| / (γκ) > 2, |Ω| the whole box).
             let vol = vol_sign * p.m_v * grid.cell_volume() * x.iter().sum::<f64>();
+            let area = area_rank_one * w_m.iter().zip(x).map(|(a, b)| a * b).sum::<f64>();
             for i in 0..n {
-                y[i] += c0 * x[i] - b[i] * w[i] + vol;
+                y[i] += c0 * x[i] - b[i] * w[i] + vol + area * w_m[i];
             }
         });
-        // rhs = c0 φ_m + M_V V0 − Δ(κ_N r2) + b r2
+        // rhs = c0 φ_m + M_V V0 − Δ(κ_N r2) + b r2 + σ_exp w(φ_m) + M_A h³⟨w_m, φ_m⟩ w_m
         let knr2: Vec<f64> = r2.iter().zip(kn).map(|(a, b)| a * b).collect();
         let mut lap_knr2 = vec![0.0; n];
         grid.laplacian(&knr2, &mut lap_knr2)?;
         let rhs: Vec<f64> = (0..n)
-            .map(|i| c0 * phi_m[i] + vol_sign * p.m_v * self.v0 - lap_knr2[i] + b[i] * r2[i])
+            .map(|i| {
+                c0 * phi_m[i] + vol_sign * p.m_v * self.v0 - lap_knr2[i]
+                    + b[i] * r2[i]
+                    + sigma_exp[i] * w_m[i]
+                    + area_rank_one * wm_phim * w_m[i]
+            })
             .collect();
         // Preconditioner: the constant-coefficient operator c0 + κ̄κ(λ + 2/κ²)², λ the eigenvalues
         // of −Δ_h, inverted exactly by DCT; κ̄ = mean of κ_N. It is the bulk (G'' = 2) part of the
@@ -401,8 +465,11 @@ impl Morph {
                 step: self.state.step + 1,
                 err,
             })?;
+        let emax = e_m.iter().cloned().fold(0.0, f64::max);
+        let margin = profile_margin(k, kn, &sigma_all, &e_m, p.band_cut * emax);
         let mut stats = StepStats {
             phi_iterations: info.iterations,
+            profile_margin: margin,
             ..Default::default()
         };
         if phi.iter().any(|v| !v.is_finite()) {
@@ -410,6 +477,23 @@ impl Morph {
                 step: self.state.step + 1,
                 time: self.state.time + tau,
                 what: "non-finite phase field".into(),
+            });
+        }
+        // The double well holds φ in [0, 1] up to small overshoots; far outside, the step has
+        // lost the profile (seen at M_N = 300, τ = 0.1: the energy grew 10³⁰× before any NaN).
+        let (lo, hi) = phi
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
+        if lo < PHI_BOUNDS.0 || hi > PHI_BOUNDS.1 {
+            return Err(MorphError::BlowUp {
+                step: self.state.step + 1,
+                time: self.state.time + tau,
+                what: format!(
+                    "phase field left [{}, {}] (min {lo:.3e}, max {hi:.3e}); profile margin \
+                     min κ_N/((2/3)κ²|σ⁻|) = {margin:.3e} (below 1 the interface profile is \
+                     unstable: raise stiffness.delta)",
+                    PHI_BOUNDS.0, PHI_BOUNDS.1
+                ),
             });
         }
         if p.couple_density {
@@ -531,11 +615,12 @@ impl Morph {
                 }
             })
             .collect();
-        if rho.iter().any(|v| !v.is_finite()) {
+        let rmax = rho.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+        if !rmax.is_finite() || rmax > RHO_BOUND {
             return Err(MorphError::BlowUp {
                 step: self.state.step + 1,
                 time: self.state.time + tau,
-                what: "non-finite density".into(),
+                what: format!("density left [−{RHO_BOUND}, {RHO_BOUND}] (max |ρ| = {rmax:.3e})"),
             });
         }
         Ok((rho, mu, iters, cells))
@@ -624,6 +709,34 @@ mod tests {
             }
         }
         r / s
+    }
+
+    /// The constant of [`profile_margin`]: the linearised profile operator H = −κ∂² + κ⁻¹G''(φ)
+    /// of the planar tanh profile has eigenvalues 0 (translation) and 3/(2κ) below its continuum
+    /// 2/κ. Checked on a fine 1-D grid (Dirichlet ends 8κ away, where φ'' is 1e-6 of its peak).
+    #[test]
+    fn profile_operator_has_the_poschl_teller_spectrum() {
+        let kappa = 0.6;
+        let (l, n) = (8.0 * kappa, 600usize);
+        let h = 2.0 * l / n as f64;
+        let mut a = nalgebra::DMatrix::<f64>::zeros(n, n);
+        for i in 0..n {
+            let x = -l + (i as f64 + 0.5) * h;
+            a[(i, i)] = 2.0 * kappa / (h * h) + ddg_dw(profile(x, kappa)) / kappa;
+            if i + 1 < n {
+                a[(i, i + 1)] = -kappa / (h * h);
+                a[(i + 1, i)] = -kappa / (h * h);
+            }
+        }
+        let mut ev: Vec<f64> = a.symmetric_eigen().eigenvalues.iter().cloned().collect();
+        ev.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        println!(
+            "lowest eigenvalues × κ: {:?}",
+            &ev[..4].iter().map(|e| e * kappa).collect::<Vec<_>>()
+        );
+        assert!((ev[0] * kappa).abs() < 1e-3, "{}", ev[0]);
+        assert!((ev[1] * kappa - 1.5).abs() < 1e-2, "{}", ev[1] * kappa);
+        assert!(ev[2] * kappa > 1.9, "{}", ev[2] * kappa);
     }
 
     /// The pair G = r²(1 − r)², φ = ½(1 + tanh(d/(√2κ))) is stationary for the area functional:
