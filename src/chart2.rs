@@ -263,6 +263,8 @@ fn probe2(base: &MorphScene, extra: serde_json::Value, from: &Path, dir: &Path) 
         progress: false,
         ..Default::default()
     };
+    // A run that fails before its time loop must not leave an older run's files to be read.
+    let _ = std::fs::remove_dir_all(dir);
     let t0 = std::time::Instant::now();
     let res = stage2::run(&sc, from, dir, &opts);
     let wall = t0.elapsed().as_secs_f64();
@@ -308,7 +310,11 @@ fn probe2(base: &MorphScene, extra: serde_json::Value, from: &Path, dir: &Path) 
             ok: false,
             error: Some(e.to_string()),
             t_reached: ts.time.last().cloned().unwrap_or(0.0),
-            min_margin,
+            // The failing step's margin is only in the message (the series ends one step before).
+            min_margin: match (min_margin, margin_in_message(&e.to_string())) {
+                (Some(a), Some(b)) => Some(a.min(b)),
+                (a, b) => a.or(b),
+            },
             phi_iterations: mean(&ts.phi_iterations),
             rho_iterations: mean(&ts.rho_iterations),
             wall,
@@ -318,6 +324,13 @@ fn probe2(base: &MorphScene, extra: serde_json::Value, from: &Path, dir: &Path) 
             mass_drift,
         },
     })
+}
+
+/// The margin quoted by a profile blow-up ("… profile margin min κ_N/((2/3)κ²|σ⁻|) = X (…").
+fn margin_in_message(msg: &str) -> Option<f64> {
+    let rest = &msg[msg.find("profile margin")?..];
+    let rest = &rest[rest.find("= ")? + 2..];
+    rest.split_whitespace().next()?.parse().ok()
 }
 
 fn merged(base: &MorphScene, extra: serde_json::Value) -> Result<MorphScene> {
@@ -370,7 +383,6 @@ fn failure_charts(
         let mut pts = Vec::new();
         for &h in &hs {
             let mut probes_json = Vec::new();
-            let mut first_failure: Option<serde_json::Value> = None;
             let (limit, _) = largest_stable(lo, hi, ratio, |tau| {
                 let dir = work.join(format!("stab_{tension}_h{h}_tau{tau:.3e}"));
                 let p = probe2(
@@ -383,11 +395,6 @@ fn failure_charts(
                 match p {
                     Ok(p) => {
                         probes_json.push(json!({"tau": tau, "probe": p.json()}));
-                        if !p.ok && first_failure.is_none() {
-                            first_failure = Some(
-                                json!({"tau": tau, "error": p.error, "checkpoint_kept": p.checkpoint}),
-                            );
-                        }
                         p.ok
                     }
                     Err(e) => {
@@ -396,6 +403,18 @@ fn failure_charts(
                     }
                 }
             })?;
+            // The failure that bounds the limit: the probe at the bracket's unstable τ.
+            let bound = match limit {
+                StabilityLimit::Bracketed { unstable, .. } => Some(unstable),
+                StabilityLimit::Below { tau } => Some(tau),
+                StabilityLimit::AtLeast { .. } => None,
+            };
+            let failure_at_limit = bound.and_then(|u| {
+                probes_json
+                    .iter()
+                    .find(|p| p["tau"].as_f64() == Some(u))
+                    .map(|p| json!({"tau": u, "error": p["probe"]["error"], "checkpoint_kept": p["probe"]["checkpoint_kept"]}))
+            });
             let best = limit.largest_stable();
             if let Some(t) = best {
                 pts.push((h, t));
@@ -405,7 +424,7 @@ fn failure_charts(
                 json!({"tension": tension, "h": h, "limit": format!("{limit:?}"),
                 "largest_stable_tau": best,
                 "at_least": matches!(limit, StabilityLimit::AtLeast { .. }),
-                "first_failure": first_failure, "probes": probes_json}),
+                "failure_at_limit": failure_at_limit, "probes": probes_json}),
             );
         }
         series.push(Series::new(
@@ -422,7 +441,7 @@ fn failure_charts(
                 "Stage two stability, VBS 9 (M_N = 3, β = 0.06, L = 9), {steps} steps, τ ∈ [{lo}, {hi}]"
             ),
             x_label: "grid spacing h (dimensionless)".into(),
-            y_label: "largest stable τ (dimensionless)".into(),
+            y_label: "largest τ that survives 10 steps (dimensionless)".into(),
             series,
             log_y: true,
             ..Default::default()
@@ -488,7 +507,13 @@ fn failure_charts(
             if let Some(mm) = p.min_margin {
                 pm.push((d, mm));
             }
-            pr.push((d, p.t_reached / t_end));
+            // Finished: 1; failed: the time of the failing step (never 0, so it shows on log y).
+            let reached = if p.ok {
+                1.0
+            } else {
+                (p.t_reached + base.tau) / t_end
+            };
+            pr.push((d, reached));
             delta_rows.push((row, p.surface));
         }
         margin_series.push(Series::new(
@@ -497,7 +522,7 @@ fn failure_charts(
             Style::LineMarkers,
         ));
         reached_series.push(Series::new(
-            format!("{label}: fraction of T reached"),
+            format!("{label}: time of failure / T (1: finished)"),
             pr,
             Style::LineMarkers,
         ));
@@ -578,9 +603,14 @@ fn failure_charts(
             "xi sweep: cut {cut:e} xi {xi:e}: ok {} CG {:.1} GMRES {:.1}",
             p.ok, p.rho_iterations, p.phi_iterations
         );
+        let pts: Vec<(f64, f64)> = if p.ok {
+            vec![(xi, p.rho_iterations)]
+        } else {
+            vec![]
+        };
         match by_cut.iter_mut().find(|(c, _)| *c == cut) {
-            Some((_, v)) => v.push((xi, p.rho_iterations)),
-            None => by_cut.push((cut, vec![(xi, p.rho_iterations)])),
+            Some((_, v)) => v.extend(pts),
+            None => by_cut.push((cut, pts)),
         }
         xi_rows.push(row);
     }
@@ -620,6 +650,19 @@ mod tests {
             triangles: m.triangles,
             point_data: vec![],
         }
+    }
+
+    #[test]
+    fn margin_is_read_back_from_the_blow_up_message() {
+        let msg = crate::diffuse::evolution::phi_bounds_message(-0.1, 2.5, 3.25e-4);
+        assert_eq!(
+            margin_in_message(&format!("blow-up at step 3: {msg}")),
+            Some(3.25e-4)
+        );
+        assert_eq!(
+            margin_in_message("phi solve at step 1: NoConvergence"),
+            None
+        );
     }
 
     #[test]

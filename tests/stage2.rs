@@ -914,8 +914,10 @@ fn run_steps(m: &mut Morph, steps: usize) -> (usize, Option<String>, usize) {
 /// At τ = 0.1 with the density coupled, the tension σ = M_A(A − A₀) − ρμ is negative in parts of
 /// the layer (ρμ ≈ 9 at the start) and the bending term with a soft κ_N = 10⁻² cannot hold the
 /// backward diffusion −σw: the implicit σ makes the φ operator indefinite and GMRES stalls
-/// (measured: relative residual 1.1e-3 after 1000 iterations at step 1), the split scheme
-/// (σ⁻ explicit) converges (measured: ≤ 24 iterations per step).
+/// (measured: relative residual 1.1e-3 after 1000 iterations at step 1; τσ² ≈ 8 ≫ 4γκ_N = 0.04),
+/// the split scheme (σ⁻ explicit) converges (measured: ≤ 24 iterations per step). This is the
+/// linear solve only: at this κ_N the margin is ≪ 1, and 3 steps are too few for the profile to
+/// go (see the next test).
 #[test]
 fn split_tension_converges_where_implicit_stalls() {
     let mut results = Vec::new();
@@ -938,11 +940,13 @@ fn split_tension_converges_where_implicit_stalls() {
     assert!(split.2 < 150, "split: {split:?}");
 }
 
-/// The profile margin κ_N/((2/3)κ²|σ⁻|) predicts where the interface profile itself becomes
-/// unstable: with uniform κ_N = 10⁻³ (margin ≪ 1) the split scheme runs φ out of [−1, 2] and
-/// the run stops with the documented blow-up naming the margin (measured: at step 51, after the
-/// margin fell from ~0.05 to 3e-5); with κ_N = 20 (margin > 1 over the run, measured 6.0) the
-/// same steps keep φ in [−0.1, 1.1].
+/// The profile margin κ_N/((2/3)κ²|σ⁻|), a frozen-coefficient indicator, separates a soft
+/// interface that loses its profile from a stiff one that keeps it: with uniform κ_N = 10⁻³ the
+/// split scheme runs φ out of [−1, 2] and the run stops with the documented blow-up, the margin
+/// of the failing step below 1 (measured: 3e-4 at step 1 where ρμ ≈ 9, 0.04–0.07 over the next
+/// ~50 steps, 3e-5 at the blow-up at step 51); with κ_N = 20 (margin > 1 at every step, measured
+/// min 6.0) the same steps keep φ in [−0.1, 1.1]. Margin > 1 does not exclude buckling (the
+/// translation branch is unstable for wavenumbers k² < |σ|/κ_N), which keeps φ in [0, 1].
 #[test]
 fn profile_margin_predicts_the_profile_blow_up() {
     let mut p = params(1.0, 0.0, 0.1, true);
@@ -953,7 +957,9 @@ fn profile_margin_predicts_the_profile_blow_up() {
     println!("kappa_N = 1e-3: {res:?}");
     let err = res.1.expect("soft interface must blow up");
     assert!(err.contains("phase field left"), "{err}");
-    assert!(err.contains("profile margin"), "{err}");
+    let at_failure = soft.last_profile_margin;
+    println!("margin at the failing step {at_failure:.3e}");
+    assert!(at_failure < 1.0, "{at_failure}");
 
     let (mut stiff, _) = morph_from_artifact(p, 0.6);
     stiff.kappa_n.iter_mut().for_each(|k| *k = 20.0);

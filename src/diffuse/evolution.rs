@@ -88,15 +88,17 @@ pub struct MorphParams {
 /// Time discretisation of the tension term −σw, σ = M_A(A_m − A₀) − ρ_mμ_m.
 ///
 /// σ acts as a local surface tension: where σ < 0 the term is backward diffusion of φ, held in
-/// check only by the bending term Δ(κ_N w), which is weak where κ_N ≈ δκ_N. Implicit, it makes
-/// the φ operator indefinite once τ|σ|κλ_max > γκ (λ_max = 12/h² the largest eigenvalue of −Δ_h),
-/// and GMRES stalls. `Split` keeps σ⁺ = max(σ, 0) implicit and moves σ⁻ = min(σ, 0) to the
-/// right-hand side at φ_m, so the operator keeps the sign of c₀ + bending + σ⁺ (a convex–concave
-/// split in the sense of Eyre). Test: `split_tension_converges_where_implicit_stalls`.
+/// check only by the bending term Δ(κ_N w), which is weak where κ_N ≈ δκ_N. Implicit, the
+/// frozen-coefficient symbol of the φ operator is γκ/τ − |σ|κλ + κ_Nκλ², negative for some λ
+/// once τσ² > 4γκ_N (and |σ|/(2κ_N) ≤ λ_max = 12/h²): the operator is indefinite and GMRES
+/// stalls. `Split` keeps σ⁺ = max(σ, 0) implicit and moves σ⁻ = min(σ, 0) to the right-hand side
+/// at φ_m, so that term no longer enters the operator. This is a heuristic in the spirit of a
+/// convex–concave split, not an energy guarantee (A is not convex in φ). Both schemes carry the
+/// rank-one area term. Test: `split_tension_converges_where_implicit_stalls`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum TensionScheme {
-    /// σ implicit (linearised at φ_m), as in the paper's (6.1).
+    /// σ implicit (linearised at φ_m), the paper's (6.1) treatment of σ.
     Implicit,
     /// σ⁺ implicit, σ⁻ explicit (default).
     #[default]
@@ -130,6 +132,16 @@ pub struct StepStats {
     /// min over the layer of κ_N / ((2/3)κ²|σ⁻|) at φ_m (∞ without negative tension). Below 1
     /// the interface profile itself is unstable there, see [`profile_margin`].
     pub profile_margin: f64,
+}
+
+/// The blow-up message when φ leaves [`PHI_BOUNDS`]; quotes the step's profile margin.
+pub fn phi_bounds_message(lo: f64, hi: f64, margin: f64) -> String {
+    format!(
+        "phase field left [{}, {}] (min {lo:.3e}, max {hi:.3e}); profile margin \
+         min κ_N/((2/3)κ²|σ⁻|) = {margin:.3e} (below 1 the interface profile is unstable: raise \
+         stiffness.delta)",
+        PHI_BOUNDS.0, PHI_BOUNDS.1
+    )
 }
 
 /// Stability margin of the interface profile under negative tension.
@@ -189,6 +201,8 @@ pub struct Morph {
     pub a0: f64,
     pub v0: f64,
     pub state: MorphState,
+    /// [`profile_margin`] of the last step attempted (also of one that failed).
+    pub last_profile_margin: f64,
 }
 
 fn pfc_f(r: f64, eps: f64) -> f64 {
@@ -222,6 +236,7 @@ impl Morph {
                 time: 0.0,
                 step: 0,
             },
+            last_profile_margin: f64::INFINITY,
         };
         let e = m.e_kappa(&m.state.phi)?;
         m.a0 = m.grid.integrate(&e)?;
@@ -364,6 +379,13 @@ impl Morph {
 
     /// One time step; returns the solver statistics.
     pub fn step(&mut self) -> Result<StepStats, MorphError> {
+        let mut margin = f64::INFINITY;
+        let res = self.step_inner(&mut margin);
+        self.last_profile_margin = margin;
+        res
+    }
+
+    fn step_inner(&mut self, margin_out: &mut f64) -> Result<StepStats, MorphError> {
         let grid = &self.grid;
         let n = grid.len();
         let p = &self.p;
@@ -458,6 +480,9 @@ impl Morph {
             max_iters: p.max_iters,
             restart: p.restart,
         };
+        let emax = e_m.iter().cloned().fold(0.0, f64::max);
+        let margin = profile_margin(k, kn, &sigma_all, &e_m, p.band_cut * emax);
+        *margin_out = margin;
         let mut phi = phi_m.clone();
         let info: KrylovInfo =
             gmres(&op, &pre, &rhs, &mut phi, &params).map_err(|err| MorphError::Solver {
@@ -465,8 +490,6 @@ impl Morph {
                 step: self.state.step + 1,
                 err,
             })?;
-        let emax = e_m.iter().cloned().fold(0.0, f64::max);
-        let margin = profile_margin(k, kn, &sigma_all, &e_m, p.band_cut * emax);
         let mut stats = StepStats {
             phi_iterations: info.iterations,
             profile_margin: margin,
@@ -488,12 +511,7 @@ impl Morph {
             return Err(MorphError::BlowUp {
                 step: self.state.step + 1,
                 time: self.state.time + tau,
-                what: format!(
-                    "phase field left [{}, {}] (min {lo:.3e}, max {hi:.3e}); profile margin \
-                     min κ_N/((2/3)κ²|σ⁻|) = {margin:.3e} (below 1 the interface profile is \
-                     unstable: raise stiffness.delta)",
-                    PHI_BOUNDS.0, PHI_BOUNDS.1
-                ),
+                what: phi_bounds_message(lo, hi, margin),
             });
         }
         if p.couple_density {
@@ -713,11 +731,33 @@ mod tests {
 
     /// The constant of [`profile_margin`]: the linearised profile operator H = −κ∂² + κ⁻¹G''(φ)
     /// of the planar tanh profile has eigenvalues 0 (translation) and 3/(2κ) below its continuum
-    /// 2/κ. Checked on a fine 1-D grid (Dirichlet ends 8κ away, where φ'' is 1e-6 of its peak).
+    /// 2/κ. Checked on a fine 1-D grid (Dirichlet ends 8κ away, where φ'' is ~1e-4 of its peak),
+    /// and the bound state on the scenes' grid h = 0.6 ≈ κ: measured 1.33/κ there, so on that grid
+    /// the threshold is ≈ 12 % above the continuum (2/3)κ²|σ| (margin 1 reads as ≈ 0.89).
     #[test]
     fn profile_operator_has_the_poschl_teller_spectrum() {
         let kappa = 0.6;
-        let (l, n) = (8.0 * kappa, 600usize);
+        let (fine, fine_next) = profile_spectrum(kappa, 0.016);
+        println!(
+            "h = 0.016: κ × lowest eigenvalues {:.3e}, {:.5}; next {fine_next:.4}",
+            fine[0], fine[1]
+        );
+        assert!(fine[0].abs() < 1e-3, "{}", fine[0]);
+        assert!((fine[1] - 1.5).abs() < 1e-2, "{}", fine[1]);
+        assert!(fine_next > 1.9, "{fine_next}");
+        let (coarse, _) = profile_spectrum(kappa, 0.6);
+        println!(
+            "h = 0.6: κ × lowest eigenvalues {:.3e}, {:.5}",
+            coarse[0], coarse[1]
+        );
+        assert!((coarse[1] - 1.5).abs() < 0.2, "{}", coarse[1]);
+    }
+
+    /// (κ × the two lowest eigenvalues, κ × the third) of H on [−8κ, 8κ], cell-centred grid of
+    /// spacing ≈ h, Dirichlet ends.
+    fn profile_spectrum(kappa: f64, h: f64) -> ([f64; 2], f64) {
+        let l = 8.0 * kappa;
+        let n = (2.0 * l / h).round() as usize;
         let h = 2.0 * l / n as f64;
         let mut a = nalgebra::DMatrix::<f64>::zeros(n, n);
         for i in 0..n {
@@ -730,13 +770,7 @@ mod tests {
         }
         let mut ev: Vec<f64> = a.symmetric_eigen().eigenvalues.iter().cloned().collect();
         ev.sort_by(|a, b| a.partial_cmp(b).unwrap());
-        println!(
-            "lowest eigenvalues × κ: {:?}",
-            &ev[..4].iter().map(|e| e * kappa).collect::<Vec<_>>()
-        );
-        assert!((ev[0] * kappa).abs() < 1e-3, "{}", ev[0]);
-        assert!((ev[1] * kappa - 1.5).abs() < 1e-2, "{}", ev[1] * kappa);
-        assert!(ev[2] * kappa > 1.9, "{}", ev[2] * kappa);
+        ([ev[0] * kappa, ev[1] * kappa], ev[2] * kappa)
     }
 
     /// The pair G = r²(1 − r)², φ = ½(1 + tanh(d/(√2κ))) is stationary for the area functional:
