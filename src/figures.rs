@@ -305,22 +305,34 @@ fn surface_view(run: &MorphRun, index: usize, colour: Colour, title: &str) -> Re
             r.iter().map(|x| x - mean).collect()
         }
     };
-    // Final defects, pushed out to the surface along their direction so they are not hidden.
-    let rmax = mesh
+    // Final defects sit inside the layer, up to half its width off the isosurface: draw each at
+    // the surface radius in its direction (the vertex closest in angle), 1 % outward so the
+    // hidden-marker test keeps it. A single radius (the largest) left markers floating beside
+    // elongated shapes.
+    let dirs: Vec<([f64; 3], f64)> = mesh
         .points
         .iter()
-        .map(|p| norm(sub(*p, cen)))
-        .fold(0.0, f64::max);
+        .map(|p| {
+            let d = sub(*p, cen);
+            (normalize(d), norm(d))
+        })
+        .collect();
+    let surface_radius = |u: [f64; 3]| {
+        dirs.iter()
+            .map(|(d, r)| (d[0] * u[0] + d[1] * u[1] + d[2] * u[2], *r))
+            .fold((f64::MIN, 0.0), |a, b| if b.0 > a.0 { b } else { a })
+            .1
+    };
     let markers: Vec<Marker> = run
         .summary
         .final_particles
         .iter()
         .filter(|p| p.coordination != 6)
         .map(|p| Marker {
-            position: crate::mesh::add(
-                cen,
-                crate::mesh::scale(normalize(sub(p.position, cen)), rmax),
-            ),
+            position: {
+                let u = normalize(sub(p.position, cen));
+                crate::mesh::add(cen, crate::mesh::scale(u, 1.01 * surface_radius(u)))
+            },
             color: match p.coordination {
                 5 => "#d62728".into(),
                 4 => "#ff7f0e".into(),
