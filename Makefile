@@ -59,7 +59,7 @@ fig7-large: build
 	$(BIN) fig7 --data data/fig7
 
 # Speed-versus-accuracy charts, stability map, failure modes: data/chart/*.svg + *.json
-# (stage one ~3 min, stage two ~19 min on 2 cores).
+# (stage one ~2 min, stage two ~12.5 min on 2 cores).
 chart: build
 	$(BIN) chart --out data/chart
 	$(BIN) chart --stage2 --out data/chart
