@@ -14,8 +14,8 @@
 
 use crate::artifact::DefectsArtifact;
 use crate::diffuse::evolution::{
-    layer_width, profile, Energies, Morph, MorphError, MorphParams, MorphState, StepStats,
-    TensionScheme,
+    layer_width, profile, Energies, Morph, MorphError, MorphParams, MorphState, PhiPreconditioner,
+    StepStats, TensionScheme,
 };
 use crate::diffuse::grid::Grid;
 use crate::diffuse::init::DensityExtension;
@@ -136,6 +136,9 @@ pub struct MorphScene {
     /// Time discretisation of the tension term: "split" (default, σ⁻ explicit) or "implicit".
     #[serde(default)]
     pub tension: TensionScheme,
+    /// Preconditioner of the φ solve: "scaled" (default) or "mean".
+    #[serde(default)]
+    pub phi_preconditioner: PhiPreconditioner,
     /// Diffuse PFC alone (φ fixed) for this long before the coupled run.
     #[serde(default)]
     pub relax_time: f64,
@@ -701,6 +704,7 @@ pub fn run(
         max_iters: scene.max_iters,
         restart: scene.gmres_restart,
         tension: scene.tension,
+        preconditioner: scene.phi_preconditioner,
         printed_signs: false,
     };
     let ckpt_path = out_dir.join("checkpoint.json");

@@ -82,6 +82,7 @@ fn params(m_a: f64, m_v: f64, tau: f64, couple_density: bool) -> MorphParams {
         max_iters: 1000,
         restart: 100,
         tension: TensionScheme::default(),
+        preconditioner: Default::default(),
         printed_signs: false,
     }
 }
@@ -978,4 +979,36 @@ fn profile_margin_predicts_the_profile_blow_up() {
     println!("kappa_N = 20: margin {min_margin:.3}, phi in [{lo:.4}, {hi:.4}]");
     assert!(min_margin > 1.0, "{min_margin}");
     assert!(lo > -0.1 && hi < 1.1, "[{lo}, {hi}]");
+}
+
+/// The D^{-½}-scaled DCT preconditioner carries the variation of κ_N: on a strongly varying DDL
+/// κ_N (M_N = 1200, 12 defects) it needs fewer GMRES iterations than the mean-κ_N one, and both
+/// give the same φ to the solver tolerance.
+#[test]
+fn scaled_preconditioner_needs_fewer_iterations() {
+    use capsid::diffuse::evolution::PhiPreconditioner;
+    let mut out = Vec::new();
+    for pc in [PhiPreconditioner::Mean, PhiPreconditioner::Scaled] {
+        let mut p = params(3.0, 0.0, 0.01, true);
+        p.preconditioner = pc;
+        let (mut m, art) = morph_from_artifact(p, 0.6);
+        m.kappa_n = ico_ddl(art.resolved.radius, 1200.0).kappa_many(&cell_centres(&m.grid));
+        let st = m.step().unwrap();
+        println!("{pc:?}: {} GMRES iterations", st.phi_iterations);
+        out.push((st.phi_iterations, m.state.phi));
+    }
+    let (mean, scaled) = (&out[0], &out[1]);
+    assert!(
+        (scaled.0 as f64) < 0.8 * mean.0 as f64,
+        "scaled {} vs mean {}",
+        scaled.0,
+        mean.0
+    );
+    let diff = mean
+        .1
+        .iter()
+        .zip(&scaled.1)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(diff < 1e-5, "max |Δφ| = {diff:e}");
 }

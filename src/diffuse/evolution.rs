@@ -80,6 +80,8 @@ pub struct MorphParams {
     pub restart: usize,
     /// How the tension σ = M_A(A − A₀) − ρμ (the coefficient of −w) enters the φ step.
     pub tension: TensionScheme,
+    /// Preconditioner of the φ solve.
+    pub preconditioner: PhiPreconditioner,
     /// Use the signs as printed in (4.18)/(6.1): −κ⁻²G''ω and +M_V(V − V₀). Only for the test
     /// that shows they break energy decay; the derived signs are the default.
     pub printed_signs: bool,
@@ -103,6 +105,19 @@ pub enum TensionScheme {
     /// σ⁺ implicit, σ⁻ explicit (default).
     #[default]
     Split,
+}
+
+/// Preconditioner of the φ–ω GMRES solve: the DCT inverse of the constant-coefficient operator
+/// c₀ + κ̄κ(λ + 2/κ²)² (+ the volume term), κ̄ the mean of κ_N, used as it is (`Mean`) or
+/// scaled by D^{-½} on both sides, D = κ_N/κ̄ (`Scaled`, default). Measured GMRES iterations per
+/// step, mean → scaled: DDL 32 M_N = 120 46.6 → 34.3; VBS 9 M_N = 3 36.8 → 28.0; VBS 9 M_N = 300
+/// 149 → 103; DDL 32 M_N = 1200 144 → 79 (README; test `scaled_preconditioner_needs_fewer_iterations`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PhiPreconditioner {
+    Mean,
+    #[default]
+    Scaled,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -185,11 +200,20 @@ pub struct Energies {
 struct SpectralPrecond<'a> {
     sp: &'a NeumannSpectral,
     symbol: &'a (dyn Fn(f64) -> f64 + Sync),
+    /// Optional diagonal scaling s: z = s ⊙ p(−Δ)⁻¹(s ⊙ r).
+    scale: Option<&'a [f64]>,
 }
 
 impl Preconditioner for SpectralPrecond<'_> {
     fn apply(&self, r: &[f64], z: &mut [f64]) {
-        self.sp.solve(self.symbol, r, z);
+        match self.scale {
+            None => self.sp.solve(self.symbol, r, z),
+            Some(sc) => {
+                let rs: Vec<f64> = r.iter().zip(sc).map(|(a, b)| a * b).collect();
+                self.sp.solve(self.symbol, &rs, z);
+                z.iter_mut().zip(sc).for_each(|(a, b)| *a *= b);
+            }
+        }
     }
 }
 
@@ -470,9 +494,16 @@ impl Morph {
             c0 + kbar * k * (lam + shift) * (lam + shift)
                 + if lam == 0.0 { m_v * box_volume } else { 0.0 }
         };
+        // Scaled: P = D^½ P̄ D^½, D = κ_N/κ̄, which carries the variation of κ_N in the bending
+        // part Δκ_NΔ ≈ D^½ κ̄Δ² D^½ (exact for constant κ_N, where it is P̄ itself).
+        let scale: Option<Vec<f64>> = match p.preconditioner {
+            PhiPreconditioner::Scaled => Some(kn.iter().map(|v| (kbar / v).sqrt()).collect()),
+            PhiPreconditioner::Mean => None,
+        };
         let pre = SpectralPrecond {
             sp: &self.spectral,
             symbol: &symbol,
+            scale: scale.as_deref(),
         };
         let params = KrylovParams {
             rel_tol: p.solver_tol,
