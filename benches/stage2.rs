@@ -2,6 +2,7 @@
 //! 50 steps: seconds per step, GMRES and CG iterations per step, peak memory, and the projected
 //! time of the full T = 1 run. Absolute times are noisy on shared machines.
 
+use capsid::diffuse::evolution::PhiPreconditioner;
 use capsid::scene::{self, PfcScene};
 use capsid::stage1::{self, RunOptions};
 use capsid::stage2::{self, MorphScene, Outcome, Stage2Options};
@@ -27,24 +28,28 @@ fn main() {
         progress: false,
         ..Default::default()
     };
-    let t0 = std::time::Instant::now();
-    let out =
-        stage2::run(&sc, &tmp.join("s1/defects.json"), &tmp.join("s2"), &opts).expect("stage two");
-    let wall = t0.elapsed().as_secs_f64();
-    if let Outcome::Finished(s) = out {
-        println!("| scene | cells | steps | s/step | GMRES it/step | CG it/step | peak memory [MiB] | projected T = 1 [min] |");
-        println!("|---|---|---|---|---|---|---|---|");
-        println!(
-            "| fig7_1 (first {steps} steps) | {} | {} | {:.3} | {:.1} | {:.1} | {:.0} | {:.1} |",
-            s.grid_cells.iter().product::<usize>(),
-            s.steps,
-            s.seconds_per_step,
-            s.mean_phi_iterations,
-            s.mean_rho_iterations,
-            s.peak_memory_mb,
-            s.seconds_per_step * 1000.0 / 60.0
-        );
-        println!("(wall {wall:.1} s including set-up)");
+    println!("| scene | φ preconditioner | cells | steps | s/step | GMRES it/step | CG it/step | peak memory [MiB] | projected T = 1 [min] |");
+    println!("|---|---|---|---|---|---|---|---|---|");
+    // Both preconditioners in one run, so their ratio is measured under the same load.
+    for pc in [PhiPreconditioner::Mean, PhiPreconditioner::Scaled] {
+        sc.phi_preconditioner = pc;
+        let t0 = std::time::Instant::now();
+        let out = stage2::run(&sc, &tmp.join("s1/defects.json"), &tmp.join("s2"), &opts)
+            .expect("stage two");
+        let wall = t0.elapsed().as_secs_f64();
+        if let Outcome::Finished(s) = out {
+            println!(
+                "| fig7_1 (first {steps} steps) | {pc:?} | {} | {} | {:.3} | {:.1} | {:.1} | {:.0} | {:.1} |",
+                s.grid_cells.iter().product::<usize>(),
+                s.steps,
+                s.seconds_per_step,
+                s.mean_phi_iterations,
+                s.mean_rho_iterations,
+                s.peak_memory_mb,
+                s.seconds_per_step * 1000.0 / 60.0
+            );
+            println!("(wall {wall:.1} s including set-up)");
+        }
     }
     let _ = std::fs::remove_dir_all(tmp);
 }
