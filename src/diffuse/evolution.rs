@@ -164,9 +164,12 @@ pub fn phi_bounds_message(lo: f64, hi: f64, margin: f64) -> String {
 /// For the planar profile the second variation of F_H + σA along a normal mode u with
 /// Hu = ηu, H = −κ∂² + κ⁻¹G''(φ), is κ_N η²/κ + ση. H has the eigenvalues 0 (translation: the
 /// shape moves), 3/(2κ) (the profile's own bound state; Pöschl–Teller with ℓ = 2) and the
-/// continuum from 2/κ. So with σ < 0 the profile is unstable iff κ_N < (2/3)κ²|σ|; there φ runs
-/// out of [0, 1] within a few steps (measured: VBS M_N = 300, δκ_N = 10⁻⁴, σ ≈ −2). The margin is
-/// min κ_N / ((2/3)κ²|σ|) over the cells with e > cut.
+/// continuum from 2/κ. So for a flat profile with constant σ < 0 and κ_N the profile mode is
+/// unstable iff κ_N < (2/3)κ²|σ|; there φ runs out of [0, 1] (measured: VBS M_N = 300,
+/// δκ_N = 10⁻⁴, σ ≈ −2). With varying σ and κ_N the margin min κ_N / ((2/3)κ²|σ|) over the cells
+/// with e > cut is a frozen-coefficient indicator, not a sharp threshold (margins 0.1–0.3
+/// survived T = 1 in the chart's δκ_N sweep), and margin > 1 does not exclude buckling: the
+/// translation branch is unstable for every σ < 0 at wavenumbers k² < |σ|/κ_N.
 pub fn profile_margin(kappa: f64, kappa_n: &[f64], sigma: &[f64], e: &[f64], cut: f64) -> f64 {
     (0..kappa_n.len())
         .filter(|&i| e[i] > cut && sigma[i] < 0.0)
@@ -447,7 +450,7 @@ impl Morph {
         let w_m = self.w_of(&phi_m)?;
         // Implicit area penalty: A(φ) ≈ A_m − h³⟨w_m, φ − φ_m⟩ (δA/δφ = −w) in M_A(A − A₀)w adds
         // the symmetric rank-one term M_A h³ w_m⟨w_m, φ⟩. With A lagged alone, A oscillated with
-        // growing amplitude once τ M_A h³|w|²/(γκ) > 2 (VBS M_N = 300, τ = 0.1).
+        // growing amplitude once τ M_A h³Σw_m²/(γκ) > 2 (VBS M_N = 300, τ = 0.1).
         let area_rank_one = p.m_a * grid.cell_volume();
         let wm_phim: f64 = w_m.iter().zip(&phi_m).map(|(a, b)| a * b).sum();
         let c0 = p.gamma * k / tau;
