@@ -58,11 +58,7 @@ fn run_one(
     from: &Path,
     dir: &Path,
 ) -> Result<Run> {
-    let mut v = serde_json::to_value(base)?;
-    for (k, x) in extra.as_object().expect("object") {
-        v[k] = x.clone();
-    }
-    let sc: MorphScene = serde_json::from_value(v)?;
+    let sc = merged(base, extra)?;
     let opts = Stage2Options {
         progress: false,
         ..Default::default()
@@ -254,11 +250,7 @@ impl Probe2 {
 }
 
 fn probe2(base: &MorphScene, extra: serde_json::Value, from: &Path, dir: &Path) -> Result<Probe2> {
-    let mut v = serde_json::to_value(base)?;
-    for (k, x) in extra.as_object().expect("object") {
-        v[k] = x.clone();
-    }
-    let sc: MorphScene = serde_json::from_value(v)?;
+    let sc = merged(base, extra)?;
     let opts = Stage2Options {
         progress: false,
         ..Default::default()
@@ -333,6 +325,7 @@ fn margin_in_message(msg: &str) -> Option<f64> {
     rest.split_whitespace().next()?.parse().ok()
 }
 
+/// `base` with the top-level keys of `extra` replaced.
 fn merged(base: &MorphScene, extra: serde_json::Value) -> Result<MorphScene> {
     let mut v = serde_json::to_value(base)?;
     for (k, x) in extra.as_object().expect("object") {
