@@ -10,7 +10,7 @@ use crate::plot::{LinePlot, Series, Style};
 use crate::scene::PfcScene;
 use crate::stage1::{self, RunOptions};
 use crate::stage2::{self, MorphScene, Outcome, Stage2Options};
-use anyhow::{Context, Result};
+use anyhow::Result;
 use parry3d_f64::math::Vector;
 use parry3d_f64::query::PointQuery;
 use parry3d_f64::shape::TriMesh;
@@ -58,34 +58,20 @@ fn run_one(
     from: &Path,
     dir: &Path,
 ) -> Result<Run> {
-    let sc = merged(base, extra)?;
-    let opts = Stage2Options {
-        progress: false,
-        ..Default::default()
+    let p = probe2(base, extra, from, dir)?;
+    let surface = match (&p.error, p.surface) {
+        (None, Some(s)) => s,
+        (None, None) => anyhow::bail!("{label}: no surface"),
+        (Some(_), _) => Default::default(),
     };
-    let t0 = std::time::Instant::now();
-    match stage2::run(&sc, from, dir, &opts) {
-        Ok(Outcome::Finished(s)) => {
-            let last = s.surfaces.last().context("no surface")?;
-            Ok(Run {
-                label: label.into(),
-                wall: t0.elapsed().as_secs_f64(),
-                asphericity: s.asphericity,
-                surface: crate::io::read_vtu(&dir.join(&last.file))?,
-                cells: s.grid_cells.iter().product(),
-                error: None,
-            })
-        }
-        Ok(Outcome::Stopped { .. }) => anyhow::bail!("unexpected stop"),
-        Err(e) => Ok(Run {
-            label: label.into(),
-            wall: t0.elapsed().as_secs_f64(),
-            asphericity: f64::NAN,
-            surface: Default::default(),
-            cells: 0,
-            error: Some(e.to_string()),
-        }),
-    }
+    Ok(Run {
+        label: label.into(),
+        wall: p.wall,
+        asphericity: p.asphericity,
+        surface,
+        cells: p.cells,
+        error: p.error,
+    })
 }
 
 /// Run the stage-two chart; returns the files written.
@@ -237,6 +223,8 @@ struct Probe2 {
     surface: Option<crate::io::TriMeshData>,
     asphericity: f64,
     mass_drift: f64,
+    /// Grid cells (0 for a failed run).
+    cells: usize,
 }
 
 impl Probe2 {
@@ -295,6 +283,7 @@ fn probe2(base: &MorphScene, extra: serde_json::Value, from: &Path, dir: &Path) 
                 surface,
                 asphericity: s.asphericity,
                 mass_drift,
+                cells: s.grid_cells.iter().product(),
             }
         }
         Ok(Outcome::Stopped { .. }) => anyhow::bail!("unexpected stop"),
@@ -314,6 +303,7 @@ fn probe2(base: &MorphScene, extra: serde_json::Value, from: &Path, dir: &Path) 
             surface: None,
             asphericity: f64::NAN,
             mass_drift,
+            cells: 0,
         },
     })
 }

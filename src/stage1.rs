@@ -123,13 +123,16 @@ pub fn run(
     }
     let mut last_ckpt = Instant::now();
     // State at the last check that passed, written as the checkpoint when a step fails.
-    let mut good = (
-        sim.rho.clone(),
-        sim.time,
-        sim.steps,
-        history.len(),
-        prev_maxima.clone(),
-    );
+    let snapshot = |sim: &Simulation, history_len: usize, prev_maxima: &[usize]| {
+        (
+            sim.rho.clone(),
+            sim.time,
+            sim.steps,
+            history_len,
+            prev_maxima.to_vec(),
+        )
+    };
+    let mut good = snapshot(&sim, history.len(), &prev_maxima);
     let save =
         |good: &(Vec<f64>, f64, usize, usize, Vec<usize>), history: &[(f64, f64)], wall: f64| {
             let c = Checkpoint {
@@ -212,13 +215,7 @@ pub fn run(
                 ),
             );
         }
-        good = (
-            sim.rho.clone(),
-            sim.time,
-            sim.steps,
-            history.len(),
-            prev_maxima.clone(),
-        );
+        good = snapshot(&sim, history.len(), &prev_maxima);
         if last_ckpt.elapsed().as_secs_f64() >= opts.checkpoint_seconds {
             save(&good, &history, wall_before + start.elapsed().as_secs_f64())?;
             last_ckpt = Instant::now();
@@ -243,13 +240,7 @@ pub fn run(
     let art = match built {
         Ok(a) => a,
         Err(e) => {
-            good = (
-                sim.rho.clone(),
-                sim.time,
-                sim.steps,
-                history.len(),
-                prev_maxima.clone(),
-            );
+            good = snapshot(&sim, history.len(), &prev_maxima);
             save(&good, &history, wall)?;
             return Err(e);
         }

@@ -691,11 +691,7 @@ pub fn run(
         m_a: scene.m_a,
         m_v: scene.m_v,
         tau: scene.tau,
-        epsilon: art
-            .scene
-            .get("epsilon")
-            .and_then(|v| v.as_f64())
-            .unwrap_or(0.4),
+        epsilon,
         xi: scene.xi,
         band_cut: scene.band_cut,
         stabilization: scene.stabilization,
