@@ -8,7 +8,7 @@ FIG5_SCENES := n42 n92 n162 n252 n362 n73
 TEST2_RUNS := ddl32:t32 conv_h06:t32 conv_h12:t32
 
 # stage-two run : stage-one artifact it starts from (stages/fig7_s1_<n>.json)
-FIG7_RUNS := fig7_1:n32 fig7_2_n6:n6 fig7_2_n9:n9 fig7_2_n12:n12 fig7_4:n9 fig7_6_n9:n9 fig7_6_n12:n12 fig7_6_n32:n32
+FIG7_RUNS := fig7_1:n32 fig7_2_n6:n6 fig7_2_n9:n9 fig7_2_n12:n12 fig7_4:n9 fig7_6_n9:n9 fig7_6_n12:n12 fig7_6_n32:n32 fig7_6_n93:n93
 
 .PHONY: all build fig5 fig7 fig7-large chart test test-rust test-verify verify bench lint clean-data
 

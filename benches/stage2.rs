@@ -1,8 +1,10 @@
 //! `make bench` (stage two): the Fig 7.1 scene (32 particles, R = 11.5, h = 0.6, τ = 0.001) for
 //! 50 steps: seconds per step, GMRES and CG iterations per step, peak memory, and the projected
-//! time of the full T = 1 run. Absolute times are noisy on shared machines.
+//! time of the full T = 1 run; both φ preconditioners. Then the Fig 7.4 scene (VBS, 9 particles,
+//! τ = 0.1) for 20 steps with both density preconditioners. Absolute times are noisy on shared
+//! machines; compare the rows of one run.
 
-use capsid::diffuse::evolution::PhiPreconditioner;
+use capsid::diffuse::evolution::{DensityPreconditioner, PhiPreconditioner};
 use capsid::scene::{self, PfcScene};
 use capsid::stage1::{self, RunOptions};
 use capsid::stage2::{self, MorphScene, Outcome, Stage2Options};
@@ -51,5 +53,53 @@ fn main() {
             println!("(wall {wall:.1} s including set-up)");
         }
     }
+    density_preconditioners(&tmp, &opts);
     let _ = std::fs::remove_dir_all(tmp);
+}
+
+/// Fig 7.4 (VBS 9, τ = 0.1, where the density CG was ¾ of the step) with both density
+/// preconditioners, 20 steps each.
+fn density_preconditioners(tmp: &Path, opts: &Stage2Options) {
+    let s1: PfcScene = scene::load(Path::new("stages/fig7_s1_n9.json")).expect("stage-one scene");
+    stage1::run(
+        &s1,
+        &tmp.join("s1_n9"),
+        &RunOptions {
+            progress: false,
+            ..Default::default()
+        },
+    )
+    .expect("stage one");
+    let mut sc: MorphScene = scene::load(Path::new("stages/fig7_4.json")).expect("stage-two scene");
+    let steps = 20;
+    sc.t_end = steps as f64 * sc.tau;
+    sc.output_times = vec![0.0, sc.t_end];
+    println!();
+    println!(
+        "| scene | density preconditioner | cells | steps | s/step | GMRES it/step | CG it/step |"
+    );
+    println!("|---|---|---|---|---|---|---|");
+    for pc in [
+        DensityPreconditioner::Jacobi,
+        DensityPreconditioner::Spectral,
+    ] {
+        sc.density_preconditioner = pc;
+        let out = stage2::run(
+            &sc,
+            &tmp.join("s1_n9/defects.json"),
+            &tmp.join("s2_n9"),
+            opts,
+        )
+        .expect("stage two");
+        if let Outcome::Finished(s) = out {
+            println!(
+                "| fig7_4 (first {steps} steps) | {pc:?} | {} | {} | {:.3} | {:.1} | {:.1} |",
+                s.grid_cells.iter().product::<usize>(),
+                s.steps,
+                s.seconds_per_step,
+                s.mean_phi_iterations,
+                s.mean_rho_iterations,
+            );
+        }
+    }
 }

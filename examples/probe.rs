@@ -41,6 +41,7 @@ fn main() {
         restart: 60,
         tension: TensionScheme::default(),
         preconditioner: Default::default(),
+        density_preconditioner: Default::default(),
         printed_signs: a.get(6).is_some_and(|v| *v > 0.0),
     };
     let mut m = Morph::new(grid, p, kn, phi, rho).unwrap();

@@ -14,8 +14,8 @@
 
 use crate::artifact::DefectsArtifact;
 use crate::diffuse::evolution::{
-    layer_width, profile, Energies, Morph, MorphError, MorphParams, MorphState, PhiPreconditioner,
-    StepStats, TensionScheme,
+    layer_width, profile, DensityPreconditioner, Energies, Morph, MorphError, MorphParams,
+    MorphState, PhiPreconditioner, StepStats, TensionScheme,
 };
 use crate::diffuse::grid::Grid;
 use crate::diffuse::init::DensityExtension;
@@ -139,6 +139,10 @@ pub struct MorphScene {
     /// Preconditioner of the φ solve: "scaled" (default) or "mean".
     #[serde(default)]
     pub phi_preconditioner: PhiPreconditioner,
+    /// Preconditioner of the density CG: "auto" (default: Jacobi, spectral if Jacobi stalls),
+    /// "jacobi" or "spectral".
+    #[serde(default)]
+    pub density_preconditioner: DensityPreconditioner,
     /// Diffuse PFC alone (φ fixed) for this long before the coupled run.
     #[serde(default)]
     pub relax_time: f64,
@@ -701,6 +705,7 @@ pub fn run(
         restart: scene.gmres_restart,
         tension: scene.tension,
         preconditioner: scene.phi_preconditioner,
+        density_preconditioner: scene.density_preconditioner,
         printed_signs: false,
     };
     let ckpt_path = out_dir.join("checkpoint.json");

@@ -83,6 +83,7 @@ fn params(m_a: f64, m_v: f64, tau: f64, couple_density: bool) -> MorphParams {
         restart: 100,
         tension: TensionScheme::default(),
         preconditioner: Default::default(),
+        density_preconditioner: Default::default(),
         printed_signs: false,
     }
 }
@@ -1011,4 +1012,54 @@ fn scaled_preconditioner_needs_fewer_iterations() {
         .map(|(a, b)| (a - b).abs())
         .fold(0.0, f64::max);
     assert!(diff < 1e-5, "max |Δφ| = {diff:e}");
+}
+
+/// The spectral density preconditioner E^½F(−Δ_h)E^½ keeps the density CG convergent where the
+/// Jacobi one stalls: the diffuse-PFC relaxation step at τ = 1 (the scene default relax_tau);
+/// the default `Auto` switches to it there.
+/// Where both converge (τ = 0.01, solver tolerance 1e-12) they give the same ρ, and the spectral
+/// one in fewer iterations.
+#[test]
+fn spectral_density_preconditioner_converges_where_jacobi_stalls() {
+    use capsid::diffuse::evolution::{DensityPreconditioner, MorphError};
+    use capsid::solvers::krylov::KrylovError;
+    let run = |pc: DensityPreconditioner, tau: f64| {
+        let mut p = params(15.0, 0.0, 0.001, true);
+        p.density_preconditioner = pc;
+        if tau < 1.0 {
+            p.solver_tol = 1e-12;
+        }
+        let (mut m, _) = morph_from_artifact(p, 0.6);
+        let res = m.relax_density(tau, 1);
+        (res, m.state.rho)
+    };
+    let (jac, _) = run(DensityPreconditioner::Jacobi, 1.0);
+    let (spec, _) = run(DensityPreconditioner::Spectral, 1.0);
+    println!("tau = 1: jacobi {jac:?}, spectral {spec:?}");
+    match jac {
+        Err(MorphError::Solver {
+            system: "rho",
+            err: KrylovError::NoConvergence { .. },
+            ..
+        }) => {}
+        other => panic!("Jacobi at τ = 1 was expected to stall: {other:?}"),
+    }
+    let its = spec.expect("spectral converges at τ = 1 within max_iters = 1000");
+    println!("spectral at tau = 1: {} CG iterations", its[0]);
+    // Auto (the default) falls back to the spectral CG after Jacobi's 1000 iterations.
+    let (auto, _) = run(DensityPreconditioner::Auto, 1.0);
+    let auto = auto.expect("auto converges at τ = 1");
+    println!("auto at tau = 1: {} CG iterations", auto[0]);
+    assert!(auto[0] > 1000, "{auto:?}");
+    let (j, rho_j) = run(DensityPreconditioner::Jacobi, 0.01);
+    let (s, rho_s) = run(DensityPreconditioner::Spectral, 0.01);
+    let (j, s) = (j.unwrap()[0], s.unwrap()[0]);
+    let diff = rho_j
+        .iter()
+        .zip(&rho_s)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    println!("tau = 0.01: jacobi {j} iterations, spectral {s}; max |Δρ| = {diff:.2e}");
+    assert!(s < j, "spectral {s} vs jacobi {j}");
+    assert!(diff < 1e-9, "{diff:e}");
 }

@@ -23,6 +23,7 @@
 //! `tanh_profile_is_stationary`), and with κ = 0.6 the layer 0.05 < φ < 0.95 is 4.16κ = 2.5 wide.
 //! Then A_κ = (√2/6)·area for a sharp layer; A₀ = A_κ(φ(0)) absorbs the factor in P_A.
 
+use super::band::Band;
 use super::grid::{Grid, GridError};
 use super::spectral::NeumannSpectral;
 use crate::solvers::krylov::{
@@ -82,6 +83,8 @@ pub struct MorphParams {
     pub tension: TensionScheme,
     /// Preconditioner of the φ solve.
     pub preconditioner: PhiPreconditioner,
+    /// Preconditioner of the density CG.
+    pub density_preconditioner: DensityPreconditioner,
     /// Use the signs as printed in (4.18)/(6.1): −κ⁻²G''ω and +M_V(V − V₀). Only for the test
     /// that shows they break energy decay; the derived signs are the default.
     pub printed_signs: bool,
@@ -118,6 +121,28 @@ pub enum PhiPreconditioner {
     Mean,
     #[default]
     Scaled,
+}
+
+/// Preconditioner of the density CG, B = E(I + τΛp(Λ)), p(λ) = s − 2λ + λ², Λ = E⁻¹K on the
+/// band (see [`Morph::density_step`]).
+///
+/// `Jacobi`: the diagonal estimate E(1 + τ(6s/h² + 216/h⁶)). Cheap (band cells only), but its
+/// iteration count grows like (τλ_max³)^½, λ_max = 12/h²: at τ = 1 it does not reach 1e-8 in 1000
+/// iterations. `Spectral`: B = E^½(I + τÂp(Â))E^½ with Â = E^{-½}KE^{-½} = −Δ + (Δ√E)/√E, a
+/// Laplacian plus a bounded potential across the layer, so P = E^½ F(−Δ_h) E^½,
+/// F(λ) = 1 + τλp(λ), inverted by DCT on the whole grid (the band vector zero-extended), matches B
+/// at high wave numbers, where the τλ³ stiffness lives: 7× fewer iterations, but each costs a
+/// whole-grid DCT. `Auto` (default): Jacobi, then the spectral CG from Jacobi's last iterate when
+/// Jacobi does not converge. Measured on Fig 7.4 at τ = 0.1 (`make bench`): Jacobi 351 it,
+/// 0.30 s/step; spectral 52 it, 0.42 s/step. Test
+/// `spectral_density_preconditioner_converges_where_jacobi_stalls`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DensityPreconditioner {
+    Jacobi,
+    Spectral,
+    #[default]
+    Auto,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -269,8 +294,7 @@ impl Morph {
         m.a0 = m.grid.integrate(&e)?;
         m.v0 = m.grid.integrate(&m.state.phi)?;
         if m.p.couple_density {
-            let band = m.band(&e);
-            m.state.mu = m.chemical_potential(&m.state.rho, &m.state.rho, &band)?;
+            m.refresh_mu()?;
         }
         Ok(m)
     }
@@ -295,39 +319,25 @@ impl Morph {
             .collect()
     }
 
-    /// Λ-Laplacian Δ_κ u = E⁻¹ ∇·(E∇u) on the band (0 outside).
-    fn lap_e(&self, band: &[f64], u: &[f64]) -> Result<Vec<f64>, MorphError> {
-        let mut out = vec![0.0; u.len()];
-        self.grid.div_a_grad(band, u, &mut out)?;
-        for (o, b) in out.iter_mut().zip(band) {
-            *o = if *b > 0.0 { *o / b } else { 0.0 };
-        }
-        Ok(out)
+    /// The band of `e` as a compact cell set with its face coefficients.
+    pub fn band_set(&self, e: &[f64]) -> Band {
+        Band::new(&self.grid, &self.band(e))
     }
 
-    /// μ = (1 − ε)ρ + S(ρ − ρ_prev) + ρ_prev³ + 2ν + Δ_κν, ν = Δ_κρ (on the band).
-    fn chemical_potential(
-        &self,
-        rho: &[f64],
-        rho_prev: &[f64],
-        band: &[f64],
-    ) -> Result<Vec<f64>, MorphError> {
-        let nu = self.lap_e(band, rho)?;
-        let lnu = self.lap_e(band, &nu)?;
+    /// μ = (1 − ε)ρ + S(ρ − ρ_prev) + ρ_prev³ + 2ν + Δ_κν, ν = Δ_κρ, on band vectors.
+    fn chemical_potential(&self, rho: &[f64], rho_prev: &[f64], band: &Band) -> Vec<f64> {
+        let nu = band.lap_e(rho);
+        let lnu = band.lap_e(&nu);
         let (eps, s) = (self.p.epsilon, self.p.stabilization);
-        Ok((0..rho.len())
+        (0..rho.len())
             .map(|i| {
-                if band[i] > 0.0 {
-                    (1.0 - eps) * rho[i]
-                        + s * (rho[i] - rho_prev[i])
-                        + rho_prev[i].powi(3)
-                        + 2.0 * nu[i]
-                        + lnu[i]
-                } else {
-                    0.0
-                }
+                (1.0 - eps) * rho[i]
+                    + s * (rho[i] - rho_prev[i])
+                    + rho_prev[i].powi(3)
+                    + 2.0 * nu[i]
+                    + lnu[i]
             })
-            .collect())
+            .collect()
     }
 
     /// w = κΔφ − κ⁻¹G'(φ).
@@ -353,19 +363,25 @@ impl Morph {
             .zip(&self.kappa_n)
             .map(|(w, k)| 0.5 * k * w * w / self.p.kappa)
             .collect();
-        let band = self.band(&e);
+        let band = self.band_set(&e);
         let g2 = self.grid.grad_norm_sq(&s.rho)?;
-        let lk = self.lap_e(&band, &s.rho)?;
-        let pfc: Vec<f64> = (0..e.len())
-            .map(|i| {
-                if band[i] > 0.0 {
-                    (pfc_f(s.rho[i], self.p.epsilon) - g2[i] + 0.5 * lk[i] * lk[i]) * band[i]
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        let mass: Vec<f64> = (0..e.len()).map(|i| band[i] * s.rho[i]).collect();
+        let rho_b = band.gather(&s.rho);
+        let lk = band.lap_e(&rho_b);
+        let pfc = band.scatter_zero(
+            &(0..band.len())
+                .map(|l| {
+                    let c = band.cells[l];
+                    (pfc_f(rho_b[l], self.p.epsilon) - g2[c] + 0.5 * lk[l] * lk[l]) * band.e[l]
+                })
+                .collect::<Vec<f64>>(),
+        );
+        let mass = band.scatter_zero(
+            &rho_b
+                .iter()
+                .zip(&band.e)
+                .map(|(r, e)| r * e)
+                .collect::<Vec<f64>>(),
+        );
         Ok(Energies {
             a_kappa: a,
             v_kappa: v,
@@ -384,24 +400,35 @@ impl Morph {
     /// μ of the current state (on the band of the current φ).
     pub fn refresh_mu(&mut self) -> Result<(), MorphError> {
         let e = self.e_kappa(&self.state.phi)?;
-        let band = self.band(&e);
-        self.state.mu = self.chemical_potential(&self.state.rho, &self.state.rho, &band)?;
+        let band = self.band_set(&e);
+        let rho = band.gather(&self.state.rho);
+        self.state.mu = band.scatter_zero(&self.chemical_potential(&rho, &rho, &band));
         Ok(())
     }
 
-    /// The paper's first step: the diffuse PFC alone (φ fixed, D_tφ = 0) for `steps` steps of `tau`.
-    pub fn relax_density(&mut self, tau: f64, steps: usize) -> Result<(), MorphError> {
+    /// The paper's first step: the diffuse PFC alone (φ fixed, D_tφ = 0) for `steps` steps of
+    /// `tau`; returns the CG iterations of each step.
+    pub fn relax_density(&mut self, tau: f64, steps: usize) -> Result<Vec<usize>, MorphError> {
         let saved = self.p.tau;
         self.p.tau = tau;
         let phi = self.state.phi.clone();
         let e = self.e_kappa(&phi)?;
+        let mut iterations = Vec::with_capacity(steps);
         for _ in 0..steps {
-            let (rho, mu, _, _) = self.density_step(&phi, &phi, &e)?;
+            let res = self.density_step(&phi, &phi, &e);
+            let (rho, mu, its, _) = match res {
+                Ok(v) => v,
+                Err(err) => {
+                    self.p.tau = saved;
+                    return Err(err);
+                }
+            };
             self.state.rho = rho;
             self.state.mu = mu;
+            iterations.push(its);
         }
         self.p.tau = saved;
-        Ok(())
+        Ok(iterations)
     }
 
     /// One time step; returns the solver statistics.
@@ -561,7 +588,8 @@ impl Morph {
         Ok(stats)
     }
 
-    /// Density step on the band of e_κ(φ_m); returns (ρ, μ, CG iterations, band cells).
+    /// Density step on the band of e_κ(φ_m); returns (ρ, μ, CG iterations, band cells). The
+    /// unknowns are the band cells only ([`Band`]); off the band ρ keeps its value and μ = 0.
     fn density_step(
         &self,
         phi_m: &[f64],
@@ -572,102 +600,94 @@ impl Morph {
         let n = grid.len();
         let p = &self.p;
         let (k, tau) = (p.kappa, p.tau);
-        let band = self.band(e_m);
-        let rho_m = &self.state.rho;
-        let cells = band.iter().filter(|b| **b > 0.0).count();
+        let band = self.band_set(e_m);
+        let nb = band.len();
+        let e = &band.e;
+        let rho_full = &self.state.rho;
+        let rho_m = band.gather(rho_full);
         // src = (κ∇·(ρ_m∇φ_m) − κ⁻¹G'(φ_m)ρ_m) D_tφ on the band.
         let mut div = vec![0.0; n];
-        grid.div_a_grad_with(super::grid::FaceMean::Arithmetic, rho_m, phi_m, &mut div)?;
-        let src: Vec<f64> = (0..n)
-            .map(|i| {
-                if band[i] > 0.0 {
-                    (k * div[i] - dg_dw(phi_m[i]) * rho_m[i] / k) * (phi[i] - phi_m[i]) / tau
-                } else {
-                    0.0
-                }
+        grid.div_a_grad_with(super::grid::FaceMean::Arithmetic, rho_full, phi_m, &mut div)?;
+        let src: Vec<f64> = (0..nb)
+            .map(|l| {
+                let c = band.cells[l];
+                (k * div[c] - dg_dw(phi_m[c]) * rho_m[l] / k) * (phi[c] - phi_m[c]) / tau
             })
             .collect();
         let s = 1.0 - p.epsilon + p.stabilization;
         // K u = −∇·(E∇u); Λu = E⁻¹Ku.
-        let kop = |u: &[f64]| -> Vec<f64> {
-            let mut out = vec![0.0; n];
-            grid.div_a_grad(&band, u, &mut out).expect("sizes checked");
-            out.iter_mut().for_each(|v| *v = -*v);
+        let lam = |u: &[f64]| -> Vec<f64> {
+            let mut out = band.k(u);
+            out.iter_mut().zip(e).for_each(|(o, b)| *o /= b);
             out
         };
-        let inv = |u: &[f64]| -> Vec<f64> {
-            u.iter()
-                .zip(&band)
-                .map(|(a, b)| if *b > 0.0 { a / b } else { 0.0 })
-                .collect()
-        };
-        // B ρ = Eρ + τK(sρ − 2Λρ + Λ²ρ), applied on band cells (outside: identity, rhs 0 there).
+        // B ρ = Eρ + τK(sρ − 2Λρ + Λ²ρ).
         let apply_b = |x: &[f64], y: &mut [f64]| {
-            let lx = inv(&kop(x));
-            let llx = inv(&kop(&lx));
-            let q: Vec<f64> = (0..n).map(|i| s * x[i] - 2.0 * lx[i] + llx[i]).collect();
-            let kq = kop(&q);
-            for i in 0..n {
-                y[i] = if band[i] > 0.0 {
-                    band[i] * x[i] + tau * kq[i]
-                } else {
-                    x[i]
-                };
+            let lx = lam(x);
+            let llx = lam(&lx);
+            let q: Vec<f64> = (0..nb).map(|i| s * x[i] - 2.0 * lx[i] + llx[i]).collect();
+            band.k_apply(&q, y);
+            for i in 0..nb {
+                y[i] = e[i] * x[i] + tau * y[i];
             }
         };
         let g: Vec<f64> = rho_m
             .iter()
-            .zip(&band)
-            .map(|(r, b)| {
-                if *b > 0.0 {
-                    r.powi(3) - p.stabilization * r
-                } else {
-                    0.0
-                }
-            })
+            .map(|r| r.powi(3) - p.stabilization * r)
             .collect();
-        let kg = kop(&g);
-        let rhs: Vec<f64> = (0..n)
-            .map(|i| {
-                if band[i] > 0.0 {
-                    band[i] * rho_m[i] + tau * src[i] - tau * kg[i]
-                } else {
-                    rho_m[i]
-                }
-            })
+        let kg = band.k(&g);
+        let rhs: Vec<f64> = (0..nb)
+            .map(|i| e[i] * rho_m[i] + tau * src[i] - tau * kg[i])
             .collect();
-        // Jacobi: E(1 + τ(6s/h² + 216/h⁶)) approximates the diagonal of B.
         let h2 = grid.h * grid.h;
-        let diag: Vec<f64> = band
+        // E(1 + τ(6s/h² + 216/h⁶)) approximates the diagonal of B.
+        let diag: Vec<f64> = e
             .iter()
-            .map(|b| {
-                if *b > 0.0 {
-                    b * (1.0 + tau * (6.0 * s / h2 + 216.0 / (h2 * h2 * h2)))
-                } else {
-                    1.0
-                }
-            })
+            .map(|b| b * (1.0 + tau * (6.0 * s / h2 + 216.0 / (h2 * h2 * h2))))
             .collect();
+        let jacobi = |r: &[f64], z: &mut [f64]| {
+            z.iter_mut()
+                .zip(r.iter().zip(&diag))
+                .for_each(|(z, (r, d))| *z = r / d);
+        };
+        let isq: Vec<f64> = e.iter().map(|v| 1.0 / v.sqrt()).collect();
+        let spectral = |r: &[f64], z: &mut [f64]| {
+            let rs: Vec<f64> = r.iter().zip(&isq).map(|(a, b)| a * b).collect();
+            let full = band.scatter_zero(&rs);
+            let mut out = vec![0.0; full.len()];
+            let symbol = |l: f64| 1.0 + tau * l * (s - 2.0 * l + l * l);
+            self.spectral.solve(&symbol, &full, &mut out);
+            for ((z, &c), b) in z.iter_mut().zip(&band.cells).zip(&isq) {
+                *z = out[c] * b;
+            }
+        };
         let mut x = rho_m.clone();
-        let iters = conjugate_gradient(&apply_b, &diag, &rhs, &mut x, p.solver_tol, p.max_iters)
-            .map_err(|err| MorphError::Solver {
-                system: "rho",
-                step: self.state.step + 1,
-                err,
-            })?;
-        // Flux form: ρ = ρ_m + τE⁻¹(src − Kμ).
-        let mu = self.chemical_potential(&x, rho_m, &band)?;
-        let kmu = kop(&mu);
-        let rho: Vec<f64> = (0..n)
-            .map(|i| {
-                if band[i] > 0.0 {
-                    rho_m[i] + tau * (src[i] - kmu[i]) / band[i]
-                } else {
-                    rho_m[i]
+        let cg = |pre: &dyn Fn(&[f64], &mut [f64]), x: &mut [f64]| {
+            conjugate_gradient(&apply_b, pre, &rhs, x, p.solver_tol, p.max_iters)
+        };
+        let solved = match p.density_preconditioner {
+            DensityPreconditioner::Jacobi => cg(&jacobi, &mut x),
+            DensityPreconditioner::Spectral => cg(&spectral, &mut x),
+            // Jacobi's last iterate is the spectral CG's start.
+            DensityPreconditioner::Auto => match cg(&jacobi, &mut x) {
+                Err(KrylovError::NoConvergence { iterations, .. }) => {
+                    cg(&spectral, &mut x).map(|more| iterations + more)
                 }
-            })
+                other => other,
+            },
+        };
+        let iters = solved.map_err(|err| MorphError::Solver {
+            system: "rho",
+            step: self.state.step + 1,
+            err,
+        })?;
+        // Flux form: ρ = ρ_m + τE⁻¹(src − Kμ).
+        let mu = self.chemical_potential(&x, &rho_m, &band);
+        let kmu = band.k(&mu);
+        let rho_b: Vec<f64> = (0..nb)
+            .map(|i| rho_m[i] + tau * (src[i] - kmu[i]) / e[i])
             .collect();
-        let rmax = rho.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+        let rmax = rho_b.iter().fold(0.0f64, |a, v| a.max(v.abs()));
         if !rmax.is_finite() || rmax > RHO_BOUND {
             return Err(MorphError::BlowUp {
                 step: self.state.step + 1,
@@ -675,14 +695,19 @@ impl Morph {
                 what: format!("density left [−{RHO_BOUND}, {RHO_BOUND}] (max |ρ| = {rmax:.3e})"),
             });
         }
-        Ok((rho, mu, iters, cells))
+        Ok((
+            band.scatter(&rho_b, rho_full),
+            band.scatter_zero(&mu),
+            iters,
+            nb,
+        ))
     }
 }
 
-/// Jacobi-preconditioned conjugate gradients for the SPD density system.
+/// Preconditioned conjugate gradients for the SPD density system (`precond` applies M⁻¹, SPD).
 fn conjugate_gradient(
     a: &dyn Fn(&[f64], &mut [f64]),
-    diag: &[f64],
+    precond: &dyn Fn(&[f64], &mut [f64]),
     b: &[f64],
     x: &mut [f64],
     tol: f64,
@@ -698,7 +723,8 @@ fn conjugate_gradient(
     let mut ax = vec![0.0; n];
     a(x, &mut ax);
     let mut r: Vec<f64> = (0..n).map(|i| b[i] - ax[i]).collect();
-    let mut z: Vec<f64> = (0..n).map(|i| r[i] / diag[i]).collect();
+    let mut z = vec![0.0; n];
+    precond(&r, &mut z);
     let mut pvec = z.clone();
     let mut rz = dot(&r, &z);
     let mut ap = vec![0.0; n];
@@ -723,8 +749,8 @@ fn conjugate_gradient(
         for i in 0..n {
             x[i] += alpha * pvec[i];
             r[i] -= alpha * ap[i];
-            z[i] = r[i] / diag[i];
         }
+        precond(&r, &mut z);
         let rz_new = dot(&r, &z);
         let beta = rz_new / rz;
         rz = rz_new;

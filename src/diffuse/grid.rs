@@ -89,7 +89,7 @@ pub enum FaceMean {
 
 impl FaceMean {
     #[inline(always)]
-    fn eval(self, ap: f64, aq: f64) -> f64 {
+    pub(crate) fn eval(self, ap: f64, aq: f64) -> f64 {
         // Both formulas are symmetric in (ap, aq) bitwise (IEEE + and × commute), which the
         // exact antisymmetry of face fluxes relies on.
         match self {

@@ -36,6 +36,7 @@
 //! - Linear systems of the implicit steps: matrix-free Krylov solvers in
 //!   [`crate::solvers::krylov`] (GMRES(m), BiCGStab; the paper used BiCGStab(ℓ)).
 
+pub mod band;
 pub mod evolution;
 pub mod grid;
 pub mod init;

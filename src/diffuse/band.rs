@@ -1,0 +1,197 @@
+//! The density band as a compact set of cells.
+//!
+//! ρ, μ and ν live only where E = e_κ + ξ > 0, the band: a shell a few κ thick, 16 % of the
+//! 78³ box of the 93-particle scene. With harmonic face means the coefficient of a face to a
+//! cell outside the band is 0, so the band operator K = −∇·(E∇) decouples exactly from the rest
+//! of the grid. [`Band`] stores the band cells and their face coefficients once per step, and
+//! applies K on band vectors only: the density solve then sweeps 1/6 of the memory it swept on
+//! the whole grid and evaluates no face means in its Krylov loop. The result is bitwise the one
+//! of [`Grid::div_a_grad`] restricted to the band (test `matches_the_full_grid_operator`).
+
+use super::grid::{FaceMean, Grid};
+use rayon::prelude::*;
+
+/// Band vectors at least this long are swept in parallel.
+const PAR_MIN: usize = 1 << 14;
+const CHUNK: usize = 4096;
+
+pub struct Band {
+    /// Grid index of each band cell, ascending.
+    pub cells: Vec<usize>,
+    /// E on each band cell (> 0).
+    pub e: Vec<f64>,
+    /// Band-local index of the six neighbours in the face order of [`Grid::div_a_grad_with`]
+    /// (−x, +x, −y, +y, −z, +z); the cell itself where there is no face (wall or outside the
+    /// band), whose coefficient is then 0.
+    nbr: Vec<[u32; 6]>,
+    /// Harmonic face mean of E per face (0 where there is none).
+    coef: Vec<[f64; 6]>,
+    inv_h2: f64,
+    grid_len: usize,
+}
+
+impl Band {
+    /// The band of `e_full` (E on the grid, 0 outside the band).
+    pub fn new(grid: &Grid, e_full: &[f64]) -> Self {
+        assert_eq!(e_full.len(), grid.len(), "band: E has the grid's length");
+        let cells: Vec<usize> = (0..e_full.len()).filter(|&i| e_full[i] > 0.0).collect();
+        assert!(
+            cells.len() < u32::MAX as usize,
+            "band: too many cells for u32 indices"
+        );
+        let mut local = vec![u32::MAX; e_full.len()];
+        for (l, &c) in cells.iter().enumerate() {
+            local[c] = l as u32;
+        }
+        let [nx, ny, nz] = grid.n;
+        let (sx, sy) = (nx, nx * ny);
+        let (nbr, coef): (Vec<[u32; 6]>, Vec<[f64; 6]>) = cells
+            .par_iter()
+            .enumerate()
+            .map(|(l, &p)| {
+                let [i, j, k] = grid.ijk(p);
+                let candidates = [
+                    (i > 0).then(|| p - 1),
+                    (i + 1 < nx).then(|| p + 1),
+                    (j > 0).then(|| p - sx),
+                    (j + 1 < ny).then(|| p + sx),
+                    (k > 0).then(|| p - sy),
+                    (k + 1 < nz).then(|| p + sy),
+                ];
+                let mut nb = [l as u32; 6];
+                let mut cf = [0.0; 6];
+                for (f, q) in candidates.iter().enumerate() {
+                    if let Some(q) = *q {
+                        if local[q] != u32::MAX {
+                            nb[f] = local[q];
+                            cf[f] = FaceMean::Harmonic.eval(e_full[p], e_full[q]);
+                        }
+                    }
+                }
+                (nb, cf)
+            })
+            .unzip();
+        let e = cells.iter().map(|&c| e_full[c]).collect();
+        Band {
+            cells,
+            e,
+            nbr,
+            coef,
+            inv_h2: 1.0 / (grid.h * grid.h),
+            grid_len: e_full.len(),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.cells.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.cells.is_empty()
+    }
+
+    /// out = K u = −∇·(E∇u) on the band (zero flux across its edge).
+    pub fn k_apply(&self, u: &[f64], out: &mut [f64]) {
+        assert_eq!(u.len(), self.len());
+        assert_eq!(out.len(), self.len());
+        let body = |(c, o): (usize, &mut [f64])| {
+            let off = c * CHUNK;
+            for (t, v) in o.iter_mut().enumerate() {
+                let l = off + t;
+                let up = u[l];
+                let (nb, cf) = (&self.nbr[l], &self.coef[l]);
+                let mut s = 0.0;
+                for f in 0..6 {
+                    s += cf[f] * (u[nb[f] as usize] - up);
+                }
+                *v = -(s * self.inv_h2);
+            }
+        };
+        if self.len() >= PAR_MIN {
+            out.par_chunks_mut(CHUNK).enumerate().for_each(body);
+        } else {
+            out.chunks_mut(CHUNK).enumerate().for_each(body);
+        }
+    }
+
+    /// K u as a new vector.
+    pub fn k(&self, u: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; self.len()];
+        self.k_apply(u, &mut out);
+        out
+    }
+
+    /// Δ_κ u = E⁻¹∇·(E∇u) = −E⁻¹K u on the band.
+    pub fn lap_e(&self, u: &[f64]) -> Vec<f64> {
+        let mut out = self.k(u);
+        out.iter_mut().zip(&self.e).for_each(|(o, e)| *o = -*o / e);
+        out
+    }
+
+    /// The band values of a grid vector.
+    pub fn gather(&self, full: &[f64]) -> Vec<f64> {
+        assert_eq!(full.len(), self.grid_len);
+        self.cells.iter().map(|&c| full[c]).collect()
+    }
+
+    /// A grid vector equal to `outside` off the band and to `band` on it.
+    pub fn scatter(&self, band: &[f64], outside: &[f64]) -> Vec<f64> {
+        assert_eq!(band.len(), self.len());
+        let mut full = outside.to_vec();
+        for (&c, &v) in self.cells.iter().zip(band) {
+            full[c] = v;
+        }
+        full
+    }
+
+    /// A grid vector equal to 0 off the band and to `band` on it.
+    pub fn scatter_zero(&self, band: &[f64]) -> Vec<f64> {
+        let mut full = vec![0.0; self.grid_len];
+        for (&c, &v) in self.cells.iter().zip(band) {
+            full[c] = v;
+        }
+        full
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matches_the_full_grid_operator() {
+        // A band with holes, walls and isolated cells; E spans 10 orders of magnitude.
+        let grid = Grid::new([9, 7, 6], 0.37, [0.0; 3]).unwrap();
+        let n = grid.len();
+        let e: Vec<f64> = (0..n)
+            .map(|i| {
+                if (i * 31) % 7 < 2 {
+                    0.0
+                } else {
+                    10f64.powi(-(((i * 13) % 11) as i32))
+                }
+            })
+            .collect();
+        let u: Vec<f64> = (0..n)
+            .map(|i| ((i * 7919) % 23) as f64 / 23.0 - 0.4)
+            .collect();
+        let band = Band::new(&grid, &e);
+        assert!(band.len() > n / 2 && band.len() < n);
+        let mut full = vec![0.0; n];
+        grid.div_a_grad(&e, &u, &mut full).unwrap();
+        let ku = band.k(&band.gather(&u));
+        for (l, &c) in band.cells.iter().enumerate() {
+            assert_eq!(ku[l], -full[c], "cell {c}");
+        }
+        // Symmetric and K1 = 0 (mass conservation) on the band alone.
+        let ones = vec![1.0; band.len()];
+        assert!(band.k(&ones).iter().all(|v| *v == 0.0));
+        let v: Vec<f64> = (0..band.len())
+            .map(|l| ((l * 37) % 11) as f64 - 5.0)
+            .collect();
+        let (uk, vk) = (band.k(&band.gather(&u)), band.k(&v));
+        let a: f64 = v.iter().zip(&uk).map(|(x, y)| x * y).sum();
+        let b: f64 = band.gather(&u).iter().zip(&vk).map(|(x, y)| x * y).sum();
+        assert!((a - b).abs() <= 1e-12 * a.abs().max(1.0), "{a} vs {b}");
+    }
+}
