@@ -48,12 +48,10 @@ fig7: build
 	done
 	$(BIN) fig7 --data data/fig7
 
-# Opt-in, long (README states the cost): Fig 7.3 (344 particles, R = 40, box [-60, 60]^3) and the
-# 93-particle panel of Fig 7.6.
+# Opt-in, long (README states the cost): Fig 7.3 (342 particles, R = 34.5, 173^3 cells). The
+# 93-particle panel of Fig 7.6 is part of `make fig7`.
 fig7-large: build
 	@mkdir -p data/fig7
-	$(BIN) pfc --scene stages/fig7_s1_n93.json --out data/fig7/s1_n93
-	$(BIN) morph --scene stages/fig7_6_n93.json --from data/fig7/s1_n93/defects.json --out data/fig7/fig7_6_n93
 	$(BIN) pfc --scene stages/fig7_s1_n344.json --out data/fig7/s1_n344
 	$(BIN) morph --scene stages/fig7_3.json --from data/fig7/s1_n344/defects.json --out data/fig7/fig7_3
 	$(BIN) fig7 --data data/fig7

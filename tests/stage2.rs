@@ -1046,11 +1046,15 @@ fn spectral_density_preconditioner_converges_where_jacobi_stalls() {
     }
     let its = spec.expect("spectral converges at τ = 1 within max_iters = 1000");
     println!("spectral at tau = 1: {} CG iterations", its[0]);
-    // Auto (the default) falls back to the spectral CG after Jacobi's 1000 iterations.
-    let (auto, _) = run(DensityPreconditioner::Auto, 1.0);
-    let auto = auto.expect("auto converges at τ = 1");
-    println!("auto at tau = 1: {} CG iterations", auto[0]);
-    assert!(auto[0] > 1000, "{auto:?}");
+    // Auto (the default) falls back to the spectral CG after Jacobi's 1000 iterations, and keeps
+    // it for the next step.
+    let mut p = params(15.0, 0.0, 0.001, true);
+    p.density_preconditioner = DensityPreconditioner::Auto;
+    let (mut m, _) = morph_from_artifact(p, 0.6);
+    let auto = m.relax_density(1.0, 2).expect("auto converges at τ = 1");
+    println!("auto at tau = 1, two steps: {auto:?} CG iterations");
+    assert!(auto[0] > 1000 && auto[1] < 1000, "{auto:?}");
+    assert!(m.state.density_spectral);
     let (j, rho_j) = run(DensityPreconditioner::Jacobi, 0.01);
     let (s, rho_s) = run(DensityPreconditioner::Spectral, 0.01);
     let (j, s) = (j.unwrap()[0], s.unwrap()[0]);
@@ -1062,4 +1066,61 @@ fn spectral_density_preconditioner_converges_where_jacobi_stalls() {
     println!("tau = 0.01: jacobi {j} iterations, spectral {s}; max |Δρ| = {diff:.2e}");
     assert!(s < j, "spectral {s} vs jacobi {j}");
     assert!(diff < 1e-9, "{diff:e}");
+}
+
+/// Iteration counts as h and τ shrink. One φ step (GMRES, DCT preconditioner, uniform κ_N, ρ
+/// frozen) and one density step (CG, φ fixed) on the same sphere at h = 0.6, 0.4, 0.3 and
+/// τ = 0.1, 0.01. Measured: the φ solve is flat (16, 12, 12 and 9, 8, 7 iterations), asserted as
+/// within 2× of h = 0.6 while the cell count grows 8×. The spectral density CG is not flat: it
+/// grows like h^-1.4 (56, 98, 151 and 20, 34, 55), against the h^-3 that the τh⁻⁶ condition
+/// number of Jacobi gives (Jacobi: 383 then no convergence in 1000 at τ = 0.1; 125, 462, none at
+/// τ = 0.01); asserted as an order below 2. Smaller τ never needs more iterations.
+#[test]
+fn preconditioned_iteration_counts_as_h_and_tau_shrink() {
+    use capsid::diffuse::evolution::DensityPreconditioner;
+    let mut rows = Vec::new();
+    for tau in [0.1, 0.01] {
+        for h in [0.6, 0.4, 0.3] {
+            let (mut m, _) = morph_from_artifact(params(15.0, 0.0, tau, false), h);
+            let phi_its = m.step().unwrap().phi_iterations;
+            let mut dens = Vec::new();
+            for pc in [
+                DensityPreconditioner::Spectral,
+                DensityPreconditioner::Jacobi,
+            ] {
+                let mut p = params(15.0, 0.0, tau, true);
+                p.density_preconditioner = pc;
+                let (mut m, _) = morph_from_artifact(p, h);
+                dens.push(m.relax_density(tau, 1).map(|v| v[0]).ok());
+            }
+            println!(
+                "tau = {tau}, h = {h}: cells {}, GMRES {phi_its}, CG spectral {:?}, CG jacobi {:?}",
+                m.grid.len(),
+                dens[0],
+                dens[1]
+            );
+            rows.push((tau, h, phi_its, dens[0].expect("spectral CG converges")));
+        }
+    }
+    for tau in [0.1, 0.01] {
+        let r: Vec<_> = rows.iter().filter(|r| r.0 == tau).collect();
+        let (phi0, cg0) = (r[0].2, r[0].3);
+        for row in &r[1..] {
+            assert!(
+                row.2 <= 2 * phi0,
+                "φ GMRES at τ = {tau}, h = {}: {} vs {phi0}",
+                row.1,
+                row.2
+            );
+        }
+        let order = (r[2].3 as f64 / cg0 as f64).ln() / (r[0].1 / r[2].1).ln();
+        println!("tau = {tau}: spectral density CG grows like h^-{order:.2}");
+        assert!(order < 2.0, "density CG order in 1/h at τ = {tau}: {order}");
+    }
+    for i in 0..3 {
+        assert!(
+            rows[3 + i].2 <= rows[i].2 && rows[3 + i].3 <= rows[i].3,
+            "{rows:?}"
+        );
+    }
 }

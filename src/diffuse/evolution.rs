@@ -133,7 +133,8 @@ pub enum PhiPreconditioner {
 /// F(λ) = 1 + τλp(λ), inverted by DCT on the whole grid (the band vector zero-extended), matches B
 /// at high wave numbers, where the τλ³ stiffness lives: 7× fewer iterations, but each costs a
 /// whole-grid DCT. `Auto` (default): Jacobi, then the spectral CG from Jacobi's last iterate when
-/// Jacobi does not converge. Measured on Fig 7.4 at τ = 0.1 (`make bench`): Jacobi 351 it,
+/// Jacobi does not converge, and the spectral CG alone for the rest of the run
+/// ([`MorphState::density_spectral`]). Measured on Fig 7.4 at τ = 0.1 (`make bench`): Jacobi 351 it,
 /// 0.30 s/step; spectral 52 it, 0.42 s/step. Test
 /// `spectral_density_preconditioner_converges_where_jacobi_stalls`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -210,6 +211,22 @@ pub struct MorphState {
     pub mu: Vec<f64>,
     pub time: f64,
     pub step: usize,
+    /// Set once the `auto` density CG has fallen back to the spectral preconditioner: later steps
+    /// start with it instead of first spending `max_iters` Jacobi iterations (Jacobi stalls for
+    /// every step of such a run). Part of the state so that a resumed run repeats the straight one.
+    #[serde(default)]
+    pub density_spectral: bool,
+}
+
+/// Result of one density step.
+struct DensityUpdate {
+    rho: Vec<f64>,
+    mu: Vec<f64>,
+    iterations: usize,
+    /// Band cells (the unknowns).
+    cells: usize,
+    /// `auto` ran the spectral CG (a fallback, or sticky from an earlier one).
+    used_spectral: bool,
 }
 
 /// Energies of a state.
@@ -287,6 +304,7 @@ impl Morph {
                 mu: vec![0.0; n],
                 time: 0.0,
                 step: 0,
+                density_spectral: false,
             },
             last_profile_margin: f64::INFINITY,
         };
@@ -416,7 +434,13 @@ impl Morph {
         let mut iterations = Vec::with_capacity(steps);
         for _ in 0..steps {
             let res = self.density_step(&phi, &phi, &e);
-            let (rho, mu, its, _) = match res {
+            let DensityUpdate {
+                rho,
+                mu,
+                iterations: its,
+                used_spectral: spectral,
+                ..
+            } = match res {
                 Ok(v) => v,
                 Err(err) => {
                     self.p.tau = saved;
@@ -425,6 +449,7 @@ impl Morph {
             };
             self.state.rho = rho;
             self.state.mu = mu;
+            self.state.density_spectral |= spectral;
             iterations.push(its);
         }
         self.p.tau = saved;
@@ -576,11 +601,12 @@ impl Morph {
             });
         }
         if p.couple_density {
-            let (rho, mu, iters, cells) = self.density_step(&phi_m, &phi, &e_m)?;
-            self.state.rho = rho;
-            self.state.mu = mu;
-            stats.rho_iterations = iters;
-            stats.band_cells = cells;
+            let d = self.density_step(&phi_m, &phi, &e_m)?;
+            self.state.rho = d.rho;
+            self.state.mu = d.mu;
+            self.state.density_spectral |= d.used_spectral;
+            stats.rho_iterations = d.iterations;
+            stats.band_cells = d.cells;
         }
         self.state.phi = phi;
         self.state.time += tau;
@@ -588,14 +614,14 @@ impl Morph {
         Ok(stats)
     }
 
-    /// Density step on the band of e_κ(φ_m); returns (ρ, μ, CG iterations, band cells). The
-    /// unknowns are the band cells only ([`Band`]); off the band ρ keeps its value and μ = 0.
+    /// Density step on the band of e_κ(φ_m). The unknowns are the band cells only ([`Band`]);
+    /// off the band ρ keeps its value and μ = 0.
     fn density_step(
         &self,
         phi_m: &[f64],
         phi: &[f64],
         e_m: &[f64],
-    ) -> Result<(Vec<f64>, Vec<f64>, usize, usize), MorphError> {
+    ) -> Result<DensityUpdate, MorphError> {
         let grid = &self.grid;
         let n = grid.len();
         let p = &self.p;
@@ -665,12 +691,18 @@ impl Morph {
         let cg = |pre: &dyn Fn(&[f64], &mut [f64]), x: &mut [f64]| {
             conjugate_gradient(&apply_b, pre, &rhs, x, p.solver_tol, p.max_iters)
         };
+        let mut used_spectral = false;
         let solved = match p.density_preconditioner {
             DensityPreconditioner::Jacobi => cg(&jacobi, &mut x),
             DensityPreconditioner::Spectral => cg(&spectral, &mut x),
+            DensityPreconditioner::Auto if self.state.density_spectral => {
+                used_spectral = true;
+                cg(&spectral, &mut x)
+            }
             // Jacobi's last iterate is the spectral CG's start.
             DensityPreconditioner::Auto => match cg(&jacobi, &mut x) {
                 Err(KrylovError::NoConvergence { iterations, .. }) => {
+                    used_spectral = true;
                     cg(&spectral, &mut x).map(|more| iterations + more)
                 }
                 other => other,
@@ -695,12 +727,13 @@ impl Morph {
                 what: format!("density left [−{RHO_BOUND}, {RHO_BOUND}] (max |ρ| = {rmax:.3e})"),
             });
         }
-        Ok((
-            band.scatter(&rho_b, rho_full),
-            band.scatter_zero(&mu),
-            iters,
-            nb,
-        ))
+        Ok(DensityUpdate {
+            rho: band.scatter(&rho_b, rho_full),
+            mu: band.scatter_zero(&mu),
+            iterations: iters,
+            cells: nb,
+            used_spectral,
+        })
     }
 }
 
