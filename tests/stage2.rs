@@ -1054,7 +1054,7 @@ fn spectral_density_preconditioner_converges_where_jacobi_stalls() {
     let auto = m.relax_density(1.0, 2).expect("auto converges at τ = 1");
     println!("auto at tau = 1, two steps: {auto:?} CG iterations");
     assert!(auto[0] > 1000 && auto[1] < 1000, "{auto:?}");
-    assert!(m.state.density_spectral);
+    assert_eq!(m.state.density_spectral_tau, Some(1.0));
     let (j, rho_j) = run(DensityPreconditioner::Jacobi, 0.01);
     let (s, rho_s) = run(DensityPreconditioner::Spectral, 0.01);
     let (j, s) = (j.unwrap()[0], s.unwrap()[0]);
@@ -1122,5 +1122,75 @@ fn preconditioned_iteration_counts_as_h_and_tau_shrink() {
             rows[3 + i].2 <= rows[i].2 && rows[3 + i].3 <= rows[i].3,
             "{rows:?}"
         );
+    }
+}
+
+/// A run in which the `auto` density CG falls back to the spectral preconditioner (τ = 0.1 with
+/// `max_iters` 200: Jacobi needs ≈ 380 iterations here, spectral ≈ 60) resumes bitwise: the
+/// fallback τ is part of the checkpointed state.
+#[test]
+fn resume_after_a_density_fallback_is_bitwise() {
+    let sc = morph_scene(serde_json::json!({
+        "tau": 0.1, "t_end": 0.6, "output_times": [0.0, 0.6], "max_iters": 200, "rebuild_every": 0
+    }));
+    let (a, b) = (tmpdir("fallback_straight"), tmpdir("fallback_split"));
+    let sa = finished(stage2::run(&sc, stage_one(), &a, &quiet()).unwrap());
+    let stop = Stage2Options {
+        stop_after: Some(3),
+        ..quiet()
+    };
+    match stage2::run(&sc, stage_one(), &b, &stop).unwrap() {
+        Outcome::Stopped { step } => assert_eq!(step, 3),
+        Outcome::Finished(_) => panic!("did not stop"),
+    }
+    let ck = read_json(&b.join("checkpoint.json"));
+    println!(
+        "checkpoint density_spectral_tau = {}",
+        ck["state"]["density_spectral_tau"]
+    );
+    assert_eq!(ck["state"]["density_spectral_tau"].as_f64(), Some(0.1));
+    let resume = Stage2Options {
+        resume: true,
+        ..quiet()
+    };
+    let sb = finished(stage2::run(&sc, stage_one(), &b, &resume).unwrap());
+    println!(
+        "fallback run: CG {} per step straight, {} resumed",
+        sa.mean_rho_iterations, sb.mean_rho_iterations
+    );
+    assert_eq!(sa.steps, 6);
+    assert_eq!(
+        (sa.mean_phi_iterations, sa.mean_rho_iterations),
+        (sb.mean_phi_iterations, sb.mean_rho_iterations)
+    );
+    assert_eq!(
+        sa.final_energies.rho_mass.to_bits(),
+        sb.final_energies.rho_mass.to_bits()
+    );
+    assert_eq!(
+        sa.final_energies.helfrich.to_bits(),
+        sb.final_energies.helfrich.to_bits()
+    );
+}
+
+/// The library entry point refuses S < ε too (`capsid morph` checks the scene field first, test
+/// `stabilization_below_epsilon_is_refused`).
+#[test]
+fn morph_new_refuses_stabilization_below_epsilon() {
+    use capsid::diffuse::evolution::MorphError;
+    let g = cube(5.0, 0.6, 1.45);
+    let n = g.len();
+    let mut p = params(15.0, 0.0, 0.01, true);
+    p.stabilization = 0.1;
+    let phi = g.sample(|x| profile(5.0 - norm(x), KAPPA));
+    match Morph::new(g, p, vec![1.0; n], phi, vec![-0.3; n]) {
+        Err(
+            e @ MorphError::Parameter {
+                field: "stabilization",
+                ..
+            },
+        ) => println!("{e}"),
+        Err(e) => panic!("wrong error: {e}"),
+        Ok(_) => panic!("S = 0.1 < ε = 0.4 was accepted"),
     }
 }

@@ -133,9 +133,9 @@ pub enum PhiPreconditioner {
 /// F(λ) = 1 + τλp(λ), inverted by DCT on the whole grid (the band vector zero-extended), matches B
 /// at high wave numbers, where the τλ³ stiffness lives: 7× fewer iterations, but each costs a
 /// whole-grid DCT. `Auto` (default): Jacobi, then the spectral CG from Jacobi's last iterate when
-/// Jacobi does not converge, and the spectral CG alone for the rest of the run
-/// ([`MorphState::density_spectral`]). Measured on Fig 7.4 at τ = 0.1 (`make bench`): Jacobi 351 it,
-/// 0.30 s/step; spectral 52 it, 0.42 s/step. Test
+/// Jacobi does not converge, and the spectral CG alone for later steps at that τ or above
+/// ([`MorphState::density_spectral_tau`]). Measured on Fig 7.4 at τ = 0.1 (`make bench`, one
+/// run): Jacobi 351 it, 0.345 s/step; spectral 52 it, 0.556 s/step. Test
 /// `spectral_density_preconditioner_converges_where_jacobi_stalls`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -162,6 +162,8 @@ pub enum MorphError {
         time: f64,
         what: String,
     },
+    #[error("parameter `{field}`: {why}")]
+    Parameter { field: &'static str, why: String },
 }
 
 /// Per-step solver statistics.
@@ -211,11 +213,13 @@ pub struct MorphState {
     pub mu: Vec<f64>,
     pub time: f64,
     pub step: usize,
-    /// Set once the `auto` density CG has fallen back to the spectral preconditioner: later steps
-    /// start with it instead of first spending `max_iters` Jacobi iterations (Jacobi stalls for
-    /// every step of such a run). Part of the state so that a resumed run repeats the straight one.
+    /// The smallest τ at which the `auto` density CG had to fall back to the spectral
+    /// preconditioner: later steps at that τ or above start with it instead of first spending
+    /// `max_iters` Jacobi iterations (Jacobi's condition number grows with τ, so it stalls again).
+    /// A relaxation at τ = 1 does not switch a run at τ = 0.1. Part of the state so that a resumed
+    /// run repeats the straight one.
     #[serde(default)]
-    pub density_spectral: bool,
+    pub density_spectral_tau: Option<f64>,
 }
 
 /// Result of one density step.
@@ -290,6 +294,17 @@ impl Morph {
         grid.check("kappa_n", &kappa_n)?;
         grid.check("phi", &phi)?;
         grid.check("rho", &rho)?;
+        // S ≥ ε keeps p(λ) = (λ − 1)² + S − ε ≥ 0: the density matrix SPD for CG and the spectral
+        // symbol 1 + τλp(λ) ≥ 1 (stage2::run checks the scene field with its file name first).
+        if p.couple_density && p.stabilization < p.epsilon {
+            return Err(MorphError::Parameter {
+                field: "stabilization",
+                why: format!(
+                    "must be ≥ epsilon = {} (got {})",
+                    p.epsilon, p.stabilization
+                ),
+            });
+        }
         let n = grid.len();
         let mut m = Morph {
             spectral: NeumannSpectral::new(&grid),
@@ -304,7 +319,7 @@ impl Morph {
                 mu: vec![0.0; n],
                 time: 0.0,
                 step: 0,
-                density_spectral: false,
+                density_spectral_tau: None,
             },
             last_profile_margin: f64::INFINITY,
         };
@@ -449,7 +464,9 @@ impl Morph {
             };
             self.state.rho = rho;
             self.state.mu = mu;
-            self.state.density_spectral |= spectral;
+            if spectral {
+                self.note_spectral_fallback();
+            }
             iterations.push(its);
         }
         self.p.tau = saved;
@@ -604,7 +621,9 @@ impl Morph {
             let d = self.density_step(&phi_m, &phi, &e_m)?;
             self.state.rho = d.rho;
             self.state.mu = d.mu;
-            self.state.density_spectral |= d.used_spectral;
+            if d.used_spectral {
+                self.note_spectral_fallback();
+            }
             stats.rho_iterations = d.iterations;
             stats.band_cells = d.cells;
         }
@@ -612,6 +631,12 @@ impl Morph {
         self.state.time += tau;
         self.state.step += 1;
         Ok(stats)
+    }
+
+    fn note_spectral_fallback(&mut self) {
+        let tau = self.p.tau;
+        let t = self.state.density_spectral_tau.map_or(tau, |t| t.min(tau));
+        self.state.density_spectral_tau = Some(t);
     }
 
     /// Density step on the band of e_κ(φ_m). The unknowns are the band cells only ([`Band`]);
@@ -695,7 +720,9 @@ impl Morph {
         let solved = match p.density_preconditioner {
             DensityPreconditioner::Jacobi => cg(&jacobi, &mut x),
             DensityPreconditioner::Spectral => cg(&spectral, &mut x),
-            DensityPreconditioner::Auto if self.state.density_spectral => {
+            DensityPreconditioner::Auto
+                if self.state.density_spectral_tau.is_some_and(|t| tau >= t) =>
+            {
                 used_spectral = true;
                 cg(&spectral, &mut x)
             }
