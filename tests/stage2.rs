@@ -542,26 +542,39 @@ fn end_to_end_scene_writes_consistent_outputs() {
 /// Straight 6 steps vs 3 steps + checkpoint + resume; κ_N is rebuilt every 2 steps, so a rebuild
 /// falls on each side of the break. Energies and the time series (all but wall times) must be
 /// bitwise equal, and so must the last surface file.
-#[test]
-fn resume_reproduces_the_straight_run_bitwise() {
-    let sc = morph_scene(serde_json::json!({"t_end": 0.006, "output_times": [0.0, 0.006]}));
-    let (a, b) = (tmpdir("straight"), tmpdir("split"));
-    let sa = finished(stage2::run(&sc, stage_one(), &a, &quiet()).unwrap());
+/// Runs `sc` straight into `tmpdir(name_straight)`, and into `tmpdir(name_split)` stopped after 3
+/// steps (checkpoint kept, no summary), then resumed; `inspect` sees the split directory at the
+/// break. Returns both summaries and directories.
+fn straight_and_resumed(
+    sc: &MorphScene,
+    names: (&str, &str),
+    inspect: impl FnOnce(&Path),
+) -> (MorphSummary, MorphSummary, PathBuf, PathBuf) {
+    let (a, b) = (tmpdir(names.0), tmpdir(names.1));
+    let sa = finished(stage2::run(sc, stage_one(), &a, &quiet()).unwrap());
     let stop = Stage2Options {
         stop_after: Some(3),
         ..quiet()
     };
-    match stage2::run(&sc, stage_one(), &b, &stop).unwrap() {
+    match stage2::run(sc, stage_one(), &b, &stop).unwrap() {
         Outcome::Stopped { step } => assert_eq!(step, 3),
         Outcome::Finished(_) => panic!("did not stop"),
     }
     assert!(b.join("checkpoint.json").exists());
     assert!(!b.join("summary.json").exists());
+    inspect(&b);
     let resume = Stage2Options {
         resume: true,
         ..quiet()
     };
-    let sb = finished(stage2::run(&sc, stage_one(), &b, &resume).unwrap());
+    let sb = finished(stage2::run(sc, stage_one(), &b, &resume).unwrap());
+    (sa, sb, a, b)
+}
+
+#[test]
+fn resume_reproduces_the_straight_run_bitwise() {
+    let sc = morph_scene(serde_json::json!({"t_end": 0.006, "output_times": [0.0, 0.006]}));
+    let (sa, sb, a, b) = straight_and_resumed(&sc, ("straight", "split"), |_| {});
     let bits = |e: &Energies| {
         [
             e.a_kappa,
@@ -1133,27 +1146,14 @@ fn resume_after_a_density_fallback_is_bitwise() {
     let sc = morph_scene(serde_json::json!({
         "tau": 0.1, "t_end": 0.6, "output_times": [0.0, 0.6], "max_iters": 200, "rebuild_every": 0
     }));
-    let (a, b) = (tmpdir("fallback_straight"), tmpdir("fallback_split"));
-    let sa = finished(stage2::run(&sc, stage_one(), &a, &quiet()).unwrap());
-    let stop = Stage2Options {
-        stop_after: Some(3),
-        ..quiet()
-    };
-    match stage2::run(&sc, stage_one(), &b, &stop).unwrap() {
-        Outcome::Stopped { step } => assert_eq!(step, 3),
-        Outcome::Finished(_) => panic!("did not stop"),
-    }
-    let ck = read_json(&b.join("checkpoint.json"));
-    println!(
-        "checkpoint density_spectral_tau = {}",
-        ck["state"]["density_spectral_tau"]
-    );
-    assert_eq!(ck["state"]["density_spectral_tau"].as_f64(), Some(0.1));
-    let resume = Stage2Options {
-        resume: true,
-        ..quiet()
-    };
-    let sb = finished(stage2::run(&sc, stage_one(), &b, &resume).unwrap());
+    let (sa, sb, _, _) = straight_and_resumed(&sc, ("fallback_straight", "fallback_split"), |b| {
+        let ck = read_json(&b.join("checkpoint.json"));
+        println!(
+            "checkpoint density_spectral_tau = {}",
+            ck["state"]["density_spectral_tau"]
+        );
+        assert_eq!(ck["state"]["density_spectral_tau"].as_f64(), Some(0.1));
+    });
     println!(
         "fallback run: CG {} per step straight, {} resumed",
         sa.mean_rho_iterations, sb.mean_rho_iterations
