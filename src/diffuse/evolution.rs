@@ -124,7 +124,7 @@ pub enum PhiPreconditioner {
 }
 
 /// Preconditioner of the density CG, B = E(I + τΛp(Λ)), p(λ) = s − 2λ + λ², Λ = E⁻¹K on the
-/// band (see [`Morph::density_step`]).
+/// band (the density step of [`Morph::step`]).
 ///
 /// `Jacobi`: the diagonal estimate E(1 + τ(6s/h² + 216/h⁶)). Cheap (band cells only), but its
 /// iteration count grows like (τλ_max³)^½, λ_max = 12/h²: at τ = 1 it does not reach 1e-8 in 1000

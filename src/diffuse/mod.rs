@@ -30,6 +30,8 @@
 //!   `Δ` is the 7-point Laplacian; `|∇u|²` is the cell share of the Dirichlet energy of that
 //!   Laplacian (mean of squared face differences), so the discrete area functional has the discrete
 //!   `−κΔ_h φ + κ⁻¹ G'(φ)` as its exact gradient. All second-order accurate.
+//! - [`band`]: the density unknowns live on the band E = e_κ + ξ > 0 only, a compact cell list
+//!   with its face coefficients; zero-coefficient faces to the outside decouple it exactly.
 //! - [`isosurface`]: the capsid surface φ = ½ by marching tetrahedra (Freudenthal split of each
 //!   cube), a closed, consistently oriented mesh with normals toward decreasing φ (outward),
 //!   closed at the box walls, with point data (e.g. ρ, κ_N) interpolated onto its vertices.
