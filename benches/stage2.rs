@@ -10,22 +10,33 @@ use capsid::stage1::{self, RunOptions};
 use capsid::stage2::{self, MorphScene, Outcome, Stage2Options};
 use std::path::Path;
 
-fn main() {
-    let tmp = std::env::temp_dir().join(format!("capsid-bench2-{}", std::process::id()));
-    let s1: PfcScene = scene::load(Path::new("stages/fig7_s1_n32.json")).expect("stage-one scene");
+/// Stage one of `stage1_scene` into `dir`, and the stage-two `stage2_scene` cut to `steps` steps.
+fn prepare(stage1_scene: &str, dir: &Path, stage2_scene: &str, steps: usize) -> MorphScene {
+    let s1: PfcScene = scene::load(Path::new(stage1_scene)).expect("stage-one scene");
     stage1::run(
         &s1,
-        &tmp.join("s1"),
+        dir,
         &RunOptions {
             progress: false,
             ..Default::default()
         },
     )
     .expect("stage one");
-    let mut sc: MorphScene = scene::load(Path::new("stages/fig7_1.json")).expect("stage-two scene");
-    let steps = 50;
+    let mut sc: MorphScene = scene::load(Path::new(stage2_scene)).expect("stage-two scene");
     sc.t_end = steps as f64 * sc.tau;
     sc.output_times = vec![0.0, sc.t_end];
+    sc
+}
+
+fn main() {
+    let tmp = std::env::temp_dir().join(format!("capsid-bench2-{}", std::process::id()));
+    let steps = 50;
+    let mut sc = prepare(
+        "stages/fig7_s1_n32.json",
+        &tmp.join("s1"),
+        "stages/fig7_1.json",
+        steps,
+    );
     let opts = Stage2Options {
         progress: false,
         ..Default::default()
@@ -60,20 +71,13 @@ fn main() {
 /// Fig 7.4 (VBS 9, τ = 0.1, where the density CG was ¾ of the step) with both density
 /// preconditioners, 20 steps each.
 fn density_preconditioners(tmp: &Path, opts: &Stage2Options) {
-    let s1: PfcScene = scene::load(Path::new("stages/fig7_s1_n9.json")).expect("stage-one scene");
-    stage1::run(
-        &s1,
-        &tmp.join("s1_n9"),
-        &RunOptions {
-            progress: false,
-            ..Default::default()
-        },
-    )
-    .expect("stage one");
-    let mut sc: MorphScene = scene::load(Path::new("stages/fig7_4.json")).expect("stage-two scene");
     let steps = 20;
-    sc.t_end = steps as f64 * sc.tau;
-    sc.output_times = vec![0.0, sc.t_end];
+    let mut sc = prepare(
+        "stages/fig7_s1_n9.json",
+        &tmp.join("s1_n9"),
+        "stages/fig7_4.json",
+        steps,
+    );
     println!();
     println!(
         "| scene | density preconditioner | cells | steps | s/step | GMRES it/step | CG it/step |"

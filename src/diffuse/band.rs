@@ -121,10 +121,17 @@ impl Band {
         out
     }
 
-    /// Δ_κ u = E⁻¹∇·(E∇u) = −E⁻¹K u on the band.
-    pub fn lap_e(&self, u: &[f64]) -> Vec<f64> {
+    /// Λu = E⁻¹K u on the band.
+    pub fn lambda(&self, u: &[f64]) -> Vec<f64> {
         let mut out = self.k(u);
-        out.iter_mut().zip(&self.e).for_each(|(o, e)| *o = -*o / e);
+        out.iter_mut().zip(&self.e).for_each(|(o, e)| *o /= e);
+        out
+    }
+
+    /// Δ_κ u = E⁻¹∇·(E∇u) = −Λu on the band.
+    pub fn lap_e(&self, u: &[f64]) -> Vec<f64> {
+        let mut out = self.lambda(u);
+        out.iter_mut().for_each(|o| *o = -*o);
         out
     }
 

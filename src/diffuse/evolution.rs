@@ -135,7 +135,7 @@ pub enum PhiPreconditioner {
 /// whole-grid DCT. `Auto` (default): Jacobi, then the spectral CG from Jacobi's last iterate when
 /// Jacobi does not converge, and the spectral CG alone for later steps at that τ or above
 /// ([`MorphState::density_spectral_tau`]). Measured on Fig 7.4 at τ = 0.1 (`make bench`, one
-/// run): Jacobi 351 it, 0.345 s/step; spectral 52 it, 0.556 s/step. Test
+/// run): Jacobi 351 it, 0.312 s/step; spectral 52 it, 0.451 s/step. Test
 /// `spectral_density_preconditioner_converges_where_jacobi_stalls`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -666,16 +666,10 @@ impl Morph {
             })
             .collect();
         let s = 1.0 - p.epsilon + p.stabilization;
-        // K u = −∇·(E∇u); Λu = E⁻¹Ku.
-        let lam = |u: &[f64]| -> Vec<f64> {
-            let mut out = band.k(u);
-            out.iter_mut().zip(e).for_each(|(o, b)| *o /= b);
-            out
-        };
-        // B ρ = Eρ + τK(sρ − 2Λρ + Λ²ρ).
+        // B ρ = Eρ + τK(sρ − 2Λρ + Λ²ρ), K u = −∇·(E∇u), Λ = E⁻¹K.
         let apply_b = |x: &[f64], y: &mut [f64]| {
-            let lx = lam(x);
-            let llx = lam(&lx);
+            let lx = band.lambda(x);
+            let llx = band.lambda(&lx);
             let q: Vec<f64> = (0..nb).map(|i| s * x[i] - 2.0 * lx[i] + llx[i]).collect();
             band.k_apply(&q, y);
             for i in 0..nb {
@@ -701,16 +695,18 @@ impl Morph {
                 .zip(r.iter().zip(&diag))
                 .for_each(|(z, (r, d))| *z = r / d);
         };
-        let isq: Vec<f64> = e.iter().map(|v| 1.0 / v.sqrt()).collect();
+        // E^{-½}F(−Δ_h)⁻¹E^{-½} on the zero-extended band vector (the scale is 0 off the band).
+        let isq = band.scatter_zero(&e.iter().map(|v| 1.0 / v.sqrt()).collect::<Vec<f64>>());
+        let symbol = |l: f64| 1.0 + tau * l * (s - 2.0 * l + l * l);
+        let spectral_full = SpectralPrecond {
+            sp: &self.spectral,
+            symbol: &symbol,
+            scale: Some(&isq),
+        };
         let spectral = |r: &[f64], z: &mut [f64]| {
-            let rs: Vec<f64> = r.iter().zip(&isq).map(|(a, b)| a * b).collect();
-            let full = band.scatter_zero(&rs);
-            let mut out = vec![0.0; full.len()];
-            let symbol = |l: f64| 1.0 + tau * l * (s - 2.0 * l + l * l);
-            self.spectral.solve(&symbol, &full, &mut out);
-            for ((z, &c), b) in z.iter_mut().zip(&band.cells).zip(&isq) {
-                *z = out[c] * b;
-            }
+            let mut out = vec![0.0; n];
+            spectral_full.apply(&band.scatter_zero(r), &mut out);
+            z.copy_from_slice(&band.gather(&out));
         };
         let mut x = rho_m.clone();
         let cg = |pre: &dyn Fn(&[f64], &mut [f64]), x: &mut [f64]| {
