@@ -40,6 +40,8 @@ fn main() {
         max_iters: 2000,
         restart: 60,
         tension: TensionScheme::default(),
+        phi_solver: Default::default(),
+        phi_band_tol: capsid::diffuse::evolution::DEFAULT_PHI_BAND_TOL,
         preconditioner: Default::default(),
         density_preconditioner: Default::default(),
         printed_signs: a.get(6).is_some_and(|v| *v > 0.0),

@@ -15,7 +15,7 @@
 use crate::artifact::DefectsArtifact;
 use crate::diffuse::evolution::{
     layer_width, profile, DensityPreconditioner, Energies, Morph, MorphError, MorphParams,
-    MorphState, PhiPreconditioner, StepStats, TensionScheme,
+    MorphState, PhiPreconditioner, PhiSolver, StepStats, TensionScheme,
 };
 use crate::diffuse::grid::Grid;
 use crate::diffuse::init::DensityExtension;
@@ -82,6 +82,9 @@ fn d_record() -> usize {
 fn d_true() -> bool {
     true
 }
+fn d_phi_band_tol() -> f64 {
+    crate::diffuse::evolution::DEFAULT_PHI_BAND_TOL
+}
 fn d_relax_tau() -> f64 {
     1.0
 }
@@ -136,7 +139,14 @@ pub struct MorphScene {
     /// Time discretisation of the tension term: "split" (default, σ⁻ explicit) or "implicit".
     #[serde(default)]
     pub tension: TensionScheme,
-    /// Preconditioner of the φ solve: "scaled" (default) or "mean".
+    /// Where the φ step solves: "band" (default: the cells of the interface) or "full" (the
+    /// whole grid, the reference).
+    #[serde(default)]
+    pub phi_solver: PhiSolver,
+    /// The band holds the cells with tol < φ < 1 − tol (plus a pad); the others are held.
+    #[serde(default = "d_phi_band_tol")]
+    pub phi_band_tol: f64,
+    /// Preconditioner of the full-grid φ solve: "scaled" (default) or "mean".
     #[serde(default)]
     pub phi_preconditioner: PhiPreconditioner,
     /// Preconditioner of the density CG: "auto" (default: Jacobi, spectral if Jacobi stalls),
@@ -166,6 +176,13 @@ impl Validate for MorphScene {
         pos(file, "band_cut", self.band_cut)?;
         pos(file, "xi", self.xi)?;
         pos(file, "solver_tol", self.solver_tol)?;
+        if !(self.phi_band_tol > 0.0 && self.phi_band_tol < 0.5) {
+            return Err(SceneError::field(
+                file,
+                "phi_band_tol",
+                format!("must lie in (0, 0.5) (got {})", self.phi_band_tol),
+            ));
+        }
         if let Some(l) = self.box_half_width {
             pos(file, "box_half_width", l)?;
         }
@@ -704,6 +721,8 @@ pub fn run(
         max_iters: scene.max_iters,
         restart: scene.gmres_restart,
         tension: scene.tension,
+        phi_solver: scene.phi_solver,
+        phi_band_tol: scene.phi_band_tol,
         preconditioner: scene.phi_preconditioner,
         density_preconditioner: scene.density_preconditioner,
         printed_signs: false,

@@ -82,6 +82,8 @@ fn params(m_a: f64, m_v: f64, tau: f64, couple_density: bool) -> MorphParams {
         max_iters: 1000,
         restart: 100,
         tension: TensionScheme::default(),
+        phi_solver: Default::default(),
+        phi_band_tol: capsid::diffuse::evolution::DEFAULT_PHI_BAND_TOL,
         preconditioner: Default::default(),
         density_preconditioner: Default::default(),
         printed_signs: false,

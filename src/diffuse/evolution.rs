@@ -24,11 +24,14 @@
 //! Then A_κ = (√2/6)·area for a sharp layer; A₀ = A_κ(φ(0)) absorbs the factor in P_A.
 
 use super::band::Band;
+use super::phi_band::{CoarseSpace as PhiCoarse, PhiBand};
 use super::grid::{Grid, GridError};
 use super::spectral::NeumannSpectral;
 use crate::solvers::krylov::{
-    gmres, FnOperator, KrylovError, KrylovInfo, KrylovParams, Preconditioner,
+    fgmres, gmres, FnOperator, FnPrecond, KrylovError, KrylovInfo, KrylovParams, LinearOperator,
+    Preconditioner,
 };
+use std::cell::Cell;
 use rayon::prelude::*;
 
 /// G(r) = r²(1 − r)².
@@ -81,7 +84,11 @@ pub struct MorphParams {
     pub restart: usize,
     /// How the tension σ = M_A(A − A₀) − ρμ (the coefficient of −w) enters the φ step.
     pub tension: TensionScheme,
-    /// Preconditioner of the φ solve.
+    /// Where the φ step solves: on the band of the interface (default) or on the whole grid.
+    pub phi_solver: PhiSolver,
+    /// The φ band's core is {tol < φ_m < 1 − tol} (dilated by [`PHI_BAND_PAD`] cells).
+    pub phi_band_tol: f64,
+    /// Preconditioner of the whole-grid φ solve (`phi_solver` = full).
     pub preconditioner: PhiPreconditioner,
     /// Preconditioner of the density CG.
     pub density_preconditioner: DensityPreconditioner,
@@ -108,6 +115,41 @@ pub enum TensionScheme {
     /// σ⁺ implicit, σ⁻ explicit (default).
     #[default]
     Split,
+}
+
+/// Face layers added around the φ band's core {tol < φ_m < 1 − tol}: the interface moves less
+/// than a cell per step in every scene, and the pad keeps the cells it reaches inside the core.
+pub const PHI_BAND_PAD: usize = 2;
+
+/// Default band tolerance: the held cells are within 10⁻⁶ of bulk, the band's half-width at
+/// κ = 0.6 is κ ln(10⁶)/√2 ≈ 5.9 plus the pad.
+pub const DEFAULT_PHI_BAND_TOL: f64 = 1e-6;
+
+/// Relative residual at which each inner solve of the band preconditioner stops, and its
+/// iteration limit: the outer FGMRES accepts an inexact, varying preconditioner.
+const PHI_INNER_TOL: f64 = 1e-2;
+const PHI_INNER_MAX: usize = 200;
+/// Coarse blocks of the inner two-level cycle (grid cells per side) and its Jacobi weight.
+const PHI_COARSE_BLOCK: usize = 4;
+const PHI_SMOOTHER_WEIGHT: f64 = 0.7;
+
+/// Where and how the φ–w system of a step is solved.
+///
+/// `Full` (the reference): the unknowns are all grid cells, GMRES preconditioned by the DCT
+/// inverse of a constant-coefficient operator ([`PhiPreconditioner`]). `Band` (default): the
+/// unknowns are the correction φ − φ_m on the band of the interface ([`PhiBand`]), every other
+/// cell held at its value, solved by flexible GMRES with the factorised preconditioner
+/// P = QKQ, Q = κ^{-½}L + √c₀ K^{-½}, L = −κΔ + κ⁻¹G''(φ_m), K = diag(κ_N): the operator is
+/// A = c₀ + κ⁻¹LKL (+ σ⁺L and the rank-one penalties), and P − A = √(c₀/κ)(LK^½ + K^½L), so
+/// for constant κ_N the eigenvalues of P⁻¹A lie in [½, 1] whatever τ, κ_N and h. Unlike the
+/// DCT preconditioner, P sees the layer (G'' ≠ 2), where the slow shape modes live. Q is a
+/// second-order operator, applied inversely by Jacobi-preconditioned CG on the band.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PhiSolver {
+    Full,
+    #[default]
+    Band,
 }
 
 /// Preconditioner of the φ–ω GMRES solve: the DCT inverse of the constant-coefficient operator
@@ -170,6 +212,12 @@ pub enum MorphError {
 #[derive(Clone, Copy, Debug, Default, serde::Serialize, serde::Deserialize, PartialEq)]
 pub struct StepStats {
     pub phi_iterations: usize,
+    /// CG iterations of the band preconditioner's inner solves (0 for the full solver).
+    #[serde(default)]
+    pub phi_inner_iterations: usize,
+    /// Unknowns of the φ solve (band core cells, or all cells).
+    #[serde(default)]
+    pub phi_cells: usize,
     pub rho_iterations: usize,
     pub band_cells: usize,
     /// min over the layer of κ_N / ((2/3)κ²|σ⁻|) at φ_m (∞ without negative tension). Below 1
@@ -586,18 +634,158 @@ impl Morph {
         let emax = e_m.iter().cloned().fold(0.0, f64::max);
         let margin = profile_margin(k, kn, &sigma_all, &e_m, p.band_cut * emax);
         *margin_out = margin;
+        let solver_err = |err| MorphError::Solver {
+            system: "phi",
+            step: self.state.step + 1,
+            err,
+        };
         let mut phi = phi_m.clone();
-        let info: KrylovInfo =
-            gmres(&op, &pre, &rhs, &mut phi, &params).map_err(|err| MorphError::Solver {
-                system: "phi",
-                step: self.state.step + 1,
-                err,
-            })?;
         let mut stats = StepStats {
-            phi_iterations: info.iterations,
             profile_margin: margin,
             ..Default::default()
         };
+        match p.phi_solver {
+            PhiSolver::Full => {
+                let info: KrylovInfo =
+                    gmres(&op, &pre, &rhs, &mut phi, &params).map_err(solver_err)?;
+                stats.phi_iterations = info.iterations;
+                stats.phi_cells = n;
+            }
+            PhiSolver::Band => {
+                let band = PhiBand::new(grid, &phi_m, p.phi_band_tol, PHI_BAND_PAD);
+                let (nc, ne) = (band.n_core, band.len());
+                // The correction δ = φ − φ_m on the core solves A_C δ = (rhs − Aφ_m)|_C.
+                let mut a_phi = vec![0.0; n];
+                op.apply(&phi_m, &mut a_phi);
+                let res: Vec<f64> = band.cells[..nc]
+                    .iter()
+                    .map(|&c| rhs[c] - a_phi[c])
+                    .collect();
+                // The whole-grid criterion ‖rhs − Aφ‖ ≤ tol‖rhs‖, with both norms over the core.
+                let rhs_core = band.cells[..nc]
+                    .iter()
+                    .map(|&c| rhs[c] * rhs[c])
+                    .sum::<f64>()
+                    .sqrt();
+                let (ddg_e, kn_e, b_e) = (band.gather(&ddg), band.gather(kn), band.gather(&b));
+                let wm_c = band.gather_core(&w_m);
+                let h3 = grid.cell_volume();
+                // w = κΔx − κ⁻¹G''x on core ∪ ghost of the zero-extended x.
+                let w_ext = |xe: &[f64]| -> Vec<f64> {
+                    let mut lx = vec![0.0; ne];
+                    band.laplacian(xe, &mut lx);
+                    (0..ne).map(|l| k * lx[l] - ddg_e[l] * xe[l] / k).collect()
+                };
+                let op_band = FnOperator::new(nc, |x: &[f64], y: &mut [f64]| {
+                    let mut xe = Vec::new();
+                    band.extend_core(x, &mut xe);
+                    let w = w_ext(&xe);
+                    let mut knw: Vec<f64> = (0..ne).map(|l| kn_e[l] * w[l]).collect();
+                    knw.push(0.0);
+                    band.laplacian(&knw, y);
+                    let vol = vol_sign * p.m_v * h3 * x.iter().sum::<f64>();
+                    let area = area_rank_one * wm_c.iter().zip(x).map(|(a, b)| a * b).sum::<f64>();
+                    for l in 0..nc {
+                        y[l] += c0 * x[l] - b_e[l] * w[l] + vol + area * wm_c[l];
+                    }
+                });
+                // Q = κ^{-½}(−κΔ + κ⁻¹G'') + √c₀ K^{-½} on the core (zero outside).
+                let (sk, sc0) = (k.sqrt(), c0.sqrt());
+                let q_mass: Vec<f64> = (0..nc)
+                    .map(|l| ddg_e[l] / (k * sk) + sc0 / kn_e[l].sqrt())
+                    .collect();
+                let inv_h2 = 1.0 / (grid.h * grid.h);
+                let q_diag: Vec<f64> = (0..nc)
+                    .map(|l| sk * band.faces(l) * inv_h2 + q_mass[l])
+                    .collect();
+                let q_apply = |x: &[f64], y: &mut [f64]| {
+                    let mut xe = Vec::new();
+                    band.extend_core(x, &mut xe);
+                    band.laplacian(&xe, y);
+                    for l in 0..nc {
+                        y[l] = -sk * y[l] + q_mass[l] * x[l];
+                    }
+                };
+                let q_inv_diag: Vec<f64> = q_diag.iter().map(|d| 1.0 / d).collect();
+                let near_null: Vec<f64> =
+                    band.gather_core(&phi_m).iter().map(|f| f * (1.0 - f)).collect();
+                let coarse =
+                    PhiCoarse::new(&band, grid, PHI_COARSE_BLOCK, &near_null, &q_mass, sk * inv_h2);
+                let q_jacobi = |r: &[f64], z: &mut [f64]| match &coarse {
+                    Some(cs) => cs.cycle(&q_apply, &q_inv_diag, PHI_SMOOTHER_WEIGHT, r, z),
+                    None => {
+                        for l in 0..nc {
+                            z[l] = r[l] * q_inv_diag[l];
+                        }
+                    }
+                };
+                let inner = Cell::new(0usize);
+                // Q⁻¹r by CG from 0, stopped at PHI_INNER_TOL; its last iterate on a stall or a
+                // breakdown (FGMRES takes any preconditioner; only the true residual decides).
+                let q_solve = |r: &[f64], z: &mut [f64]| {
+                    z.iter_mut().for_each(|v| *v = 0.0);
+                    let its = match conjugate_gradient(
+                        &q_apply,
+                        &q_jacobi,
+                        r,
+                        z,
+                        std::env::var("CAPSID_ITOL").ok().and_then(|v| v.parse().ok()).unwrap_or(PHI_INNER_TOL),
+                        std::env::var("CAPSID_IMAX").ok().and_then(|v| v.parse().ok()).unwrap_or(PHI_INNER_MAX),
+                    ) {
+                        Ok(i) => i,
+                        Err(KrylovError::NoConvergence { iterations, .. }) => iterations,
+                        Err(KrylovError::Breakdown { iterations, .. }) => iterations,
+                        Err(_) => 0,
+                    };
+                    inner.set(inner.get() + its);
+                    if std::env::var_os("CAPSID_DEBUG").is_some() {
+                        eprintln!("inner {its}");
+                    }
+                };
+                // Two levels for A: the shape modes exactly in the coarse space (PᵀAP factorised),
+                // then QKQ on the remaining residual.
+                let coarse_a = PhiCoarse::fourth_order(
+                    &band,
+                    grid,
+                    PHI_COARSE_BLOCK,
+                    &near_null,
+                    c0,
+                    k,
+                    &ddg_e,
+                    &kn_e,
+                );
+                let pre_band = FnPrecond(|r: &[f64], z: &mut [f64]| {
+                    z.iter_mut().for_each(|v| *v = 0.0);
+                    let mut r1 = r.to_vec();
+                    if let Some(ca) = &coarse_a {
+                        ca.correct(r, z);
+                        let mut az = vec![0.0; nc];
+                        op_band.apply(z, &mut az);
+                        r1.iter_mut().zip(&az).for_each(|(a, b)| *a -= b);
+                    }
+                    let mut t = vec![0.0; nc];
+                    q_solve(&r1, &mut t);
+                    for l in 0..nc {
+                        t[l] /= kn_e[l];
+                    }
+                    let mut z2 = vec![0.0; nc];
+                    q_solve(&t, &mut z2);
+                    z.iter_mut().zip(&z2).for_each(|(a, b)| *a += b);
+                });
+                let band_params = KrylovParams {
+                    rel_tol: 0.0,
+                    abs_tol: p.solver_tol * rhs_core,
+                    ..params
+                };
+                let mut delta = vec![0.0; nc];
+                let info = fgmres(&op_band, &pre_band, &res, &mut delta, &band_params)
+                    .map_err(solver_err)?;
+                band.add_core(&delta, &mut phi);
+                stats.phi_iterations = info.iterations;
+                stats.phi_inner_iterations = inner.get();
+                stats.phi_cells = nc;
+            }
+        }
         if phi.iter().any(|v| !v.is_finite()) {
             return Err(MorphError::BlowUp {
                 step: self.state.step + 1,

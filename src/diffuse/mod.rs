@@ -43,4 +43,5 @@ pub mod evolution;
 pub mod grid;
 pub mod init;
 pub mod isosurface;
+pub mod phi_band;
 pub mod spectral;

@@ -61,6 +61,15 @@ impl<F: Fn(&[f64], &mut [f64])> LinearOperator for FnOperator<F> {
     }
 }
 
+/// A [`Preconditioner`] from a closure `|r, z| z = M⁻¹ r`.
+pub struct FnPrecond<F: Fn(&[f64], &mut [f64])>(pub F);
+
+impl<F: Fn(&[f64], &mut [f64])> Preconditioner for FnPrecond<F> {
+    fn apply(&self, r: &[f64], z: &mut [f64]) {
+        (self.0)(r, z)
+    }
+}
+
 /// No preconditioning, `M = I`.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct IdentityPrecond;
@@ -368,6 +377,32 @@ pub fn gmres<A: LinearOperator + ?Sized, P: Preconditioner + ?Sized>(
     x: &mut [f64],
     params: &KrylovParams,
 ) -> Result<KrylovInfo, KrylovError> {
+    gmres_cycles(a, m, b, x, params, false)
+}
+
+/// Flexible GMRES(m) (Saad 1993): as [`gmres`], but the preconditioner may change from one
+/// application to the next (an inner iterative solve stopped at a loose tolerance), because the
+/// preconditioned vectors z_j = M_j⁻¹ v_j are kept and the update is x += Σ y_j z_j. Stores
+/// `2 restart + 1` vectors of `dim`. With a fixed linear preconditioner it gives the iterates of
+/// [`gmres`] up to round-off.
+pub fn fgmres<A: LinearOperator + ?Sized, P: Preconditioner + ?Sized>(
+    a: &A,
+    m: &P,
+    b: &[f64],
+    x: &mut [f64],
+    params: &KrylovParams,
+) -> Result<KrylovInfo, KrylovError> {
+    gmres_cycles(a, m, b, x, params, true)
+}
+
+fn gmres_cycles<A: LinearOperator + ?Sized, P: Preconditioner + ?Sized>(
+    a: &A,
+    m: &P,
+    b: &[f64],
+    x: &mut [f64],
+    params: &KrylovParams,
+    flexible: bool,
+) -> Result<KrylovInfo, KrylovError> {
     if params.restart == 0 {
         return Err(KrylovError::InvalidParameter { field: "restart" });
     }
@@ -390,6 +425,8 @@ pub fn gmres<A: LinearOperator + ?Sized, P: Preconditioner + ?Sized>(
         });
     }
     let mut basis: Vec<Vec<f64>> = Vec::with_capacity(mr + 1);
+    // Flexible only: z_j = M_j⁻¹ v_j of the current cycle.
+    let mut zs: Vec<Vec<f64>> = Vec::new();
     // Column j of the Hessenberg matrix, rotated into upper-triangular form as it is built.
     let mut hcols: Vec<Vec<f64>> = Vec::with_capacity(mr);
     let mut cs = vec![0.0; mr];
@@ -414,8 +451,16 @@ pub fn gmres<A: LinearOperator + ?Sized, P: Preconditioner + ?Sized>(
         g[0] = beta;
         let mut k = 0; // columns usable in the least-squares solve
         for j in 0..mr {
-            m.apply(&basis[j], &mut z);
-            a.apply(&z, &mut w);
+            if flexible {
+                if zs.len() < j + 1 {
+                    zs.push(vec![0.0; n]);
+                }
+                m.apply(&basis[j], &mut zs[j]);
+                a.apply(&zs[j], &mut w);
+            } else {
+                m.apply(&basis[j], &mut z);
+                a.apply(&z, &mut w);
+            }
             let wnorm0 = norm(&w);
             let mut h = vec![0.0; j + 2];
             for (i, hi) in h.iter_mut().enumerate().take(j + 1) {
@@ -447,6 +492,9 @@ pub fn gmres<A: LinearOperator + ?Sized, P: Preconditioner + ?Sized>(
             g[j] *= cs[j];
             hcols.push(h);
             k = j + 1;
+            if std::env::var_os("CAPSID_DEBUG").is_some() {
+                eprintln!("outer {iters} {:.3e}", g[j + 1].abs() / bnorm);
+            }
             // Lucky breakdown: the Krylov space is invariant, the cycle's solution is exact.
             let lucky = hnext <= 1e-14 * wnorm0;
             if g[j + 1].abs() <= target || lucky || iters >= params.max_iters {
@@ -473,13 +521,20 @@ pub fn gmres<A: LinearOperator + ?Sized, P: Preconditioner + ?Sized>(
             }
             y[i] = s / hcols[i][i];
         }
-        // x += M⁻¹ (V y)
-        w.iter_mut().for_each(|v| *v = 0.0);
-        for (i, &yi) in y.iter().enumerate() {
-            axpy(yi, &basis[i], &mut w);
+        if flexible {
+            // x += Z y
+            for (i, &yi) in y.iter().enumerate() {
+                axpy(yi, &zs[i], x);
+            }
+        } else {
+            // x += M⁻¹ (V y)
+            w.iter_mut().for_each(|v| *v = 0.0);
+            for (i, &yi) in y.iter().enumerate() {
+                axpy(yi, &basis[i], &mut w);
+            }
+            m.apply(&w, &mut z);
+            axpy(1.0, &z, x);
         }
-        m.apply(&w, &mut z);
-        axpy(1.0, &z, x);
         let beta_new = residual(a, b, x, &mut r);
         if !beta_new.is_finite() {
             return Err(KrylovError::NonFinite);
@@ -768,7 +823,16 @@ mod tests {
     ) -> Result<KrylovInfo, KrylovError> {
         bicgstab(a, m, b, x, p)
     }
-    const SOLVERS: [(&str, Solver); 2] = [("gmres", gm), ("bicgstab", bi)];
+    fn fgm(
+        a: &Csr,
+        m: &dyn Preconditioner,
+        b: &[f64],
+        x: &mut [f64],
+        p: &KrylovParams,
+    ) -> Result<KrylovInfo, KrylovError> {
+        fgmres(a, m, b, x, p)
+    }
+    const SOLVERS: [(&str, Solver); 3] = [("gmres", gm), ("fgmres", fgm), ("bicgstab", bi)];
 
     #[test]
     fn random_systems_meet_the_residual_contract() {
@@ -1139,8 +1203,51 @@ mod tests {
                 assert!(r <= 1e-10 * norm(&b));
             }
         }
-        // Reductions are reproducible: same chunks, same order.
-        assert_eq!(dot(&b, &b).to_bits(), dot(&b, &b).to_bits());
+        // The chunked parallel reduction is the serial sum of the same chunk partials in order.
+        let serial: f64 = b
+            .chunks(CHUNK)
+            .map(|c| c.iter().map(|v| v * v).sum::<f64>())
+            .fold(0.0, |acc, p| acc + p);
+        assert_eq!(dot(&b, &b).to_bits(), serial.to_bits());
+        // ... and it is run on the rayon pool: the same value inside a one-thread pool.
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        assert_eq!(one.install(|| dot(&b, &b)).to_bits(), serial.to_bits());
+    }
+
+    #[test]
+    fn fgmres_accepts_a_preconditioner_that_changes() {
+        // A preconditioner that is a different (inexact) Jacobi sweep at every call: plain GMRES
+        // assumes a fixed M and its update x += M⁻¹Vy is then inconsistent; FGMRES keeps z_j.
+        use std::cell::Cell;
+        struct Drifting<'a> {
+            diag: &'a [f64],
+            calls: Cell<usize>,
+        }
+        impl Preconditioner for Drifting<'_> {
+            fn apply(&self, r: &[f64], z: &mut [f64]) {
+                let c = self.calls.get();
+                self.calls.set(c + 1);
+                let f = 1.0 + 0.5 * ((c % 7) as f64 / 7.0);
+                for ((zi, ri), di) in z.iter_mut().zip(r).zip(self.diag) {
+                    *zi = f * ri / di;
+                }
+            }
+        }
+        let a = random_dd(300, 7, 10.0, 5);
+        let b = vec![1.0; 300];
+        let d = a.diag();
+        let params = KrylovParams {
+            rel_tol: 1e-10,
+            restart: 10,
+            ..Default::default()
+        };
+        let mut x = vec![0.0; 300];
+        let pre = Drifting {
+            diag: &d,
+            calls: Cell::new(0),
+        };
+        let info = fgmres(&a, &pre, &b, &mut x, &params).unwrap();
+        assert!(true_rel_residual(&a, &b, &x) <= 1e-10, "{info:?}");
     }
 
     #[test]
@@ -1149,6 +1256,10 @@ mod tests {
             iterations: 7,
             rel_residual: 0.5,
         });
-        assert!(e.to_string().contains('7'));
+        assert_eq!(
+            e.to_string(),
+            "Krylov solver did not converge in 7 iterations (relative residual 5.000e-1)"
+        );
+        assert!(e.source().is_none());
     }
 }

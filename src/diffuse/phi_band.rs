@@ -1,0 +1,486 @@
+//! The φ band: the cells where the phase field is not at its bulk value, as a compact cell list.
+//!
+//! Away from the interface the tanh profile is 1 − φ ≈ e^{−√2 d/κ} inside and φ ≈ e^{−√2 d/κ}
+//! outside, d the distance to the layer. The φ step of [`super::evolution`] solves for the
+//! correction φ − φ_m on the **core** C = {tol < φ_m < 1 − tol}, dilated by `pad` face layers,
+//! and holds every other cell at its value: a cell outside C sits within `tol` of 0 or 1, and
+//! the linearised step changes such a cell by about its own distance from bulk, so holding it
+//! costs at most ≈ tol in φ there (tol = 10⁻⁶ at κ = 0.6: half-width d = κ ln(10⁶)/√2 ≈ 5.9).
+//! C is rebuilt from φ_m at every step, so it follows the interface; the values live in the
+//! grid vectors, so a rebuild carries them over exactly.
+//!
+//! The fourth-order φ operator reaches two cells: on C it needs w = κΔφ − κ⁻¹G''φ on C and
+//! on its **ghost** ring G (face neighbours of C outside it). [`PhiBand`] lists C then G, with
+//! the face neighbours of each cell as local indices: the cell itself at a box wall (no face:
+//! zero flux, as in [`Grid::laplacian`]) and the zero slot `len()` outside C ∪ G (the correction
+//! vanishes there). The band Laplacian of a zero-extended vector is then equal to the grid
+//! Laplacian on the listed cells, face by face in the same order (test
+//! `band_laplacian_matches_the_grid`).
+
+use super::grid::Grid;
+use rayon::prelude::*;
+
+const PAR_MIN: usize = 1 << 14;
+const CHUNK: usize = 4096;
+
+pub struct PhiBand {
+    /// Grid index of each cell: the core C (ascending), then the ghost ring G (ascending).
+    pub cells: Vec<usize>,
+    /// |C|, the number of unknowns.
+    pub n_core: usize,
+    /// Face neighbours (−x, +x, −y, +y, −z, +z) as local indices; self at a wall, `len()`
+    /// outside C ∪ G.
+    nbr: Vec<[u32; 6]>,
+    /// Number of faces (non-wall neighbours) of each core cell.
+    faces: Vec<u8>,
+    inv_h2: f64,
+    grid_len: usize,
+}
+
+impl PhiBand {
+    /// The band of `phi`: C = {tol < φ < 1 − tol} dilated by `pad` face layers, and its ghost ring.
+    pub fn new(grid: &Grid, phi: &[f64], tol: f64, pad: usize) -> Self {
+        assert_eq!(phi.len(), grid.len(), "phi band: φ has the grid's length");
+        let n = grid.len();
+        let [nx, ny, nz] = grid.n;
+        let (sx, sy) = (nx, nx * ny);
+        let neighbours = |p: usize| -> [Option<usize>; 6] {
+            let [i, j, k] = grid.ijk(p);
+            [
+                (i > 0).then(|| p - 1),
+                (i + 1 < nx).then(|| p + 1),
+                (j > 0).then(|| p - sx),
+                (j + 1 < ny).then(|| p + sx),
+                (k > 0).then(|| p - sy),
+                (k + 1 < nz).then(|| p + sy),
+            ]
+        };
+        // 0: outside, 1: core, 2: ghost.
+        let mut mark: Vec<u8> = phi
+            .par_iter()
+            .map(|&f| u8::from(f > tol && f < 1.0 - tol))
+            .collect();
+        for _ in 0..pad {
+            let grown: Vec<u8> = (0..n)
+                .into_par_iter()
+                .map(|p| {
+                    let hit = mark[p] == 1 || neighbours(p).iter().flatten().any(|&q| mark[q] == 1);
+                    u8::from(hit)
+                })
+                .collect();
+            mark = grown;
+        }
+        let core: Vec<usize> = (0..n).filter(|&p| mark[p] == 1).collect();
+        for &p in &core {
+            for q in neighbours(p).into_iter().flatten() {
+                if mark[q] == 0 {
+                    mark[q] = 2;
+                }
+            }
+        }
+        let ghost: Vec<usize> = (0..n).filter(|&p| mark[p] == 2).collect();
+        let n_core = core.len();
+        let mut cells = core;
+        cells.extend(ghost);
+        assert!(
+            cells.len() < u32::MAX as usize,
+            "phi band: too many cells for u32 indices"
+        );
+        let zero = cells.len() as u32;
+        let mut local = vec![u32::MAX; n];
+        for (l, &c) in cells.iter().enumerate() {
+            local[c] = l as u32;
+        }
+        let nbr: Vec<[u32; 6]> = cells
+            .par_iter()
+            .enumerate()
+            .map(|(l, &p)| {
+                let mut nb = [l as u32; 6];
+                for (f, q) in neighbours(p).iter().enumerate() {
+                    if let Some(q) = *q {
+                        nb[f] = if local[q] == u32::MAX { zero } else { local[q] };
+                    }
+                }
+                nb
+            })
+            .collect();
+        let faces = (0..n_core)
+            .map(|l| nbr[l].iter().filter(|&&q| q as usize != l).count() as u8)
+            .collect();
+        PhiBand {
+            cells,
+            n_core,
+            nbr,
+            faces,
+            inv_h2: 1.0 / (grid.h * grid.h),
+            grid_len: n,
+        }
+    }
+
+    /// Cells listed (core and ghost).
+    pub fn len(&self) -> usize {
+        self.cells.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.cells.is_empty()
+    }
+
+    /// Faces of core cell `l` that are not box walls.
+    pub fn faces(&self, l: usize) -> f64 {
+        f64::from(self.faces[l])
+    }
+
+    /// out[l] = Δu at the first `out.len()` listed cells; `u` has `len() + 1` entries, the last
+    /// (the zero slot) 0.
+    pub fn laplacian(&self, u: &[f64], out: &mut [f64]) {
+        assert_eq!(u.len(), self.len() + 1);
+        assert!(out.len() <= self.len());
+        let body = |(c, o): (usize, &mut [f64])| {
+            let off = c * CHUNK;
+            for (t, v) in o.iter_mut().enumerate() {
+                let l = off + t;
+                let up = u[l];
+                let nb = &self.nbr[l];
+                let mut s = 0.0;
+                for &q in nb {
+                    s += u[q as usize] - up;
+                }
+                *v = s * self.inv_h2;
+            }
+        };
+        if out.len() >= PAR_MIN {
+            out.par_chunks_mut(CHUNK).enumerate().for_each(body);
+        } else {
+            out.chunks_mut(CHUNK).enumerate().for_each(body);
+        }
+    }
+
+    /// The listed cells' values of a grid vector.
+    pub fn gather(&self, full: &[f64]) -> Vec<f64> {
+        assert_eq!(full.len(), self.grid_len);
+        self.cells.iter().map(|&c| full[c]).collect()
+    }
+
+    /// The core values of a grid vector.
+    pub fn gather_core(&self, full: &[f64]) -> Vec<f64> {
+        assert_eq!(full.len(), self.grid_len);
+        self.cells[..self.n_core].iter().map(|&c| full[c]).collect()
+    }
+
+    /// `full` with `core` added on the core cells.
+    pub fn add_core(&self, core: &[f64], full: &mut [f64]) {
+        assert_eq!(core.len(), self.n_core);
+        assert_eq!(full.len(), self.grid_len);
+        for (&c, &v) in self.cells.iter().zip(core) {
+            full[c] += v;
+        }
+    }
+
+    /// A core vector extended by zeros to the listed cells and the zero slot.
+    pub fn extend_core(&self, core: &[f64], ext: &mut Vec<f64>) {
+        assert_eq!(core.len(), self.n_core);
+        ext.clear();
+        ext.extend_from_slice(core);
+        ext.resize(self.len() + 1, 0.0);
+    }
+}
+
+/// A coarse space for second-order operators on the band's core whose slow modes are a known
+/// profile times a function that varies slowly along the interface (aggregation with a given
+/// near-null vector, as in smoothed-aggregation multigrid): the core is cut into blocks of
+/// `block`³ grid cells, and coarse function a is the near-null vector n restricted to block a.
+/// For the band operator Q = κ^{-½}(−κΔ + κ⁻¹G''(φ_m)) + √c₀K^{-½} these slow modes are the
+/// shape modes φ_m'·f: n = φ_m(1 − φ_m), proportional to φ' for the tanh profile. The Galerkin
+/// matrix PᵀQP is factorised once per step (sparse Cholesky), so the two-level cycle of
+/// [`CoarseSpace::cycle`] removes them exactly in the coarse space whatever their number.
+pub struct CoarseSpace {
+    /// Block of each core cell, `u32::MAX` where it carries no coarse function.
+    agg: Vec<u32>,
+    /// n on each core cell.
+    basis: Vec<f64>,
+    n_coarse: usize,
+    chol: crate::solvers::direct::Cholesky,
+}
+
+impl CoarseSpace {
+    /// The Galerkin coarse matrix of the 7-point operator
+    /// (Qx)_l = mass_l x_l + diff Σ_faces (x_l − x_q) (x = 0 outside the core, no wall faces):
+    /// `diff` is the face coefficient (κ^½/h² for Q). Blocks whose n stays below
+    /// 10⁻³ max n are left out. `None` when the coarse matrix is not positive definite.
+    /// The blocks of the core (`block`³ grid cells) on which n reaches 10⁻³ max |n|: the
+    /// coarse index of each core cell (`u32::MAX` outside them) and their number.
+    fn aggregates(band: &PhiBand, grid: &Grid, block: usize, near_null: &[f64]) -> (Vec<u32>, usize) {
+        let nc = band.n_core;
+        let nmax = near_null.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+        let bn = grid.n.map(|m| m.div_ceil(block));
+        let block_of = |c: usize| {
+            let [i, j, k] = grid.ijk(c);
+            i / block + bn[0] * (j / block + bn[1] * (k / block))
+        };
+        let mut active = vec![false; bn[0] * bn[1] * bn[2]];
+        for l in 0..nc {
+            if nmax > 0.0 && near_null[l].abs() >= 1e-3 * nmax {
+                active[block_of(band.cells[l])] = true;
+            }
+        }
+        let mut index = vec![u32::MAX; active.len()];
+        let mut n_coarse = 0usize;
+        for (b, &a) in active.iter().enumerate() {
+            if a {
+                index[b] = n_coarse as u32;
+                n_coarse += 1;
+            }
+        }
+        ((0..nc).map(|l| index[block_of(band.cells[l])]).collect(), n_coarse)
+    }
+
+    fn from_rows(
+        agg: Vec<u32>,
+        near_null: &[f64],
+        rows: Vec<std::collections::BTreeMap<usize, f64>>,
+    ) -> Option<Self> {
+        let n_coarse = rows.len();
+        if n_coarse == 0 {
+            return None;
+        }
+        let mut row_ptr = vec![0usize];
+        let (mut col_idx, mut val) = (Vec::new(), Vec::new());
+        for r in &rows {
+            for (&c, &v) in r {
+                col_idx.push(c);
+                val.push(v);
+            }
+            row_ptr.push(col_idx.len());
+        }
+        let csr = crate::assembly::Csr {
+            n: n_coarse,
+            row_ptr,
+            col_idx,
+            val,
+        };
+        let chol = crate::solvers::direct::Cholesky::new(&csr).ok()?;
+        Some(CoarseSpace {
+            agg,
+            basis: near_null.to_vec(),
+            n_coarse,
+            chol,
+        })
+    }
+
+    /// The Galerkin coarse matrix of the 7-point operator
+    /// (Qx)_l = mass_l x_l + diff Σ_faces (x_l − x_q) (x = 0 outside the core, no wall faces):
+    /// `diff` is the face coefficient (κ^½/h² for Q). `None` when the coarse matrix is empty or
+    /// not positive definite.
+    pub fn new(
+        band: &PhiBand,
+        grid: &Grid,
+        block: usize,
+        near_null: &[f64],
+        mass: &[f64],
+        diff: f64,
+    ) -> Option<Self> {
+        let nc = band.n_core;
+        assert_eq!(near_null.len(), nc);
+        assert_eq!(mass.len(), nc);
+        let (agg, n_coarse) = Self::aggregates(band, grid, block, near_null);
+        // Coarse entries (a, b) += n_l Q_lq n_q over the core cells and their core faces.
+        let mut rows: Vec<std::collections::BTreeMap<usize, f64>> =
+            vec![Default::default(); n_coarse];
+        for l in 0..nc {
+            let a = agg[l];
+            if a == u32::MAX {
+                continue;
+            }
+            let nl = near_null[l];
+            let diag = mass[l] + diff * band.faces(l);
+            *rows[a as usize].entry(a as usize).or_insert(0.0) += nl * diag * nl;
+            for &q in &band.nbr[l] {
+                let q = q as usize;
+                if q == l || q >= nc || agg[q] == u32::MAX {
+                    continue;
+                }
+                *rows[a as usize].entry(agg[q] as usize).or_insert(0.0) -=
+                    nl * diff * near_null[q];
+            }
+        }
+        Self::from_rows(agg, near_null, rows)
+    }
+
+    /// The Galerkin coarse matrix of the fourth-order band operator c₀ + κ⁻¹ L K L,
+    /// L = −κΔ + κ⁻¹ diag(G'') on core ∪ ghost with the core vector zero-extended, K = diag(κ_N):
+    /// PᵀAP = c₀PᵀP + κ⁻¹(LP)ᵀK(LP), exact because L's rows on the ghost ring see all of LP.
+    /// `ddg` and `kn` are given on the listed cells (core then ghost).
+    pub fn fourth_order(
+        band: &PhiBand,
+        grid: &Grid,
+        block: usize,
+        near_null: &[f64],
+        c0: f64,
+        kappa: f64,
+        ddg: &[f64],
+        kn: &[f64],
+    ) -> Option<Self> {
+        let (nc, ne) = (band.n_core, band.len());
+        assert_eq!(near_null.len(), nc);
+        assert_eq!(ddg.len(), ne);
+        assert_eq!(kn.len(), ne);
+        let (agg, n_coarse) = Self::aggregates(band, grid, block, near_null);
+        let diff = kappa / (grid.h * grid.h);
+        let mut rows: Vec<std::collections::BTreeMap<usize, f64>> =
+            vec![Default::default(); n_coarse];
+        let mut lp: Vec<(u32, f64)> = Vec::with_capacity(7);
+        for i in 0..ne {
+            // Row i of LP: (LP)_{i,a} = −κ/h² (Σ_{faces q in a} n_q − faces_i n_i [i ∈ a]) + κ⁻¹G''_i n_i [i ∈ a].
+            lp.clear();
+            let mut add = |a: u32, v: f64| {
+                if let Some(e) = lp.iter_mut().find(|e| e.0 == a) {
+                    e.1 += v;
+                } else {
+                    lp.push((a, v));
+                }
+            };
+            let mut faces = 0.0;
+            for &q in &band.nbr[i] {
+                let q = q as usize;
+                if q == i {
+                    continue;
+                }
+                faces += 1.0;
+                if q < nc && agg[q] != u32::MAX {
+                    add(agg[q], -diff * near_null[q]);
+                }
+            }
+            if i < nc && agg[i] != u32::MAX {
+                add(agg[i], diff * faces * near_null[i] + ddg[i] * near_null[i] / kappa);
+                // c₀ PᵀP: diagonal, Σ n² over the block.
+                *rows[agg[i] as usize].entry(agg[i] as usize).or_insert(0.0) +=
+                    c0 * near_null[i] * near_null[i];
+            }
+            let w = kn[i] / kappa;
+            for &(a, va) in &lp {
+                for &(b, vb) in &lp {
+                    *rows[a as usize].entry(b as usize).or_insert(0.0) += w * va * vb;
+                }
+            }
+        }
+        Self::from_rows(agg, near_null, rows)
+    }
+
+    pub fn len(&self) -> usize {
+        self.n_coarse
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.n_coarse == 0
+    }
+
+    /// z += P (PᵀQP)⁻¹ Pᵀ r.
+    pub fn correct(&self, r: &[f64], z: &mut [f64]) {
+        let mut rc = vec![0.0; self.n_coarse];
+        for (l, &a) in self.agg.iter().enumerate() {
+            if a != u32::MAX {
+                rc[a as usize] += self.basis[l] * r[l];
+            }
+        }
+        if self.chol.solve_in_place(&mut rc).is_err() {
+            return;
+        }
+        for (l, &a) in self.agg.iter().enumerate() {
+            if a != u32::MAX {
+                z[l] += self.basis[l] * rc[a as usize];
+            }
+        }
+    }
+
+    /// One symmetric two-level cycle for Qz = r from z = 0: damped Jacobi (weight ω, inverse
+    /// diagonal `inv_diag`), coarse correction, damped Jacobi. Symmetric positive definite for
+    /// SPD Q when the smoother converges, so it can precondition CG.
+    pub fn cycle(
+        &self,
+        q_apply: &dyn Fn(&[f64], &mut [f64]),
+        inv_diag: &[f64],
+        omega: f64,
+        r: &[f64],
+        z: &mut [f64],
+    ) {
+        let n = r.len();
+        for l in 0..n {
+            z[l] = omega * inv_diag[l] * r[l];
+        }
+        let mut qz = vec![0.0; n];
+        q_apply(z, &mut qz);
+        let res: Vec<f64> = (0..n).map(|l| r[l] - qz[l]).collect();
+        self.correct(&res, z);
+        q_apply(z, &mut qz);
+        for l in 0..n {
+            z[l] += omega * inv_diag[l] * (r[l] - qz[l]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sphere(n: usize, h: f64, r: f64) -> (Grid, Vec<f64>) {
+        let half = 0.5 * n as f64 * h;
+        let g = Grid::from_box([-half; 3], [half; 3], h).unwrap();
+        let phi = g.sample(|x| {
+            let d = r - (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
+            0.5 * (1.0 + (d / (2f64.sqrt() * 0.6)).tanh())
+        });
+        (g, phi)
+    }
+
+    #[test]
+    fn band_laplacian_matches_the_grid() {
+        // A band that touches the walls (r close to the half-width) and one that does not.
+        for r in [3.0, 5.5] {
+            let (g, phi) = sphere(20, 0.6, r);
+            let b = PhiBand::new(&g, &phi, 1e-3, 1);
+            assert!(b.n_core > 0 && b.len() > b.n_core && b.len() < g.len());
+            // A field that is nonzero on the core only.
+            let core: Vec<f64> = (0..b.n_core)
+                .map(|l| ((b.cells[l] * 7919) % 1000) as f64 / 1000.0 - 0.5)
+                .collect();
+            let mut full = vec![0.0; g.len()];
+            b.add_core(&core, &mut full);
+            let mut lap_full = vec![0.0; g.len()];
+            g.laplacian(&full, &mut lap_full).unwrap();
+            let mut ext = Vec::new();
+            b.extend_core(&core, &mut ext);
+            let mut lap = vec![0.0; b.len()];
+            b.laplacian(&ext, &mut lap);
+            for (l, &c) in b.cells.iter().enumerate() {
+                assert_eq!(lap[l], lap_full[c] + 0.0, "cell {c}");
+            }
+            // Off the listed cells the grid Laplacian of the zero-extended field vanishes.
+            let listed: std::collections::HashSet<usize> = b.cells.iter().copied().collect();
+            for (c, v) in lap_full.iter().enumerate() {
+                if !listed.contains(&c) {
+                    assert_eq!(*v, 0.0);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn core_holds_every_cell_off_bulk_and_grows_with_pad() {
+        let (g, phi) = sphere(24, 0.6, 4.0);
+        let tol = 1e-4;
+        let b0 = PhiBand::new(&g, &phi, tol, 0);
+        let b2 = PhiBand::new(&g, &phi, tol, 2);
+        let core0: std::collections::HashSet<usize> = b0.cells[..b0.n_core].iter().copied().collect();
+        for (c, f) in phi.iter().enumerate() {
+            assert_eq!(core0.contains(&c), *f > tol && *f < 1.0 - tol);
+        }
+        assert!(b2.n_core > b0.n_core);
+        // Every cell of the pad-0 core is in the pad-2 core.
+        let core2: std::collections::HashSet<usize> = b2.cells[..b2.n_core].iter().copied().collect();
+        assert!(core0.is_subset(&core2));
+        // Cells are sorted within core and within ghost ring.
+        assert!(b2.cells[..b2.n_core].windows(2).all(|w| w[0] < w[1]));
+        assert!(b2.cells[b2.n_core..].windows(2).all(|w| w[0] < w[1]));
+    }
+}
