@@ -25,11 +25,46 @@ pub enum ParticleError {
     TooFew(usize),
 }
 
-/// Indices of vertices with ρ > threshold and ρ strictly above all 1-ring neighbours.
+/// Vertex maxima of ρ above `threshold`, each exactly once, in increasing index order.
+///
+/// A vertex strictly above all its 1-ring neighbours is a maximum. A plateau (a connected set of
+/// vertices with bitwise-equal ρ, connected through mesh edges) whose outer neighbours are all
+/// strictly lower is one maximum too, represented by its smallest vertex index; a plateau with a
+/// higher neighbour is none.
 pub fn vertex_maxima(neighbours: &[Vec<usize>], rho: &[f64], threshold: f64) -> Vec<usize> {
     (0..rho.len())
-        .filter(|&i| rho[i] > threshold && neighbours[i].iter().all(|&j| rho[i] > rho[j]))
+        .filter(|&i| {
+            if !(rho[i] > threshold) || neighbours[i].iter().any(|&j| rho[j] > rho[i]) {
+                return false;
+            }
+            if neighbours[i].iter().all(|&j| rho[j] < rho[i]) {
+                return true;
+            }
+            plateau_maximum(neighbours, rho, i)
+        })
         .collect()
+}
+
+/// Whether vertex `i` is the smallest index of a plateau (vertices of ρ equal to ρ_i, connected
+/// through edges) that no neighbour exceeds.
+fn plateau_maximum(neighbours: &[Vec<usize>], rho: &[f64], i: usize) -> bool {
+    let level = rho[i];
+    let mut seen = std::collections::BTreeSet::from([i]);
+    let mut stack = vec![i];
+    while let Some(v) = stack.pop() {
+        for &j in &neighbours[v] {
+            if rho[j] > level {
+                return false;
+            }
+            if rho[j] == level && seen.insert(j) {
+                if j < i {
+                    return false;
+                }
+                stack.push(j);
+            }
+        }
+    }
+    true
 }
 
 /// A located particle with its local fields.
@@ -227,13 +262,57 @@ mod tests {
     }
 
     #[test]
-    fn maxima_are_strict() {
+    fn maxima_above_lower_neighbours() {
         let nb = vec![vec![1], vec![0, 2], vec![1]];
         assert_eq!(vertex_maxima(&nb, &[1.0, 0.0, 2.0], 0.5), vec![0, 2]);
+        assert_eq!(vertex_maxima(&nb, &[0.2, 0.0, 2.0], 0.5), vec![2]);
+    }
+
+    /// A maximum on two (or more) vertices of bitwise-equal ρ is one particle, at the smallest
+    /// index of the plateau; a plateau with a higher neighbour is none. On a geodesic mesh: one
+    /// Gaussian bump whose top vertex and one neighbour are set to the same value, and a second
+    /// bump whose top is a three-vertex plateau (a triangle).
+    #[test]
+    fn plateau_maxima_are_found_exactly_once() {
+        let nb = vec![vec![1], vec![0, 2], vec![1, 3], vec![2]];
+        assert_eq!(vertex_maxima(&nb, &[1.0, 1.0, 0.0, 0.0], 0.5), vec![0]);
+        assert_eq!(vertex_maxima(&nb, &[0.0, 1.0, 1.0, 0.0], 0.5), vec![1]);
+        // Plateau with a higher neighbour: not a maximum; the higher vertex is.
+        assert_eq!(vertex_maxima(&nb, &[1.0, 1.0, 2.0, 0.0], 0.5), vec![2]);
+        // Below the threshold: nothing.
         assert_eq!(
-            vertex_maxima(&nb, &[1.0, 1.0, 0.0], 0.5),
+            vertex_maxima(&nb, &[0.4, 0.4, 0.0, 0.0], 0.5),
             Vec::<usize>::new()
         );
+
+        let m = SphereMesh::geodesic(8, 10.0);
+        let bump = |c: [f64; 3]| {
+            let c = scale(normalize(c), 10.0);
+            move |x: [f64; 3]| (-dot(sub(x, c), sub(x, c)) / 4.0).exp()
+        };
+        let (b1, b2) = (bump([0.0, 0.0, 1.0]), bump([0.0, 0.0, -1.0]));
+        let mut rho: Vec<f64> = m.vertices.iter().map(|&x| b1(x) + b2(x)).collect();
+        let strict = vertex_maxima(&m.neighbours, &rho, 0.1);
+        assert_eq!(strict.len(), 2, "{strict:?}");
+        // Bump 1: its top vertex and a neighbour bitwise equal.
+        let top1 = strict[0];
+        let other = m.neighbours[top1][0];
+        rho[other] = rho[top1];
+        // Bump 2: a triangle of three vertices at one value above everything around them.
+        let top2 = strict[1];
+        let tri = m
+            .triangles
+            .iter()
+            .find(|t| t.contains(&top2))
+            .copied()
+            .unwrap();
+        for &v in &tri {
+            rho[v] = rho[top2];
+        }
+        let found = vertex_maxima(&m.neighbours, &rho, 0.1);
+        let mut want = vec![top1.min(other), *tri.iter().min().unwrap()];
+        want.sort();
+        assert_eq!(found, want, "one maximum per plateau, at its smallest index");
     }
 
     #[test]
