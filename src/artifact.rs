@@ -242,4 +242,233 @@ impl DefectsArtifact {
         }
         Ok(mesh)
     }
+
+    /// [`DefectsArtifact::load`], [`DefectsArtifact::load_mesh`] and
+    /// [`DefectsArtifact::check_consistency`]: what stage two and `capsid inspect` read.
+    pub fn load_checked(path: &Path) -> Result<(DefectsArtifact, TriMeshData), ArtifactError> {
+        let (art, mesh_path) = DefectsArtifact::load(path)?;
+        let mesh = art.load_mesh(path, &mesh_path)?;
+        art.check_consistency(path, &mesh)?;
+        Ok((art, mesh))
+    }
+
+    /// The artifact agrees with itself and with its mesh (`json_path` only names the file in
+    /// errors). Refused, naming the field, when
+    /// - `resolved` is not what the recorded scene gives (radius and its rule, lattice spacing,
+    ///   threshold, defect rule, seed, scheme, τ);
+    /// - a mesh vertex is off the sphere of radius `resolved.radius` by more than
+    ///   [`SPHERE_TOL`]·R, ρ is not finite, or `mesh.edge_length_*` differ from the mesh's
+    ///   (relative 1e-9);
+    /// - a particle position is not finite, is off that sphere by more than [`SPHERE_TOL`]·R, or
+    ///   lies farther from its vertex than the longest edge at the vertex (the sub-vertex fit moves
+    ///   a particle by at most one ring); two particles share a vertex or a position;
+    /// - the particle vertices are not exactly the vertex maxima of the mesh's ρ above the
+    ///   threshold ([`crate::particles::vertex_maxima`]);
+    /// - a particle's coordination (Delaunay, Euclidean 1.5a) or defect flag is not what the
+    ///   positions give;
+    /// - `summary` is not the summary of the particle list.
+    ///
+    /// Not recomputed: a particle's ρ, e and g (fits of the density) and the run statistics.
+    pub fn check_consistency(
+        &self,
+        json_path: &Path,
+        mesh: &TriMeshData,
+    ) -> Result<(), ArtifactError> {
+        let bad = |field: &str, msg: String| ArtifactError::Mismatch {
+            path: json_path.display().to_string(),
+            field: field.into(),
+            msg,
+        };
+        // The scene and what it resolves to.
+        let scene: crate::scene::PfcScene = serde_json::from_value(self.scene.clone())
+            .map_err(|e| bad("scene", format!("not a stage-one scene: {e}")))?;
+        let (radius, radius_rule) = scene.resolved_radius();
+        let want = Resolved {
+            radius,
+            radius_rule,
+            lattice_spacing: crate::pfc::lattice_spacing(),
+            threshold: scene.threshold,
+            defect_rule: scene.defect_rule,
+            seed: scene.seed,
+            scheme: scene.scheme,
+            tau: scene.tau,
+        };
+        let got = serde_json::to_value(&self.resolved).expect("serialises");
+        let want_v = serde_json::to_value(&want).expect("serialises");
+        for (k, v) in want_v.as_object().expect("object") {
+            if got.get(k) != Some(v) {
+                return Err(bad(
+                    &format!("resolved.{k}"),
+                    format!(
+                        "the artifact says {}, its scene gives {v}",
+                        got.get(k).unwrap_or(&serde_json::Value::Null)
+                    ),
+                ));
+            }
+        }
+        let r = self.resolved.radius;
+        let off_sphere = |x: &[f64; 3]| ((x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt() - r).abs();
+        // The mesh.
+        let nv = mesh.points.len();
+        if let Some((i, x)) = mesh
+            .points
+            .iter()
+            .enumerate()
+            .find(|(_, x)| !(off_sphere(x) <= SPHERE_TOL * r))
+        {
+            return Err(bad(
+                "resolved.radius",
+                format!(
+                    "R = {r}, but mesh vertex {i} lies at |x| = {}",
+                    (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt()
+                ),
+            ));
+        }
+        let rho = mesh.field("rho").unwrap_or(&[]);
+        if rho.len() != nv || rho.iter().any(|v| !v.is_finite()) {
+            return Err(bad("mesh.file", "`rho` is not finite on every vertex".into()));
+        }
+        let mut nb: Vec<std::collections::BTreeSet<usize>> = vec![Default::default(); nv];
+        for t in &mesh.triangles {
+            for a in 0..3 {
+                for b in 0..3 {
+                    if t[a] != t[b] {
+                        nb[t[a]].insert(t[b]);
+                    }
+                }
+            }
+        }
+        let neighbours: Vec<Vec<usize>> = nb.into_iter().map(|s| s.into_iter().collect()).collect();
+        let dist = |a: [f64; 3], b: [f64; 3]| crate::mesh::norm(crate::mesh::sub(a, b));
+        let (mut sum, mut count, mut max) = (0.0, 0usize, 0.0f64);
+        for (i, n) in neighbours.iter().enumerate() {
+            for &j in n.iter().filter(|&&j| j > i) {
+                let l = dist(mesh.points[i], mesh.points[j]);
+                sum += l;
+                count += 1;
+                max = max.max(l);
+            }
+        }
+        let mean = sum / count.max(1) as f64;
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * a.abs().max(b.abs());
+        if !close(mean, self.mesh.edge_length_mean) || !close(max, self.mesh.edge_length_max) {
+            return Err(bad(
+                "mesh.edge_length_mean",
+                format!(
+                    "the artifact says mean {} / max {}, the mesh has {mean} / {max}",
+                    self.mesh.edge_length_mean, self.mesh.edge_length_max
+                ),
+            ));
+        }
+        // The particles against the mesh.
+        let ps = &self.particles;
+        for (k, p) in ps.iter().enumerate() {
+            let field = format!("particles[{k}]");
+            if p.position.iter().any(|v| !v.is_finite()) {
+                return Err(bad(&field, format!("position {:?} is not finite", p.position)));
+            }
+            if !(off_sphere(&p.position) <= SPHERE_TOL * r) {
+                return Err(bad(
+                    &field,
+                    format!(
+                        "position {:?} is off the mesh's sphere R = {r} by {:.3e}",
+                        p.position,
+                        off_sphere(&p.position)
+                    ),
+                ));
+            }
+            if p.vertex >= nv {
+                return Err(bad(
+                    &field,
+                    format!("vertex {} does not exist (the mesh has {nv})", p.vertex),
+                ));
+            }
+            let ring = neighbours[p.vertex]
+                .iter()
+                .map(|&j| dist(mesh.points[j], mesh.points[p.vertex]))
+                .fold(0.0, f64::max);
+            let d = dist(p.position, mesh.points[p.vertex]);
+            if !(d <= ring * (1.0 + 1e-9)) {
+                return Err(bad(
+                    &field,
+                    format!(
+                        "position lies {d:.4} from its vertex {}, farther than its ring ({ring:.4})",
+                        p.vertex
+                    ),
+                ));
+            }
+            if let Some(j) = ps[..k]
+                .iter()
+                .position(|q| q.vertex == p.vertex || q.position == p.position)
+            {
+                return Err(bad(
+                    &field,
+                    format!("same vertex or position as particles[{j}]"),
+                ));
+            }
+        }
+        let maxima = crate::particles::vertex_maxima(&neighbours, rho, self.resolved.threshold);
+        let mut vertices: Vec<usize> = ps.iter().map(|p| p.vertex).collect();
+        vertices.sort_unstable();
+        if vertices != maxima {
+            let missing: Vec<usize> = maxima
+                .iter()
+                .filter(|v| !vertices.contains(v))
+                .copied()
+                .collect();
+            let extra: Vec<usize> = vertices
+                .iter()
+                .filter(|v| !maxima.contains(v))
+                .copied()
+                .collect();
+            return Err(bad(
+                "particles",
+                format!(
+                    "the list has {} particles, the mesh's density has {} maxima above the threshold {} (maxima not listed: vertices {missing:?}; listed but not maxima: vertices {extra:?})",
+                    ps.len(),
+                    maxima.len(),
+                    self.resolved.threshold
+                ),
+            ));
+        }
+        // Coordination and defects from the positions.
+        let pts: Vec<[f64; 3]> = ps.iter().map(|p| p.position).collect();
+        let coord = crate::particles::coordination_delaunay(&pts)
+            .map_err(|e| bad("particles", format!("positions: {e}")))?;
+        let coord_e = crate::particles::coordination_euclid(&pts, 1.5 * self.resolved.lattice_spacing);
+        for (k, p) in ps.iter().enumerate() {
+            let defect = match self.resolved.defect_rule {
+                crate::scene::DefectRule::Delaunay => coord[k] != 6,
+                crate::scene::DefectRule::Euclidean => coord_e[k] != 6,
+            };
+            if (p.coordination, p.coordination_euclid, p.defect) != (coord[k], coord_e[k], defect) {
+                return Err(bad(
+                    &format!("particles[{k}].coordination"),
+                    format!(
+                        "the artifact says coordination {} / Euclidean {} / defect {}, the positions give {} / {} / {defect}",
+                        p.coordination, p.coordination_euclid, p.defect, coord[k], coord_e[k]
+                    ),
+                ));
+            }
+        }
+        // The summary of the list.
+        let got = serde_json::to_value(&self.summary).expect("serialises");
+        let want = serde_json::to_value(summarize(ps)).expect("serialises");
+        for (k, v) in want.as_object().expect("object") {
+            if got.get(k) != Some(v) {
+                return Err(bad(
+                    &format!("summary.{k}"),
+                    format!(
+                        "the artifact says {}, its particle list gives {v}",
+                        got.get(k).unwrap_or(&serde_json::Value::Null)
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
 }
+
+/// Relative distance from the sphere of radius `resolved.radius` within which mesh vertices and
+/// particle positions count as on it (they are projected onto it, so round-off only).
+pub const SPHERE_TOL: f64 = 1e-9;

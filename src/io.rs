@@ -17,6 +17,12 @@ pub enum IoError {
     Vtu { path: String, msg: String },
     #[error("{path}: {msg}")]
     Json { path: String, msg: String },
+    #[error("{dir}: output directory is in use by another capsid run (pid {pid}, lock file {lock}); wait for it to end or choose another --out")]
+    Locked {
+        dir: String,
+        pid: u32,
+        lock: String,
+    },
 }
 
 fn io_err(path: &Path, source: std::io::Error) -> IoError {
@@ -28,7 +34,14 @@ fn io_err(path: &Path, source: std::io::Error) -> IoError {
 
 /// Write `bytes` to `path` atomically: a temporary file in the same directory, then rename, so a
 /// reader never sees a half-written artifact and a failed run leaves the previous file intact.
+/// A failed write removes its temporary file, and the error names `path` (the write that failed),
+/// not the temporary file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
+    write_atomic_as(path, path, bytes)
+}
+
+/// [`write_atomic`] to `path`, with errors naming `shown` (the file a staged write stands for).
+fn write_atomic_as(path: &Path, shown: &Path, bytes: &[u8]) -> Result<(), IoError> {
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -39,8 +52,280 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
         .map(|s| s.to_string_lossy().to_string())
         .unwrap_or_default();
     let tmp: PathBuf = dir.join(format!(".{name}.tmp{}", std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(|e| io_err(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))
+    let written = (|| {
+        use std::io::Write as _;
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    written.map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        IoError::Io {
+            path: format!("writing {}", shown.display()),
+            source: e,
+        }
+    })
+}
+
+// ---------------------------------------------------------------------------------------------
+// Checked JSON (checkpoints): schema name, version and a SHA-256 of the content.
+// ---------------------------------------------------------------------------------------------
+
+/// Write `content` as `{"schema":…,"schema_version":…,"sha256":…,"content":…}` on one line, the
+/// checksum taken over the exact bytes of the (compact) content, atomically.
+pub fn write_checked_json<T: serde::Serialize>(
+    path: &Path,
+    schema: &str,
+    version: u32,
+    content: &T,
+) -> Result<(), IoError> {
+    let body = serde_json::to_string(content).map_err(|e| IoError::Json {
+        path: path.display().to_string(),
+        msg: e.to_string(),
+    })?;
+    let text = format!(
+        "{{\"schema\":{},\"schema_version\":{version},\"sha256\":\"{}\",\"content\":{body}}}\n",
+        serde_json::Value::from(schema),
+        sha256_hex(body.as_bytes())
+    );
+    write_atomic(path, text.as_bytes())
+}
+
+/// Read a file written by [`write_checked_json`]: refused (with a message saying which) when the
+/// schema name or version differs, when the checksum does not match the content (edited or
+/// damaged), or when the content does not parse as `T`.
+pub fn read_checked_json<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    schema: &str,
+    version: u32,
+) -> Result<T, IoError> {
+    let err = |msg: String| IoError::Json {
+        path: path.display().to_string(),
+        msg,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
+    #[derive(serde::Deserialize)]
+    struct Header {
+        schema: Option<String>,
+        schema_version: Option<u64>,
+        sha256: Option<String>,
+    }
+    let h: Header = serde_json::from_str(&text).map_err(|e| err(format!("not JSON: {e}")))?;
+    if h.schema.as_deref() != Some(schema) {
+        return Err(err(format!(
+            "field `schema`: not a {schema} file (found {:?}; a checkpoint of an older capsid has none)",
+            h.schema
+        )));
+    }
+    if h.schema_version != Some(version as u64) {
+        return Err(err(format!(
+            "field `schema_version`: version {:?} is not supported (this build reads {version})",
+            h.schema_version
+        )));
+    }
+    let key = "\"content\":";
+    let body = text
+        .find(key)
+        .map(|i| &text[i + key.len()..])
+        .and_then(|b| b.trim_end().strip_suffix('}'))
+        .ok_or_else(|| err("field `content` missing".into()))?;
+    let found = sha256_hex(body.as_bytes());
+    if h.sha256.as_deref() != Some(found.as_str()) {
+        return Err(err(format!(
+            "field `sha256`: the content does not match its checksum (expected {:?}, found {found}): edited or damaged",
+            h.sha256.unwrap_or_default()
+        )));
+    }
+    serde_json::from_str(body).map_err(|e| err(format!("field `content`: {e}")))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Output directories: a lock per directory, and results staged then swapped in as a whole.
+// ---------------------------------------------------------------------------------------------
+
+/// Name of the lock file inside an output directory.
+pub const LOCK_FILE: &str = ".capsid.lock";
+
+/// Start time of a process (clock ticks since boot, /proc/<pid>/stat field 22), where /proc is.
+fn process_start(pid: u32) -> Option<u64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name (field 2) is in parentheses and may hold spaces: count after the last ')'.
+    let rest = &stat[stat.rfind(')')? + 1..];
+    rest.split_whitespace().nth(19)?.parse().ok()
+}
+
+/// Whether the process that wrote a lock is still running: its pid exists with the same start
+/// time (so a reused pid does not count). Without /proc every holder counts as alive.
+fn holder_alive(pid: u32, start: Option<u64>) -> bool {
+    if !Path::new("/proc/self/stat").exists() {
+        return true;
+    }
+    match process_start(pid) {
+        None => false,
+        Some(s) => start.is_none_or(|st| st == s),
+    }
+}
+
+#[derive(serde::Serialize, serde::Deserialize, PartialEq)]
+struct LockHolder {
+    pid: u32,
+    start: Option<u64>,
+}
+
+/// An exclusive claim on an output directory: `<dir>/.capsid.lock` holding the pid (and start
+/// time) of the run, created atomically, removed on drop. A lock whose process is gone (a crashed
+/// or killed run) is stale and taken over; one whose process is alive is refused, naming it.
+pub struct DirLock {
+    path: PathBuf,
+}
+
+impl DirLock {
+    pub fn acquire(dir: &Path) -> Result<DirLock, IoError> {
+        std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
+        let path = dir.join(LOCK_FILE);
+        let me = LockHolder {
+            pid: std::process::id(),
+            start: process_start(std::process::id()),
+        };
+        let text = serde_json::to_string(&me).expect("lock serialises") + "\n";
+        // Written under a private name, then hard-linked: the lock appears with its content.
+        let tmp = dir.join(format!("{LOCK_FILE}.tmp{}", me.pid));
+        std::fs::write(&tmp, &text).map_err(|e| {
+            let _ = std::fs::remove_file(&tmp);
+            io_err(&tmp, e)
+        })?;
+        let result = Self::link(dir, &path, &tmp);
+        let _ = std::fs::remove_file(&tmp);
+        result
+    }
+
+    fn link(dir: &Path, path: &Path, tmp: &Path) -> Result<DirLock, IoError> {
+        let locked = |pid: u32| IoError::Locked {
+            dir: dir.display().to_string(),
+            pid,
+            lock: path.display().to_string(),
+        };
+        for _ in 0..3 {
+            match std::fs::hard_link(tmp, path) {
+                Ok(()) => return Ok(DirLock { path: path.into() }),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+                Err(e) => return Err(io_err(path, e)),
+            }
+            let held = std::fs::read_to_string(path).unwrap_or_default();
+            let holder: Option<LockHolder> = serde_json::from_str(&held).ok();
+            if let Some(h) = &holder {
+                if holder_alive(h.pid, h.start) {
+                    return Err(locked(h.pid));
+                }
+            }
+            // Stale (or unreadable): move it aside under a private name, and check that what was
+            // moved is the stale lock just read, not a fresh one another run made meanwhile.
+            let aside = dir.join(format!("{LOCK_FILE}.stale{}", std::process::id()));
+            if std::fs::rename(path, &aside).is_ok() {
+                let moved = std::fs::read_to_string(&aside).unwrap_or_default();
+                if moved != held {
+                    let _ = std::fs::hard_link(&aside, path);
+                    let _ = std::fs::remove_file(&aside);
+                    let pid = serde_json::from_str::<LockHolder>(&moved).map_or(0, |h| h.pid);
+                    return Err(locked(pid));
+                }
+                let _ = std::fs::remove_file(&aside);
+            }
+        }
+        let pid = std::fs::read_to_string(path)
+            .ok()
+            .and_then(|t| serde_json::from_str::<LockHolder>(&t).ok())
+            .map_or(0, |h| h.pid);
+        Err(locked(pid))
+    }
+}
+
+impl Drop for DirLock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// Remove what a killed run can leave in an output directory: staging directories `.run-<pid>`
+/// and temporary files `.<name>.tmp<pid>`. Call with the directory's lock held.
+pub fn remove_leftovers(dir: &Path) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    let digits = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name.strip_prefix(".run-").is_some_and(digits) {
+            let _ = std::fs::remove_dir_all(e.path());
+        } else if name.starts_with('.')
+            && name.rsplit_once(".tmp").is_some_and(|(_, p)| digits(p))
+        {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+}
+
+/// A result set written into `<out>/.run-<pid>` and swapped into `<out>` as a whole by
+/// [`Staging::commit`]; dropped uncommitted (a failed write), the staging directory is removed and
+/// `<out>` is untouched.
+pub struct Staging {
+    out: PathBuf,
+    dir: PathBuf,
+    files: Vec<String>,
+}
+
+impl Staging {
+    pub fn new(out: &Path) -> Result<Staging, IoError> {
+        let dir = out.join(format!(".run-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).map_err(|e| io_err(&dir, e))?;
+        Ok(Staging {
+            out: out.into(),
+            dir,
+            files: Vec::new(),
+        })
+    }
+
+    /// Stage `<out>/<name>`; an error names `<out>/<name>`.
+    pub fn write(&mut self, name: &str, bytes: &[u8]) -> Result<(), IoError> {
+        write_atomic_as(&self.dir.join(name), &self.out.join(name), bytes)?;
+        self.files.push(name.into());
+        Ok(())
+    }
+
+    /// Swap the staged files in. Files of the earlier result set (`old(name)`) that the new one
+    /// lacks are removed. `last` (the file that says a result set is complete: defects.json,
+    /// summary.json) is removed first and renamed in last, so an interrupted swap leaves no such
+    /// file rather than an old one beside new data. Only renames within one directory: no data is
+    /// written, so a full disk cannot stop it half way.
+    pub fn commit(self, last: &str, old: impl Fn(&str) -> bool) -> Result<(), IoError> {
+        let out_last = self.out.join(last);
+        if out_last.exists() {
+            std::fs::remove_file(&out_last).map_err(|e| io_err(&out_last, e))?;
+        }
+        if let Ok(entries) = std::fs::read_dir(&self.out) {
+            for e in entries.flatten() {
+                let name = e.file_name().to_string_lossy().into_owned();
+                if old(&name) && !self.files.contains(&name) {
+                    let _ = std::fs::remove_file(e.path());
+                }
+            }
+        }
+        let mut names: Vec<&String> = self.files.iter().filter(|n| *n != last).collect();
+        names.extend(self.files.iter().filter(|n| *n == last));
+        for name in names {
+            let to = self.out.join(name);
+            std::fs::rename(self.dir.join(name), &to).map_err(|e| io_err(&to, e))?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
 }
 
 /// Serialise to pretty JSON and write atomically.

@@ -31,8 +31,8 @@ enum Command {
         /// Continue from <out>/checkpoint.json.
         #[arg(long)]
         resume: bool,
-        /// Wall-clock seconds between checkpoints.
-        #[arg(long, default_value_t = 60.0)]
+        /// Wall-clock seconds between checkpoints (finite, ≥ 0).
+        #[arg(long, default_value_t = 60.0, value_parser = seconds)]
         checkpoint_seconds: f64,
     },
     /// Stage two: the coupled diffuse evolution from a stage-one artifact.
@@ -49,8 +49,8 @@ enum Command {
         /// Continue from <out>/checkpoint.json.
         #[arg(long)]
         resume: bool,
-        /// Wall-clock seconds between checkpoints.
-        #[arg(long, default_value_t = 120.0)]
+        /// Wall-clock seconds between checkpoints (finite, ≥ 0).
+        #[arg(long, default_value_t = 120.0, value_parser = seconds)]
         checkpoint_seconds: f64,
         /// Stop after this many steps (writing a checkpoint), e.g. to test --resume.
         #[arg(long)]
@@ -85,9 +85,35 @@ enum Command {
     },
 }
 
+/// `--checkpoint-seconds`: a finite number ≥ 0.
+fn seconds(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
+        Ok(v) => Err(format!("must be a finite number ≥ 0 (got {v})")),
+        Err(e) => Err(format!("not a number: {e}")),
+    }
+}
+
+/// The error and its causes, each said once: a cause whose text the message already holds (an
+/// error that quotes its source) is not repeated.
+fn message(e: &anyhow::Error) -> String {
+    let mut msg = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if msg.contains(&text) {
+            continue;
+        }
+        if !msg.is_empty() {
+            msg.push_str(": ");
+        }
+        msg.push_str(&text);
+    }
+    msg
+}
+
 fn main() {
     if let Err(e) = run() {
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", message(&e));
         std::process::exit(1);
     }
 }
@@ -163,7 +189,7 @@ fn run() -> Result<()> {
             }
         }
         Command::Inspect { defects } => {
-            let (art, _) = DefectsArtifact::load(&defects)?;
+            let (art, _) = DefectsArtifact::load_checked(&defects)?;
             println!("{}", stage1::describe(&art));
         }
         Command::Chart {

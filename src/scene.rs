@@ -191,6 +191,11 @@ impl PfcScene {
     }
 }
 
+/// Icosahedral start: at most this many bumps per particle the sphere holds (4πR² / A_p).
+pub const MAX_BUMPS_PER_PARTICLE: f64 = 2.0;
+/// Icosahedral start: at most this many bumps whatever R.
+pub const MAX_BUMPS: f64 = 20_000.0;
+
 /// `field` must be finite and > 0.
 pub fn positive(file: &str, field: &str, v: f64) -> Result<(), SceneError> {
     if v.is_finite() && v > 0.0 {
@@ -214,6 +219,13 @@ impl Validate for PfcScene {
                 file,
                 "radius",
                 "give `radius` or `particles`",
+            ));
+        }
+        if let (Some(r), Some(n)) = (self.radius, self.particles) {
+            return Err(SceneError::field(
+                file,
+                "radius",
+                format!("give `radius` or `particles`, not both (got radius {r} and particles {n})"),
             ));
         }
         if let Some(r) = self.radius {
@@ -283,6 +295,20 @@ impl Validate for PfcScene {
             } => {
                 if *frequency == 0 {
                     return Err(SceneError::field(file, "init.frequency", "must be ≥ 1"));
+                }
+                // 10 f² + 2 bumps; more than the sphere holds at the lattice spacing is no start
+                // for a crystal (and the bumps' relaxation costs O(bumps²)).
+                let held = 4.0 * std::f64::consts::PI * r * r / AREA_PER_PARTICLE;
+                let limit = (MAX_BUMPS_PER_PARTICLE * held).min(MAX_BUMPS);
+                let bumps = 10.0 * (*frequency as f64).powi(2) + 2.0;
+                if bumps > limit {
+                    return Err(SceneError::field(
+                        file,
+                        "init.frequency",
+                        format!(
+                            "gives {bumps:.0} bumps (10 f² + 2 with f = {frequency}); the sphere R = {r} holds about {held:.0} particles, more than {limit:.0} bumps are refused"
+                        ),
+                    ));
                 }
                 if !amplitude.is_finite() || !noise.is_finite() || *noise < 0.0 {
                     return Err(SceneError::field(

@@ -6,11 +6,22 @@
 //! maxima are the same vertices as at the previous check. A run that reaches t_max first is
 //! written with `converged: false`. A non-finite density or an energy rise beyond round-off
 //! (relative 1e-9 between checks) stops the run with an error, and the state of the last check
-//! that passed is written to `checkpoint.json`, for inspection. `--resume` continues an
-//! interrupted run from it; the checkpoint must belong to the same scene (a changed τ is refused).
+//! that passed is written to `checkpoint.json`, for inspection — unless the directory holds the
+//! artifact of an earlier run, which is kept as it was, with no checkpoint of the failed run beside
+//! it. `--resume` continues an interrupted run from `<out>/checkpoint.json` (written every
+//! `checkpoint_seconds` of wall time); the checkpoint must belong to the same scene (a changed τ is
+//! refused) and carries its schema version and a SHA-256 of its content (an edited or damaged one
+//! is refused).
+//!
+//! The run stops at the first step that reaches `t_max` (a check is made there), not at the next
+//! regular check.
+//!
+//! Output: one run at a time per directory (`<out>/.capsid.lock`, see [`crate::io::DirLock`]);
+//! `mesh.vtu` and `defects.json` are written into `<out>/.run-<pid>` and swapped in together
+//! ([`crate::io::Staging`]), so a failed run leaves the earlier artifact set as it was.
 
 use crate::artifact::*;
-use crate::io::{write_atomic, write_json, IoError, TriMeshData};
+use crate::io::{read_checked_json, write_checked_json, DirLock, IoError, Staging, TriMeshData};
 use crate::particles::{
     coordination_delaunay, coordination_euclid, energy_density, g_value, locate, ParticleError,
 };
@@ -35,18 +46,31 @@ pub enum Stage1Error {
     Io(#[from] IoError),
     #[error("{path}: checkpoint does not belong to this scene (field `scene`); remove it or run without --resume")]
     CheckpointMismatch { path: String },
-    #[error("{path}: unreadable checkpoint: {msg}")]
-    CheckpointRead { path: String, msg: String },
-    #[error("energy rose from {before} to {after} between t = {t0} and t = {t1} (relative {rel:.3e} > {ENERGY_RISE_TOL:e}); the time step is too large for this scheme. Last checkpoint kept in {dir}")]
+    #[error("{path}: checkpoint field `{field}`: {msg}; remove it or run without --resume")]
+    CheckpointLength {
+        path: String,
+        field: String,
+        msg: String,
+    },
+    #[error("unreadable checkpoint: {0}; remove it or run without --resume")]
+    CheckpointRead(IoError),
+    #[error("energy rose from {before} to {after} between t = {t0} and t = {t1} (relative {rel:.3e} > {ENERGY_RISE_TOL:e}); the time step is too large for this scheme. {kept}")]
     EnergyRise {
         before: f64,
         after: f64,
         t0: f64,
         t1: f64,
         rel: f64,
-        dir: String,
+        /// Where the last good state went ("Last checkpoint kept in …").
+        kept: String,
     },
+    #[error("option `checkpoint_seconds`: must be a finite number ≥ 0 (got {0})")]
+    CheckpointSeconds(f64),
 }
+
+/// Schema of the stage-one checkpoint ([`crate::io::write_checked_json`]).
+pub const CHECKPOINT_SCHEMA: &str = "capsid-pfc-checkpoint";
+pub const CHECKPOINT_VERSION: u32 = 2;
 
 /// Options of a run that are not part of the physics.
 #[derive(Clone, Debug)]
@@ -86,29 +110,50 @@ pub fn run(
     out_dir: &Path,
     opts: &RunOptions,
 ) -> Result<DefectsArtifact, Stage1Error> {
+    if !(opts.checkpoint_seconds.is_finite() && opts.checkpoint_seconds >= 0.0) {
+        return Err(Stage1Error::CheckpointSeconds(opts.checkpoint_seconds));
+    }
     let start = Instant::now();
     let scene_json = serde_json::to_value(scene).expect("scene serialises");
     let mut sim = Simulation::from_scene(scene)?;
+    let _lock = DirLock::acquire(out_dir)?;
+    crate::io::remove_leftovers(out_dir);
     let ckpt_path = out_dir.join("checkpoint.json");
+    // An earlier artifact here is kept when this run fails, with no checkpoint beside it.
+    let earlier = out_dir.join("defects.json").exists();
     let mut history: Vec<(f64, f64)> = Vec::new();
     let mut prev_maxima: Vec<usize> = Vec::new();
     let mut mass_initial = sim.mass();
     let mut wall_before = 0.0;
     if opts.resume && ckpt_path.exists() {
-        let text =
-            std::fs::read_to_string(&ckpt_path).map_err(|e| Stage1Error::CheckpointRead {
-                path: ckpt_path.display().to_string(),
-                msg: e.to_string(),
-            })?;
         let c: Checkpoint =
-            serde_json::from_str(&text).map_err(|e| Stage1Error::CheckpointRead {
-                path: ckpt_path.display().to_string(),
-                msg: e.to_string(),
-            })?;
-        if c.scene != scene_json || c.rho.len() != sim.rho.len() {
+            read_checked_json(&ckpt_path, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION)
+                .map_err(Stage1Error::CheckpointRead)?;
+        if c.scene != scene_json {
             return Err(Stage1Error::CheckpointMismatch {
                 path: ckpt_path.display().to_string(),
             });
+        }
+        let nv = sim.rho.len();
+        let length = |field: &str, msg: String| Stage1Error::CheckpointLength {
+            path: ckpt_path.display().to_string(),
+            field: field.into(),
+            msg,
+        };
+        if c.rho.len() != nv {
+            return Err(length(
+                "rho",
+                format!("{} values, the mesh has {nv} vertices", c.rho.len()),
+            ));
+        }
+        if let Some(v) = c.prev_maxima.iter().find(|&&v| v >= nv) {
+            return Err(length(
+                "prev_maxima",
+                format!("vertex {v} out of range (the mesh has {nv} vertices)"),
+            ));
+        }
+        if c.energy_history.is_empty() {
+            return Err(length("energy_history", "empty".into()));
         }
         sim.rho = c.rho;
         sim.time = c.time;
@@ -145,8 +190,29 @@ pub fn run(
                 mass_initial,
                 wall_time_s: wall,
             };
-            write_json(&ckpt_path, &c)
+            write_checked_json(&ckpt_path, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION, &c)
         };
+    // After a failure: the last good state goes to the checkpoint, unless an earlier artifact is
+    // kept here (then no checkpoint of this run stays beside it). Returns the sentence saying so.
+    let keep = |good: &(Vec<f64>, f64, usize, usize, Vec<usize>),
+                history: &[(f64, f64)],
+                wall: f64| {
+        if earlier {
+            let _ = std::fs::remove_file(&ckpt_path);
+            return format!(
+                "The earlier artifact in {} is kept; no checkpoint of this run is written beside it",
+                out_dir.display()
+            );
+        }
+        match save(good, history, wall) {
+            Ok(()) => format!("Last checkpoint kept in {}", out_dir.display()),
+            Err(e) => format!("No checkpoint: {e}"),
+        }
+    };
+    // Other failures keep their own type (the chart classifies them); the checkpoint is as above.
+    let failed = |err: Stage1Error, _kept: String| err;
+    // The run ends at the first step that reaches t_max (half a step of slack for round-off).
+    let at_t_max = |t: f64| t >= scene.t_max - 0.5 * scene.tau;
     let (converged, stop_reason) = loop {
         let mut failure: Option<Stage1Error> = None;
         for _ in 0..scene.check_interval {
@@ -154,34 +220,37 @@ pub fn run(
                 failure = Some(e.into());
                 break;
             }
+            if at_t_max(sim.time) {
+                break;
+            }
         }
         if let Some(err) = failure {
-            save(&good, &history, wall_before + start.elapsed().as_secs_f64())?;
-            return Err(err);
+            let kept = keep(&good, &history, wall_before + start.elapsed().as_secs_f64());
+            return Err(failed(err, kept));
         }
         let e = sim.energy();
         let (t_prev, e_prev) = *history.last().expect("history has the initial energy");
         let maxima = sim.maxima(scene.threshold);
         history.push((sim.time, e));
         if !e.is_finite() {
-            save(&good, &history, wall_before + start.elapsed().as_secs_f64())?;
-            return Err(PfcError::BlowUp {
+            let kept = keep(&good, &history, wall_before + start.elapsed().as_secs_f64());
+            let err = PfcError::BlowUp {
                 step: sim.steps,
                 time: sim.time,
                 what: "non-finite energy".into(),
-            }
-            .into());
+            };
+            return Err(failed(err.into(), kept));
         }
         let rise = (e - e_prev) / e_prev.abs().max(1e-300);
         if rise > ENERGY_RISE_TOL {
-            save(&good, &history, wall_before + start.elapsed().as_secs_f64())?;
+            let kept = keep(&good, &history, wall_before + start.elapsed().as_secs_f64());
             return Err(Stage1Error::EnergyRise {
                 before: e_prev,
                 after: e,
                 t0: t_prev,
                 t1: sim.time,
                 rel: rise,
-                dir: out_dir.display().to_string(),
+                kept,
             });
         }
         let rate = (e - e_prev).abs() / (e.abs().max(1e-300) * (sim.time - t_prev));
@@ -206,12 +275,12 @@ pub fn run(
                 ),
             );
         }
-        if sim.time >= scene.t_max {
+        if at_t_max(sim.time) {
             break (
                 false,
                 format!(
-                    "t_max = {} reached with |dF/dt|/|F| = {rate:.3e}",
-                    scene.t_max
+                    "t_max = {} reached (t = {}) with |dF/dt|/|F| = {rate:.3e}",
+                    scene.t_max, sim.time
                 ),
             );
         }
@@ -236,13 +305,14 @@ pub fn run(
         wall,
         out_dir,
     );
-    // A failed analysis (e.g. no particles left) keeps the final state for inspection.
+    // A failed analysis (e.g. no particles left) keeps the final state for inspection; a failed
+    // write keeps the earlier artifact set whole.
     let art = match built {
         Ok(a) => a,
         Err(e) => {
             good = snapshot(&sim, history.len(), &prev_maxima);
-            save(&good, &history, wall)?;
-            return Err(e);
+            let kept = keep(&good, &history, wall);
+            return Err(failed(e, kept));
         }
     };
     if ckpt_path.exists() {
@@ -333,8 +403,12 @@ fn build_artifact(
         summary: summarize(&particles),
         particles,
     };
-    write_atomic(&out_dir.join("mesh.vtu"), vtu.as_bytes())?;
-    write_json(&out_dir.join("defects.json"), &art)?;
+    // Both files staged, then swapped in together: the artifact set is replaced whole or not at all.
+    let json = serde_json::to_string_pretty(&art).expect("artifact serialises") + "\n";
+    let mut staging = Staging::new(out_dir)?;
+    staging.write("mesh.vtu", vtu.as_bytes())?;
+    staging.write("defects.json", json.as_bytes())?;
+    staging.commit("defects.json", |_| false)?;
     Ok(art)
 }
 

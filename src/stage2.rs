@@ -11,6 +11,16 @@
 //!   parabola per axis; coordination from the convex hull of their directions from the centroid.
 //! - κ_N (DDL or VBS) is built from the 3-D particles at the start and rebuilt every
 //!   `rebuild_every` steps (default 50 for DDL, 0 = never for VBS), so it follows the particles.
+//!
+//! Output directory: one run at a time (`<out>/.capsid.lock`, [`crate::io::DirLock`]; a second run
+//! is refused naming the first one's pid, a crashed run's lock is taken over). The results
+//! (`summary.json`, `timeseries.json`, `surfaces.pvd`, `surface_*.vtu`) are kept in memory during
+//! the run, written into `<out>/.run-<pid>` at the end and swapped in as a whole
+//! ([`crate::io::Staging`]); a failed or killed run leaves an earlier run's results as they were.
+//! Its checkpoint is `<out>/checkpoint.json` (every `checkpoint_seconds`, on failure, and on a
+//! failed final write), which `--resume` continues; it holds the surfaces written so far and the
+//! time series, carries a schema version and a SHA-256 of its content, and is refused when either
+//! does not match.
 
 use crate::artifact::DefectsArtifact;
 use crate::diffuse::evolution::{
@@ -20,7 +30,10 @@ use crate::diffuse::evolution::{
 use crate::diffuse::grid::Grid;
 use crate::diffuse::init::DensityExtension;
 use crate::diffuse::isosurface::{extract_isosurface, SurfaceMesh};
-use crate::io::{sha256_file, vtu_string, write_atomic, write_json, TriMeshData};
+use crate::io::{
+    read_checked_json, sha256_file, vtu_string, write_checked_json, DirLock, IoError, Staging,
+    TriMeshData,
+};
 use crate::mesh::{norm, normalize, sub};
 use crate::particles::coordination_delaunay;
 use crate::scene::{positive as pos, SceneError, Validate};
@@ -162,6 +175,16 @@ impl Validate for MorphScene {
         pos(file, "gamma", self.gamma)?;
         pos(file, "tau", self.tau)?;
         pos(file, "t_end", self.t_end)?;
+        if self.tau >= self.t_end {
+            return Err(SceneError::field(
+                file,
+                "tau",
+                format!(
+                    "must be < t_end = {} (got {}): the run would have no step to make",
+                    self.t_end, self.tau
+                ),
+            ));
+        }
         pos(file, "h", self.h)?;
         pos(file, "band_cut", self.band_cut)?;
         pos(file, "xi", self.xi)?;
@@ -286,6 +309,17 @@ pub enum Stage2Error {
     Io(#[from] crate::io::IoError),
     #[error("{path}: checkpoint: {msg}")]
     Checkpoint { path: String, msg: String },
+    #[error("unreadable checkpoint: {0}; remove it or run without --resume")]
+    CheckpointRead(IoError),
+    #[error("{err}; the results in {out} are as they were; {checkpoint}")]
+    Write {
+        err: IoError,
+        out: String,
+        /// Where the final state went ("the final state is in …"), or why nowhere.
+        checkpoint: String,
+    },
+    #[error("option `checkpoint_seconds`: must be a finite number ≥ 0 (got {0})")]
+    CheckpointSeconds(f64),
     #[error("energy rose from {before} to {after} (relative {rel:.3e}) at t = {time} with the density frozen; the last good state is in {checkpoint}")]
     EnergyRise {
         before: f64,
@@ -565,6 +599,10 @@ pub struct MorphSummary {
     pub final_particles: Vec<Particle3>,
 }
 
+/// Schema of the stage-two checkpoint ([`crate::io::write_checked_json`]).
+pub const CHECKPOINT_SCHEMA: &str = "capsid-morph-checkpoint";
+pub const CHECKPOINT_VERSION: u32 = 2;
+
 #[derive(Serialize, Deserialize)]
 struct Checkpoint {
     scene: serde_json::Value,
@@ -575,11 +613,55 @@ struct Checkpoint {
     v0: f64,
     series: TimeSeries,
     surfaces: Vec<SurfaceRef>,
+    /// The VTU text of each surface in `surfaces`, written to `<out>` when the run ends.
+    surface_vtu: Vec<String>,
     next_output: usize,
     particles_initial: usize,
     defects_initial: usize,
     wall_s: f64,
     iter_sums: (usize, usize),
+    /// Solver statistics of the last step (they go into the next time-series entry).
+    last_stats: LastStats,
+    /// F_H + P_A + P_V at the last recording (the decay check with ρ frozen).
+    last_total: Option<f64>,
+}
+
+/// [`StepStats`] in a checkpoint (the profile margin is ∞ without negative tension, which JSON
+/// cannot hold: `None` there).
+#[derive(Clone, Copy, Serialize, Deserialize)]
+struct LastStats {
+    phi_iterations: usize,
+    rho_iterations: usize,
+    band_cells: usize,
+    profile_margin: Option<f64>,
+}
+
+impl From<StepStats> for LastStats {
+    fn from(s: StepStats) -> Self {
+        LastStats {
+            phi_iterations: s.phi_iterations,
+            rho_iterations: s.rho_iterations,
+            band_cells: s.band_cells,
+            profile_margin: Some(s.profile_margin).filter(|v| v.is_finite()),
+        }
+    }
+}
+
+impl From<LastStats> for StepStats {
+    fn from(s: LastStats) -> Self {
+        StepStats {
+            phi_iterations: s.phi_iterations,
+            rho_iterations: s.rho_iterations,
+            band_cells: s.band_cells,
+            profile_margin: s.profile_margin.unwrap_or(f64::INFINITY),
+        }
+    }
+}
+
+/// Files of a stage-two result set in an output directory.
+fn is_result_file(name: &str) -> bool {
+    matches!(name, "summary.json" | "timeseries.json" | "surfaces.pvd")
+        || (name.starts_with("surface_") && name.ends_with(".vtu"))
 }
 
 /// Peak resident memory (VmHWM) in MiB, where /proc is available.
@@ -598,7 +680,9 @@ pub struct Stage2Options {
     pub resume: bool,
     pub checkpoint_seconds: f64,
     pub progress: bool,
-    /// Stop (with a checkpoint) after this many steps of this invocation: for tests of resume.
+    /// Stop after this many steps of this invocation, at the point where a periodic checkpoint is
+    /// written (after the step, before that step's time-series entry and surface): what a run
+    /// killed right after a checkpoint leaves. For tests of resume.
     pub stop_after: Option<usize>,
 }
 
@@ -635,8 +719,11 @@ pub fn run(
     out_dir: &Path,
     opts: &Stage2Options,
 ) -> Result<Outcome, Stage2Error> {
+    if !(opts.checkpoint_seconds.is_finite() && opts.checkpoint_seconds >= 0.0) {
+        return Err(Stage2Error::CheckpointSeconds(opts.checkpoint_seconds));
+    }
     let start = Instant::now();
-    let (art, mesh_path) = DefectsArtifact::load(from)?;
+    let (art, mesh) = DefectsArtifact::load_checked(from)?;
     if let Some(want) = scene.particles {
         if want != art.summary.n_particles {
             return Err(Stage2Error::ParticleCount {
@@ -646,7 +733,6 @@ pub fn run(
             });
         }
     }
-    let mesh = art.load_mesh(from, &mesh_path)?;
     let from_sha = sha256_file(from)?;
     let scene_json = serde_json::to_value(scene).expect("scene serialises");
     let r = art.resolved.radius;
@@ -745,21 +831,49 @@ pub fn run(
         err,
         checkpoint: ckpt_path.display().to_string(),
     };
+    // One run at a time in `out_dir`; what a killed run left there (staging, temporaries) goes.
+    let _lock = DirLock::acquire(out_dir)?;
+    crate::io::remove_leftovers(out_dir);
+    let mut surface_vtu: Vec<String> = Vec::new();
+    let mut last_stats = StepStats::default();
+    let mut last_total: Option<f64> = None;
     if opts.resume && ckpt_path.exists() {
-        let text = std::fs::read_to_string(&ckpt_path).map_err(|e| Stage2Error::Checkpoint {
-            path: ckpt_path.display().to_string(),
-            msg: e.to_string(),
-        })?;
-        let c: Checkpoint = serde_json::from_str(&text).map_err(|e| Stage2Error::Checkpoint {
-            path: ckpt_path.display().to_string(),
-            msg: e.to_string(),
-        })?;
-        if c.scene != scene_json || c.from_sha256 != from_sha || c.state.phi.len() != n {
+        let c: Checkpoint = read_checked_json(&ckpt_path, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION)
+            .map_err(Stage2Error::CheckpointRead)?;
+        if c.scene != scene_json || c.from_sha256 != from_sha {
             return Err(Stage2Error::Checkpoint {
                 path: ckpt_path.display().to_string(),
                 msg: "belongs to another scene or artifact (field `scene`); remove it or run without --resume".into(),
             });
         }
+        let lengths = [
+            ("state.phi", c.state.phi.len(), n),
+            ("state.rho", c.state.rho.len(), n),
+            ("state.mu", c.state.mu.len(), n),
+            ("kappa_n", c.kappa_n.len(), n),
+            ("surface_vtu", c.surface_vtu.len(), c.surfaces.len()),
+        ];
+        if let Some((field, got, want)) = lengths.iter().find(|(_, got, want)| got != want) {
+            return Err(Stage2Error::Checkpoint {
+                path: ckpt_path.display().to_string(),
+                msg: format!("array `{field}` has {got} entries, {want} expected (the grid has {n} cells); remove it or run without --resume"),
+            });
+        }
+        let rows = c.series.time.len();
+        if c.next_output > outputs.len()
+            || c.surfaces.len() > outputs.len()
+            || c.series.wall_s.len() != rows
+            || c.series.phi_iterations.len() != rows
+            || c.series.profile_margin.len() != rows
+        {
+            return Err(Stage2Error::Checkpoint {
+                path: ckpt_path.display().to_string(),
+                msg: "fields `next_output`, `surfaces` or `series` do not fit the scene's output times; remove it or run without --resume".into(),
+            });
+        }
+        surface_vtu = c.surface_vtu;
+        last_stats = c.last_stats.into();
+        last_total = c.last_total;
         m.state = c.state;
         m.kappa_n = c.kappa_n;
         m.a0 = c.a0;
@@ -791,15 +905,15 @@ pub fn run(
         defects_initial = parts.iter().filter(|p| p.coordination != 6).count();
         m.kappa_n = build_kappa(scene, &m, &parts, a)?;
     }
-    std::fs::create_dir_all(out_dir).map_err(|e| crate::io::IoError::Io {
-        path: out_dir.display().to_string(),
-        source: e,
-    })?;
+    #[allow(clippy::too_many_arguments)]
     let save = |m: &Morph,
                 series: &TimeSeries,
                 surfaces: &[SurfaceRef],
+                surface_vtu: &[String],
                 next_output: usize,
                 iter_sums: (usize, usize),
+                last_stats: StepStats,
+                last_total: Option<f64>,
                 wall: f64| {
         let c = Checkpoint {
             scene: scene_json.clone(),
@@ -810,26 +924,25 @@ pub fn run(
             v0: m.v0,
             series: series.clone(),
             surfaces: surfaces.to_vec(),
+            surface_vtu: surface_vtu.to_vec(),
             next_output,
             particles_initial,
             defects_initial,
             wall_s: wall,
             iter_sums,
+            last_stats: last_stats.into(),
+            last_total,
         };
-        write_json(&ckpt_path, &c)?;
-        // The time series up to the checkpoint, so a stopped or failed run can be inspected.
-        write_json(&out_dir.join("timeseries.json"), series)
+        write_checked_json(&ckpt_path, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION, &c)
     };
-    // A fresh run replaces the results of an earlier one: drop its summary first, so the directory
-    // never pairs an old summary with new surfaces (bad input has been rejected by now).
-    if !opts.resume {
-        let _ = std::fs::remove_file(out_dir.join("summary.json"));
-    }
+    // The checkpoint as an error names it: its path, or why it could not be written.
+    let ckpt_name = |saved: Result<(), IoError>| match saved {
+        Ok(()) => ckpt_path.display().to_string(),
+        Err(e) => format!("(none: {e})"),
+    };
     let steps_total = (scene.t_end / scene.tau).round() as usize;
-    let mut last_stats = StepStats::default();
     let mut last_ckpt = Instant::now();
     let mut steps_here = 0usize;
-    let mut last_total: Option<f64> = None;
     // The state (and κ_N) after the last step that passed, restored into the checkpoint on failure.
     let mut good = (
         m.state.clone(),
@@ -838,7 +951,16 @@ pub fn run(
         next_output,
         iter_sums,
         m.kappa_n.clone(),
+        (surface_vtu.clone(), last_stats, last_total),
     );
+    // Restore `good` into `m` and write it as the checkpoint; returns the checkpoint's name.
+    let save_good = |m: &mut Morph, good: &GoodState, wall: f64| {
+        m.state = good.0.clone();
+        m.kappa_n = good.5.clone();
+        ckpt_name(save(
+            m, &good.1, &good.2, &good.6 .0, good.3, good.4, good.6 .1, good.6 .2, wall,
+        ))
+    };
     loop {
         let t = m.state.time;
         let is_output = next_output < outputs.len() && t >= outputs[next_output] - 0.5 * scene.tau;
@@ -874,43 +996,33 @@ pub fn run(
                     .push(wall_before + start.elapsed().as_secs_f64());
                 let total = en.helfrich + en.penalty_area + en.penalty_volume;
                 if !total.is_finite() {
-                    m.state = good.0.clone();
-                    m.kappa_n = good.5.clone();
-                    save(
-                        &m,
-                        &good.1,
-                        &good.2,
-                        good.3,
-                        good.4,
-                        wall_before + start.elapsed().as_secs_f64(),
-                    )?;
-                    return Err(evo(MorphError::BlowUp {
-                        step: m.state.step,
-                        time: t,
-                        what: "non-finite energy".into(),
-                    }));
+                    let checkpoint =
+                        save_good(&mut m, &good, wall_before + start.elapsed().as_secs_f64());
+                    return Err(Stage2Error::Evolution {
+                        err: MorphError::BlowUp {
+                            step: m.state.step,
+                            time: t,
+                            what: "non-finite energy".into(),
+                        },
+                        checkpoint,
+                    });
                 }
                 // With ρ frozen the scheme is a discrete gradient flow of F_H + P_A + P_V.
                 if !scene.couple_density {
                     if let Some(prev) = last_total {
                         let rel = (total - prev) / prev.abs().max(1e-300);
                         if rel > 1e-9 {
-                            m.state = good.0.clone();
-                            m.kappa_n = good.5.clone();
-                            save(
-                                &m,
-                                &good.1,
-                                &good.2,
-                                good.3,
-                                good.4,
+                            let checkpoint = save_good(
+                                &mut m,
+                                &good,
                                 wall_before + start.elapsed().as_secs_f64(),
-                            )?;
+                            );
                             return Err(Stage2Error::EnergyRise {
                                 before: prev,
                                 after: total,
                                 rel,
                                 time: t,
-                                checkpoint: ckpt_path.display().to_string(),
+                                checkpoint,
                             });
                         }
                     }
@@ -923,32 +1035,18 @@ pub fn run(
                         triangles: surf.triangles.clone(),
                         point_data: surf.point_data.clone(),
                     };
-                    write_atomic(&out_dir.join(&file), vtu_string(&data).as_bytes())?;
+                    surface_vtu.push(vtu_string(&data));
                     surfaces.push(SurfaceRef { file, time: t });
                     next_output += 1;
                     while next_output < outputs.len() && outputs[next_output] <= t + 0.5 * scene.tau
                     {
                         next_output += 1;
                     }
-                    write_pvd(out_dir, &surfaces)?;
                 }
             }
         }
         if m.state.step >= steps_total {
             break;
-        }
-        if let Some(stop) = opts.stop_after {
-            if steps_here >= stop {
-                save(
-                    &m,
-                    &series,
-                    &surfaces,
-                    next_output,
-                    iter_sums,
-                    wall_before + start.elapsed().as_secs_f64(),
-                )?;
-                return Ok(Outcome::Stopped { step: m.state.step });
-            }
         }
         good = (
             m.state.clone(),
@@ -957,6 +1055,7 @@ pub fn run(
             next_output,
             iter_sums,
             m.kappa_n.clone(),
+            (surface_vtu.clone(), last_stats, last_total),
         );
         match m.step() {
             Ok(st) => {
@@ -965,17 +1064,9 @@ pub fn run(
                 iter_sums.1 += st.rho_iterations;
             }
             Err(err) => {
-                m.state = good.0.clone();
-                m.kappa_n = good.5.clone();
-                save(
-                    &m,
-                    &good.1,
-                    &good.2,
-                    good.3,
-                    good.4,
-                    wall_before + start.elapsed().as_secs_f64(),
-                )?;
-                return Err(evo(err));
+                let checkpoint =
+                    save_good(&mut m, &good, wall_before + start.elapsed().as_secs_f64());
+                return Err(Stage2Error::Evolution { err, checkpoint });
             }
         }
         steps_here += 1;
@@ -999,16 +1090,23 @@ pub fn run(
                 last_stats.rho_iterations
             );
         }
-        if last_ckpt.elapsed().as_secs_f64() >= opts.checkpoint_seconds {
+        let stop = opts.stop_after.is_some_and(|s| steps_here >= s);
+        if stop || last_ckpt.elapsed().as_secs_f64() >= opts.checkpoint_seconds {
             save(
                 &m,
                 &series,
                 &surfaces,
+                &surface_vtu,
                 next_output,
                 iter_sums,
+                last_stats,
+                last_total,
                 wall_before + start.elapsed().as_secs_f64(),
             )?;
             last_ckpt = Instant::now();
+        }
+        if stop {
+            return Ok(Outcome::Stopped { step: m.state.step });
         }
     }
     if opts.progress {
@@ -1053,15 +1151,63 @@ pub fn run(
         final_energies: m.energies().map_err(evo)?,
         final_particles: parts,
     };
-    write_json(&out_dir.join("timeseries.json"), &series)?;
-    write_json(&out_dir.join("summary.json"), &summary)?;
+    // The result set: staged, then swapped in as a whole.
+    let written = (|| {
+        let mut staging = Staging::new(out_dir)?;
+        for (r, vtu) in surfaces.iter().zip(&surface_vtu) {
+            staging.write(&r.file, vtu.as_bytes())?;
+        }
+        staging.write("surfaces.pvd", pvd_string(&surfaces).as_bytes())?;
+        let series_json = serde_json::to_string_pretty(&series).expect("serialises") + "\n";
+        staging.write("timeseries.json", series_json.as_bytes())?;
+        let summary_json = serde_json::to_string_pretty(&summary).expect("serialises") + "\n";
+        staging.write("summary.json", summary_json.as_bytes())?;
+        staging.commit("summary.json", is_result_file)
+    })();
+    if let Err(err) = written {
+        // The final state, so that `--resume` writes the outputs without repeating the run.
+        let saved = save(
+            &m,
+            &series,
+            &surfaces,
+            &surface_vtu,
+            next_output,
+            iter_sums,
+            last_stats,
+            last_total,
+            wall,
+        );
+        return Err(Stage2Error::Write {
+            err,
+            out: out_dir.display().to_string(),
+            checkpoint: match saved {
+                Ok(()) => format!(
+                    "the final state is in {}: --resume writes the results",
+                    ckpt_path.display()
+                ),
+                Err(e) => format!("no checkpoint either ({e})"),
+            },
+        });
+    }
     if ckpt_path.exists() {
         let _ = std::fs::remove_file(&ckpt_path);
     }
     Ok(Outcome::Finished(Box::new(summary)))
 }
 
-fn write_pvd(out_dir: &Path, surfaces: &[SurfaceRef]) -> Result<(), crate::io::IoError> {
+/// The state kept for a failure's checkpoint: state, series, surfaces, next output, iteration
+/// sums, κ_N, and (surface texts, last step's statistics, last energy total).
+type GoodState = (
+    MorphState,
+    TimeSeries,
+    Vec<SurfaceRef>,
+    usize,
+    (usize, usize),
+    Vec<f64>,
+    (Vec<String>, StepStats, Option<f64>),
+);
+
+fn pvd_string(surfaces: &[SurfaceRef]) -> String {
     let mut s = String::from(
         "<?xml version=\"1.0\"?>\n<VTKFile type=\"Collection\" version=\"0.1\">\n<Collection>\n",
     );
@@ -1072,5 +1218,5 @@ fn write_pvd(out_dir: &Path, surfaces: &[SurfaceRef]) -> Result<(), crate::io::I
         ));
     }
     s.push_str("</Collection>\n</VTKFile>\n");
-    write_atomic(&out_dir.join("surfaces.pvd"), s.as_bytes())
+    s
 }
