@@ -307,7 +307,8 @@ impl DefectsArtifact {
             }
         }
         let r = self.resolved.radius;
-        let off_sphere = |x: &[f64; 3]| ((x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt() - r).abs();
+        let off_sphere =
+            |x: &[f64; 3]| ((x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt() - r).abs();
         // The mesh.
         let nv = mesh.points.len();
         if let Some((i, x)) = mesh
@@ -326,7 +327,10 @@ impl DefectsArtifact {
         }
         let rho = mesh.field("rho").unwrap_or(&[]);
         if rho.len() != nv || rho.iter().any(|v| !v.is_finite()) {
-            return Err(bad("mesh.file", "`rho` is not finite on every vertex".into()));
+            return Err(bad(
+                "mesh.file",
+                "`rho` is not finite on every vertex".into(),
+            ));
         }
         let mut nb: Vec<std::collections::BTreeSet<usize>> = vec![Default::default(); nv];
         for t in &mesh.triangles {
@@ -365,7 +369,10 @@ impl DefectsArtifact {
         for (k, p) in ps.iter().enumerate() {
             let field = format!("particles[{k}]");
             if p.position.iter().any(|v| !v.is_finite()) {
-                return Err(bad(&field, format!("position {:?} is not finite", p.position)));
+                return Err(bad(
+                    &field,
+                    format!("position {:?} is not finite", p.position),
+                ));
             }
             if !(off_sphere(&p.position) <= SPHERE_TOL * r) {
                 return Err(bad(
@@ -435,7 +442,8 @@ impl DefectsArtifact {
         let pts: Vec<[f64; 3]> = ps.iter().map(|p| p.position).collect();
         let coord = crate::particles::coordination_delaunay(&pts)
             .map_err(|e| bad("particles", format!("positions: {e}")))?;
-        let coord_e = crate::particles::coordination_euclid(&pts, 1.5 * self.resolved.lattice_spacing);
+        let coord_e =
+            crate::particles::coordination_euclid(&pts, 1.5 * self.resolved.lattice_spacing);
         for (k, p) in ps.iter().enumerate() {
             let defect = match self.resolved.defect_rule {
                 crate::scene::DefectRule::Delaunay => coord[k] != 6,

@@ -18,11 +18,7 @@ pub enum IoError {
     #[error("{path}: {msg}")]
     Json { path: String, msg: String },
     #[error("{dir}: output directory is in use by another capsid run (pid {pid}, lock file {lock}); wait for it to end or choose another --out")]
-    Locked {
-        dir: String,
-        pid: u32,
-        lock: String,
-    },
+    Locked { dir: String, pid: u32, lock: String },
 }
 
 fn io_err(path: &Path, source: std::io::Error) -> IoError {
@@ -114,14 +110,14 @@ pub fn read_checked_json<T: serde::de::DeserializeOwned>(
     let h: Header = serde_json::from_str(&text).map_err(|e| err(format!("not JSON: {e}")))?;
     if h.schema.as_deref() != Some(schema) {
         return Err(err(format!(
-            "field `schema`: not a {schema} file (found {:?}; a checkpoint of an older capsid has none)",
-            h.schema
+            "field `schema`: not a {schema} file (found {}; a checkpoint of an older capsid has none)",
+            h.schema.map_or("none".into(), |s| format!("{s:?}"))
         )));
     }
     if h.schema_version != Some(version as u64) {
         return Err(err(format!(
-            "field `schema_version`: version {:?} is not supported (this build reads {version})",
-            h.schema_version
+            "field `schema_version`: version {} is not supported (this build reads {version})",
+            h.schema_version.map_or("(none)".into(), |v| v.to_string())
         )));
     }
     let key = "\"content\":";
@@ -147,12 +143,16 @@ pub fn read_checked_json<T: serde::de::DeserializeOwned>(
 /// Name of the lock file inside an output directory.
 pub const LOCK_FILE: &str = ".capsid.lock";
 
-/// Start time of a process (clock ticks since boot, /proc/<pid>/stat field 22), where /proc is.
+/// Start time of a running process (clock ticks since boot, /proc/<pid>/stat field 22), where
+/// /proc is; `None` for no such process or a zombie (ended, not yet reaped).
 fn process_start(pid: u32) -> Option<u64> {
     let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
     // The command name (field 2) is in parentheses and may hold spaces: count after the last ')'.
-    let rest = &stat[stat.rfind(')')? + 1..];
-    rest.split_whitespace().nth(19)?.parse().ok()
+    let mut rest = stat[stat.rfind(')')? + 1..].split_whitespace();
+    if matches!(rest.next(), Some("Z" | "X")) {
+        return None;
+    }
+    rest.nth(18)?.parse().ok()
 }
 
 /// Whether the process that wrote a lock is still running: its pid exists with the same start
@@ -258,8 +258,7 @@ pub fn remove_leftovers(dir: &Path) {
         let name = e.file_name().to_string_lossy().into_owned();
         if name.strip_prefix(".run-").is_some_and(digits) {
             let _ = std::fs::remove_dir_all(e.path());
-        } else if name.starts_with('.')
-            && name.rsplit_once(".tmp").is_some_and(|(_, p)| digits(p))
+        } else if name.starts_with('.') && name.rsplit_once(".tmp").is_some_and(|(_, p)| digits(p))
         {
             let _ = std::fs::remove_file(e.path());
         }

@@ -32,7 +32,7 @@ enum Command {
         #[arg(long)]
         resume: bool,
         /// Wall-clock seconds between checkpoints (finite, ≥ 0).
-        #[arg(long, default_value_t = 60.0, value_parser = seconds)]
+        #[arg(long, default_value_t = 60.0, value_parser = seconds, allow_hyphen_values = true)]
         checkpoint_seconds: f64,
     },
     /// Stage two: the coupled diffuse evolution from a stage-one artifact.
@@ -50,7 +50,7 @@ enum Command {
         #[arg(long)]
         resume: bool,
         /// Wall-clock seconds between checkpoints (finite, ≥ 0).
-        #[arg(long, default_value_t = 120.0, value_parser = seconds)]
+        #[arg(long, default_value_t = 120.0, value_parser = seconds, allow_hyphen_values = true)]
         checkpoint_seconds: f64,
         /// Stop after this many steps (writing a checkpoint), e.g. to test --resume.
         #[arg(long)]

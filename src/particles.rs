@@ -312,7 +312,10 @@ mod tests {
         let found = vertex_maxima(&m.neighbours, &rho, 0.1);
         let mut want = vec![top1.min(other), *tri.iter().min().unwrap()];
         want.sort();
-        assert_eq!(found, want, "one maximum per plateau, at its smallest index");
+        assert_eq!(
+            found, want,
+            "one maximum per plateau, at its smallest index"
+        );
     }
 
     #[test]

@@ -225,7 +225,9 @@ impl Validate for PfcScene {
             return Err(SceneError::field(
                 file,
                 "radius",
-                format!("give `radius` or `particles`, not both (got radius {r} and particles {n})"),
+                format!(
+                    "give `radius` or `particles`, not both (got radius {r} and particles {n})"
+                ),
             ));
         }
         if let Some(r) = self.radius {

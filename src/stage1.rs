@@ -126,9 +126,8 @@ pub fn run(
     let mut mass_initial = sim.mass();
     let mut wall_before = 0.0;
     if opts.resume && ckpt_path.exists() {
-        let c: Checkpoint =
-            read_checked_json(&ckpt_path, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION)
-                .map_err(Stage1Error::CheckpointRead)?;
+        let c: Checkpoint = read_checked_json(&ckpt_path, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION)
+            .map_err(Stage1Error::CheckpointRead)?;
         if c.scene != scene_json {
             return Err(Stage1Error::CheckpointMismatch {
                 path: ckpt_path.display().to_string(),

@@ -20,7 +20,9 @@
 //! Its checkpoint is `<out>/checkpoint.json` (every `checkpoint_seconds`, on failure, and on a
 //! failed final write), which `--resume` continues; it holds the surfaces written so far and the
 //! time series, carries a schema version and a SHA-256 of its content, and is refused when either
-//! does not match.
+//! does not match. Where `<out>` holds no earlier result set (no `summary.json`), each checkpoint
+//! also writes the time series so far to `<out>/timeseries.json`, so that a stopped or failed run
+//! can be inspected (`capsid chart --stage2` reads it); an earlier result set is never touched.
 
 use crate::artifact::DefectsArtifact;
 use crate::diffuse::evolution::{
@@ -179,10 +181,7 @@ impl Validate for MorphScene {
             return Err(SceneError::field(
                 file,
                 "tau",
-                format!(
-                    "must be < t_end = {} (got {}): the run would have no step to make",
-                    self.t_end, self.tau
-                ),
+                format!("must be < t_end = {} (got {})", self.t_end, self.tau),
             ));
         }
         pos(file, "h", self.h)?;
@@ -834,6 +833,8 @@ pub fn run(
     // One run at a time in `out_dir`; what a killed run left there (staging, temporaries) goes.
     let _lock = DirLock::acquire(out_dir)?;
     crate::io::remove_leftovers(out_dir);
+    // An earlier run's results are kept whole until this run's replace them.
+    let earlier = out_dir.join("summary.json").exists();
     let mut surface_vtu: Vec<String> = Vec::new();
     let mut last_stats = StepStats::default();
     let mut last_total: Option<f64> = None;
@@ -933,7 +934,12 @@ pub fn run(
             last_stats: last_stats.into(),
             last_total,
         };
-        write_checked_json(&ckpt_path, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION, &c)
+        write_checked_json(&ckpt_path, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION, &c)?;
+        if !earlier {
+            let text = serde_json::to_string_pretty(series).expect("serialises") + "\n";
+            crate::io::write_atomic(&out_dir.join("timeseries.json"), text.as_bytes())?;
+        }
+        Ok(())
     };
     // The checkpoint as an error names it: its path, or why it could not be written.
     let ckpt_name = |saved: Result<(), IoError>| match saved {

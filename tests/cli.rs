@@ -50,6 +50,29 @@ fn malformed_scenes_fail_naming_the_field_and_write_nothing() {
             good.replace("\"h\"", "\"tau\": 0, \"h\""),
             "`tau`",
         ),
+        // Exclusive: `particles` would be ignored without a word.
+        (
+            "radius_and_particles",
+            good.replace("\"h\"", "\"particles\": 12, \"h\""),
+            "not both",
+        ),
+        // 10 f² + 2 = 1e11 bumps: was a 2.4 TB allocation (SIGABRT); 300 ran for minutes.
+        (
+            "frequency_huge",
+            good.replace(
+                r#"{"kind": "random"}"#,
+                r#"{"kind": "icosahedral", "frequency": 100000}"#,
+            ),
+            "`init.frequency`",
+        ),
+        (
+            "frequency_300",
+            good.replace(
+                r#"{"kind": "random"}"#,
+                r#"{"kind": "icosahedral", "frequency": 300}"#,
+            ),
+            "`init.frequency`",
+        ),
     ];
     for (name, text, needle) in cases {
         let (ok, err, out) = run_scene(name, &text);

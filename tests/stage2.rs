@@ -541,7 +541,10 @@ fn end_to_end_scene_writes_consistent_outputs() {
 
 /// Straight 6 steps vs 3 steps + checkpoint + resume; κ_N is rebuilt every 2 steps, so a rebuild
 /// falls on each side of the break. Energies and the time series (all but wall times) must be
-/// bitwise equal, and so must the last surface file.
+/// bitwise equal, and so must the last surface file. `stop_after` stops where a periodic
+/// checkpoint is written, after step 3 and before its time-series entry (`record_every` 1: every
+/// step records), as a run killed right after that checkpoint would: the resumed run writes
+/// step 3's entry, whose solver counts and profile margin come from the checkpoint.
 /// Runs `sc` straight into `tmpdir(name_straight)`, and into `tmpdir(name_split)` stopped after 3
 /// steps (checkpoint kept, no summary), then resumed; `inspect` sees the split directory at the
 /// break. Returns both summaries and directories.
@@ -574,7 +577,19 @@ fn straight_and_resumed(
 #[test]
 fn resume_reproduces_the_straight_run_bitwise() {
     let sc = morph_scene(serde_json::json!({"t_end": 0.006, "output_times": [0.0, 0.006]}));
-    let (sa, sb, a, b) = straight_and_resumed(&sc, ("straight", "split"), |_| {});
+    let (sa, sb, a, b) = straight_and_resumed(&sc, ("straight", "split"), |b| {
+        let ck = read_json(&b.join("checkpoint.json"));
+        let c = &ck["content"];
+        assert_eq!(c["state"]["step"], 3);
+        // Entries for steps 0, 1, 2: step 3 (a recording step) is the resumed run's to write.
+        assert_eq!(
+            c["series"]["time"].as_array().unwrap().len(),
+            3,
+            "{}",
+            c["series"]
+        );
+        assert!(c["last_stats"]["phi_iterations"].as_u64().unwrap() > 0);
+    });
     let bits = |e: &Energies| {
         [
             e.a_kappa,
@@ -607,6 +622,11 @@ fn resume_reproduces_the_straight_run_bitwise() {
     };
     let (ta, tb) = (series(&a), series(&b));
     assert_eq!(ta["time"].as_array().unwrap().len(), 7);
+    for k in ["phi_iterations", "rho_iterations"] {
+        assert!(ta[k].as_array().unwrap()[1..]
+            .iter()
+            .all(|v| v.as_u64() > Some(0)));
+    }
     assert_eq!(ta, tb);
     let last = &sa.surfaces.last().unwrap().file;
     assert_eq!(
@@ -787,7 +807,7 @@ fn bad_input_is_a_clear_error_and_overwrites_nothing() {
 /// The checkpoint holds the last good state: step 0 here, finite.
 fn assert_good_checkpoint(dir: &Path) {
     let c = read_json(&dir.join("checkpoint.json"));
-    let st = &c["state"];
+    let st = &c["content"]["state"];
     assert_eq!(st["step"], 0, "checkpoint step");
     for f in ["phi", "rho"] {
         let v = st[f].as_array().unwrap();
@@ -1148,11 +1168,12 @@ fn resume_after_a_density_fallback_is_bitwise() {
     }));
     let (sa, sb, _, _) = straight_and_resumed(&sc, ("fallback_straight", "fallback_split"), |b| {
         let ck = read_json(&b.join("checkpoint.json"));
+        let st = &ck["content"]["state"];
         println!(
             "checkpoint density_spectral_tau = {}",
-            ck["state"]["density_spectral_tau"]
+            st["density_spectral_tau"]
         );
-        assert_eq!(ck["state"]["density_spectral_tau"].as_f64(), Some(0.1));
+        assert_eq!(st["density_spectral_tau"].as_f64(), Some(0.1));
     });
     println!(
         "fallback run: CG {} per step straight, {} resumed",
