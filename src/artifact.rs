@@ -309,14 +309,10 @@ impl DefectsArtifact {
         let r = self.resolved.radius;
         let off_sphere =
             |x: &[f64; 3]| ((x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt() - r).abs();
+        let on_sphere = |x: &[f64; 3]| off_sphere(x) <= SPHERE_TOL * r;
         // The mesh.
         let nv = mesh.points.len();
-        if let Some((i, x)) = mesh
-            .points
-            .iter()
-            .enumerate()
-            .find(|(_, x)| !(off_sphere(x) <= SPHERE_TOL * r))
-        {
+        if let Some((i, x)) = mesh.points.iter().enumerate().find(|(_, x)| !on_sphere(x)) {
             return Err(bad(
                 "resolved.radius",
                 format!(
@@ -374,7 +370,7 @@ impl DefectsArtifact {
                     format!("position {:?} is not finite", p.position),
                 ));
             }
-            if !(off_sphere(&p.position) <= SPHERE_TOL * r) {
+            if !on_sphere(&p.position) {
                 return Err(bad(
                     &field,
                     format!(
@@ -395,7 +391,8 @@ impl DefectsArtifact {
                 .map(|&j| dist(mesh.points[j], mesh.points[p.vertex]))
                 .fold(0.0, f64::max);
             let d = dist(p.position, mesh.points[p.vertex]);
-            if !(d <= ring * (1.0 + 1e-9)) {
+            let within = d <= ring * (1.0 + 1e-9);
+            if !within {
                 return Err(bad(
                     &field,
                     format!(

@@ -34,7 +34,8 @@ pub enum ParticleError {
 pub fn vertex_maxima(neighbours: &[Vec<usize>], rho: &[f64], threshold: f64) -> Vec<usize> {
     (0..rho.len())
         .filter(|&i| {
-            if !(rho[i] > threshold) || neighbours[i].iter().any(|&j| rho[j] > rho[i]) {
+            let above = rho[i] > threshold;
+            if !above || neighbours[i].iter().any(|&j| rho[j] > rho[i]) {
                 return false;
             }
             if neighbours[i].iter().all(|&j| rho[j] < rho[i]) {

@@ -326,7 +326,11 @@ fn failed_stage_one_rerun_leaves_the_artifact_set_alone() {
     // carries a checksum: edited, `--resume` refuses it.
     let fresh = dir.join("fresh");
     let o = pfc(&unstable, &fresh, &[]);
-    assert!(stderr(&o).contains("Last checkpoint kept in"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("Last checkpoint kept in"),
+        "{}",
+        stderr(&o)
+    );
     let ck = fresh.join("checkpoint.json");
     let text = std::fs::read_to_string(&ck).unwrap();
     assert!(text.starts_with(r#"{"schema":"capsid-pfc-checkpoint","schema_version":2,"sha256":""#));
@@ -337,7 +341,10 @@ fn failed_stage_one_rerun_leaves_the_artifact_set_alone() {
     let err = stderr(&o);
     println!("{err}");
     assert!(!o.status.success());
-    assert!(err.contains("checksum") && err.contains(&ck.display().to_string()), "{err}");
+    assert!(
+        err.contains("checksum") && err.contains(&ck.display().to_string()),
+        "{err}"
+    );
     std::fs::remove_dir_all(dir).unwrap();
 }
 
