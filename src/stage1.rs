@@ -208,8 +208,6 @@ pub fn run(
             Err(e) => format!("No checkpoint: {e}"),
         }
     };
-    // Other failures keep their own type (the chart classifies them); the checkpoint is as above.
-    let failed = |err: Stage1Error, _kept: String| err;
     // The run ends at the first step that reaches t_max (half a step of slack for round-off).
     let at_t_max = |t: f64| t >= scene.t_max - 0.5 * scene.tau;
     let (converged, stop_reason) = loop {
@@ -224,21 +222,22 @@ pub fn run(
             }
         }
         if let Some(err) = failure {
-            let kept = keep(&good, &history, wall_before + start.elapsed().as_secs_f64());
-            return Err(failed(err, kept));
+            // The error keeps its own type (the chart classifies it); the checkpoint is as above.
+            keep(&good, &history, wall_before + start.elapsed().as_secs_f64());
+            return Err(err);
         }
         let e = sim.energy();
         let (t_prev, e_prev) = *history.last().expect("history has the initial energy");
         let maxima = sim.maxima(scene.threshold);
         history.push((sim.time, e));
         if !e.is_finite() {
-            let kept = keep(&good, &history, wall_before + start.elapsed().as_secs_f64());
-            let err = PfcError::BlowUp {
+            keep(&good, &history, wall_before + start.elapsed().as_secs_f64());
+            return Err(PfcError::BlowUp {
                 step: sim.steps,
                 time: sim.time,
                 what: "non-finite energy".into(),
-            };
-            return Err(failed(err.into(), kept));
+            }
+            .into());
         }
         let rise = (e - e_prev) / e_prev.abs().max(1e-300);
         if rise > ENERGY_RISE_TOL {
@@ -285,7 +284,12 @@ pub fn run(
         }
         good = snapshot(&sim, history.len(), &prev_maxima);
         if last_ckpt.elapsed().as_secs_f64() >= opts.checkpoint_seconds {
-            save(&good, &history, wall_before + start.elapsed().as_secs_f64())?;
+            if let Err(e) = save(&good, &history, wall_before + start.elapsed().as_secs_f64()) {
+                if earlier {
+                    let _ = std::fs::remove_file(&ckpt_path);
+                }
+                return Err(e.into());
+            }
             last_ckpt = Instant::now();
         }
     };
@@ -310,8 +314,8 @@ pub fn run(
         Ok(a) => a,
         Err(e) => {
             good = snapshot(&sim, history.len(), &prev_maxima);
-            let kept = keep(&good, &history, wall);
-            return Err(failed(e, kept));
+            keep(&good, &history, wall);
+            return Err(e);
         }
     };
     if ckpt_path.exists() {
