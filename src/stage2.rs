@@ -649,6 +649,10 @@ struct LastStats {
     phi_iterations: usize,
     rho_iterations: usize,
     band_cells: usize,
+    #[serde(default)]
+    phi_inner_iterations: usize,
+    #[serde(default)]
+    phi_cells: usize,
     profile_margin: Option<f64>,
 }
 
@@ -658,6 +662,8 @@ impl From<StepStats> for LastStats {
             phi_iterations: s.phi_iterations,
             rho_iterations: s.rho_iterations,
             band_cells: s.band_cells,
+            phi_inner_iterations: s.phi_inner_iterations,
+            phi_cells: s.phi_cells,
             profile_margin: Some(s.profile_margin).filter(|v| v.is_finite()),
         }
     }
@@ -669,6 +675,8 @@ impl From<LastStats> for StepStats {
             phi_iterations: s.phi_iterations,
             rho_iterations: s.rho_iterations,
             band_cells: s.band_cells,
+            phi_inner_iterations: s.phi_inner_iterations,
+            phi_cells: s.phi_cells,
             profile_margin: s.profile_margin.unwrap_or(f64::INFINITY),
         }
     }

@@ -1026,6 +1026,7 @@ fn scaled_preconditioner_needs_fewer_iterations() {
     let mut out = Vec::new();
     for pc in [PhiPreconditioner::Mean, PhiPreconditioner::Scaled] {
         let mut p = params(3.0, 0.0, 0.01, true);
+        p.phi_solver = capsid::diffuse::evolution::PhiSolver::Full;
         p.preconditioner = pc;
         let (mut m, art) = morph_from_artifact(p, 0.6);
         m.kappa_n = ico_ddl(art.resolved.radius, 1200.0).kappa_many(&cell_centres(&m.grid));
@@ -1215,5 +1216,112 @@ fn morph_new_refuses_stabilization_below_epsilon() {
         ) => println!("{e}"),
         Err(e) => panic!("wrong error: {e}"),
         Ok(_) => panic!("S = 0.1 < ε = 0.4 was accepted"),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The φ band
+// ---------------------------------------------------------------------------------------------
+
+/// Symmetric Hausdorff distance of the isosurfaces φ = ½ of two states on one grid.
+fn iso_hausdorff(a: &Morph, b: &Morph) -> f64 {
+    let mesh = |m: &Morph| {
+        let s = extract_isosurface(&m.grid, &m.state.phi, 0.5, &[]).unwrap();
+        capsid::io::TriMeshData {
+            points: s.vertices,
+            triangles: s.triangles,
+            point_data: vec![],
+        }
+    };
+    capsid::chart2::hausdorff(&mesh(a), &mesh(b)).unwrap()
+}
+
+/// The band solve is the whole-grid solve up to the band tolerance: on the artifact's scene with
+/// ρ coupled (DDL, 12 defects), 8 steps with both, solved to 1e-11, agree to 1e-9 in φ at every
+/// cell (the held cells sit within tol = 10⁻⁶ of bulk and move by far less), and the shapes
+/// and energies agree accordingly.
+#[test]
+fn band_phi_solver_matches_the_full_grid() {
+    use capsid::diffuse::evolution::PhiSolver;
+    let run = |solver: PhiSolver| {
+        let mut p = params(15.0, 0.0, 0.01, true);
+        p.phi_solver = solver;
+        p.solver_tol = 1e-11;
+        let (mut m, art) = morph_from_artifact(p, 0.6);
+        m.kappa_n = ico_ddl(art.resolved.radius, 120.0).kappa_many(&cell_centres(&m.grid));
+        let mut its = Vec::new();
+        let mut cells = 0;
+        for _ in 0..8 {
+            let st = m.step().unwrap();
+            its.push(st.phi_iterations);
+            cells = st.phi_cells;
+        }
+        (m, its, cells)
+    };
+    let (full, its_full, cells_full) = run(PhiSolver::Full);
+    let (band, its_band, cells_band) = run(PhiSolver::Band);
+    println!("full: {its_full:?} on {cells_full} cells; band: {its_band:?} on {cells_band} cells");
+    assert!(cells_band < cells_full);
+    let dphi = full
+        .state
+        .phi
+        .iter()
+        .zip(&band.state.phi)
+        .fold(0.0f64, |a, (x, y)| a.max((x - y).abs()));
+    let (ef, eb) = (full.energies().unwrap(), band.energies().unwrap());
+    let rel = |a: f64, b: f64| (a - b).abs() / a.abs().max(1e-300);
+    let (af, ab) = (iso_radius(&full).1, iso_radius(&band).1);
+    let hd = iso_hausdorff(&full, &band);
+    println!(
+        "max |Δφ| {dphi:.3e}; Hausdorff {hd:.3e}; asphericity {af:.6e} vs {ab:.6e}; \
+         A_κ rel {:.2e}, F_H rel {:.2e}, F_PFC rel {:.2e}",
+        rel(ef.a_kappa, eb.a_kappa),
+        rel(ef.helfrich, eb.helfrich),
+        rel(ef.pfc, eb.pfc)
+    );
+    assert!(dphi < capsid::diffuse::evolution::DEFAULT_PHI_BAND_TOL, "{dphi}");
+    assert!(hd <= 0.01 * 0.6, "{hd}");
+    assert!(rel(af, ab) < 1e-6, "{af} {ab}");
+    for (a, b) in [
+        (ef.a_kappa, eb.a_kappa),
+        (ef.v_kappa, eb.v_kappa),
+        (ef.helfrich, eb.helfrich),
+        (ef.pfc, eb.pfc),
+        (ef.rho_mass, eb.rho_mass),
+    ] {
+        assert!(rel(a, b) < 1e-6, "{a} vs {b}");
+    }
+}
+
+/// The band preconditioner's iteration count does not grow with 1/h, τ or M_N: from the base
+/// case (h = 0.6, τ = 0.01, M_N = 120, ρ frozen) halving h, τ × 10 and M_N × 10 each keep the
+/// mean FGMRES count of 3 steps within 2× the base (the whole-grid DCT-preconditioned GMRES is
+/// printed beside it for comparison).
+#[test]
+fn band_phi_iterations_stay_bounded_in_h_tau_and_m_n() {
+    use capsid::diffuse::evolution::PhiSolver;
+    let mean_its = |h: f64, tau: f64, m_n: f64, solver: PhiSolver| {
+        let mut p = params(15.0, 0.0, tau, false);
+        p.phi_solver = solver;
+        let (mut m, art) = morph_from_artifact(p, h);
+        m.kappa_n = ico_ddl(art.resolved.radius, m_n).kappa_many(&cell_centres(&m.grid));
+        let its: usize = (0..3).map(|_| m.step().unwrap().phi_iterations).sum();
+        its as f64 / 3.0
+    };
+    let cases = [
+        ("base", 0.6, 0.01, 120.0),
+        ("h / 2", 0.3, 0.01, 120.0),
+        ("tau x 10", 0.6, 0.1, 120.0),
+        ("M_N x 10", 0.6, 0.01, 1200.0),
+    ];
+    let mut band = Vec::new();
+    for &(what, h, tau, m_n) in &cases {
+        let b = mean_its(h, tau, m_n, PhiSolver::Band);
+        let f = if h < 0.5 { f64::NAN } else { mean_its(h, tau, m_n, PhiSolver::Full) };
+        println!("{what}: band {b:.1}, full {f:.1} iterations per step");
+        band.push(b);
+    }
+    for (i, &(what, ..)) in cases.iter().enumerate().skip(1) {
+        assert!(band[i] <= 2.0 * band[0], "{what}: {} vs base {}", band[i], band[0]);
     }
 }

@@ -125,10 +125,12 @@ pub const PHI_BAND_PAD: usize = 2;
 /// κ = 0.6 is κ ln(10⁶)/√2 ≈ 5.9 plus the pad.
 pub const DEFAULT_PHI_BAND_TOL: f64 = 1e-6;
 
-/// Relative residual at which each inner solve of the band preconditioner stops, and its
-/// iteration limit: the outer FGMRES accepts an inexact, varying preconditioner.
+/// Relative residual at which each inner CG solve with Q of the band preconditioner stops, and
+/// its iteration limit: the outer FGMRES accepts an inexact, varying preconditioner, and two
+/// two-level-preconditioned CG iterations per solve gave the least work per step of the limits
+/// tried (docs/performance.md).
 const PHI_INNER_TOL: f64 = 1e-2;
-const PHI_INNER_MAX: usize = 200;
+const PHI_INNER_MAX: usize = 2;
 /// Coarse blocks of the inner two-level cycle (grid cells per side) and its Jacobi weight.
 const PHI_COARSE_BLOCK: usize = 4;
 const PHI_SMOOTHER_WEIGHT: f64 = 0.7;
@@ -729,8 +731,8 @@ impl Morph {
                         &q_jacobi,
                         r,
                         z,
-                        std::env::var("CAPSID_ITOL").ok().and_then(|v| v.parse().ok()).unwrap_or(PHI_INNER_TOL),
-                        std::env::var("CAPSID_IMAX").ok().and_then(|v| v.parse().ok()).unwrap_or(PHI_INNER_MAX),
+                        PHI_INNER_TOL,
+                        PHI_INNER_MAX,
                     ) {
                         Ok(i) => i,
                         Err(KrylovError::NoConvergence { iterations, .. }) => iterations,
@@ -738,9 +740,6 @@ impl Morph {
                         Err(_) => 0,
                     };
                     inner.set(inner.get() + its);
-                    if std::env::var_os("CAPSID_DEBUG").is_some() {
-                        eprintln!("inner {its}");
-                    }
                 };
                 // Two levels for A: the shape modes exactly in the coarse space (PᵀAP factorised),
                 // then QKQ on the remaining residual.

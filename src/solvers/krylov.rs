@@ -492,9 +492,6 @@ fn gmres_cycles<A: LinearOperator + ?Sized, P: Preconditioner + ?Sized>(
             g[j] *= cs[j];
             hcols.push(h);
             k = j + 1;
-            if std::env::var_os("CAPSID_DEBUG").is_some() {
-                eprintln!("outer {iters} {:.3e}", g[j + 1].abs() / bnorm);
-            }
             // Lucky breakdown: the Krylov space is invariant, the cycle's solution is exact.
             let lucky = hnext <= 1e-14 * wnorm0;
             if g[j + 1].abs() <= target || lucky || iters >= params.max_iters {
