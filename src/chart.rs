@@ -638,31 +638,11 @@ fn mean_nn_distance(points: &[[f64; 3]]) -> f64 {
 }
 
 /// Unique edges (i < j) of the convex hull of points on a sphere: the particles' Delaunay edges.
-pub fn hull_edges(points: &[[f64; 3]]) -> Result<Vec<(usize, usize)>, String> {
-    use parry3d_f64::math::Vector;
-    if points.len() < 4 {
-        return Err(format!("{} points: no hull", points.len()));
-    }
-    let pts: Vec<Vector> = points
-        .iter()
-        .map(|p| Vector::new(p[0], p[1], p[2]))
-        .collect();
-    let (hv, tris) =
-        parry3d_f64::transformation::try_convex_hull(&pts).map_err(|e| format!("{e:?}"))?;
-    // The hull returns its own vertex list; map back by exact coordinates.
-    let key = |v: &Vector| (v.x.to_bits(), v.y.to_bits(), v.z.to_bits());
-    let index: HashMap<_, usize> = pts.iter().enumerate().map(|(i, v)| (key(v), i)).collect();
+pub fn hull_edges(points: &[[f64; 3]]) -> Result<Vec<(usize, usize)>, crate::mesh::HullError> {
     let mut edges = BTreeSet::new();
-    for t in &tris {
-        let mut ids = [0usize; 3];
-        for (k, &v) in t.iter().enumerate() {
-            let p = hv.get(v as usize).ok_or("hull index out of range")?;
-            ids[k] = *index
-                .get(&key(p))
-                .ok_or("hull vertex not among the points")?;
-        }
+    for t in crate::mesh::hull_triangles(points)? {
         for k in 0..3 {
-            let (a, b) = (ids[k], ids[(k + 1) % 3]);
+            let (a, b) = (t[k], t[(k + 1) % 3]);
             edges.insert((a.min(b), a.max(b)));
         }
     }
@@ -754,7 +734,7 @@ pub fn vbs_sweep(
     if points.len() != g.len() || points.is_empty() {
         return Err(format!("{} points, {} values", points.len(), g.len()));
     }
-    let edges = hull_edges(points)?;
+    let edges = hull_edges(points).map_err(|e| e.to_string())?;
     let mids: Vec<[f64; 3]> = edges
         .iter()
         .map(|&(i, j)| {

@@ -14,6 +14,7 @@ pub mod mesh;
 pub mod particles;
 pub mod pfc;
 pub mod plot;
+pub mod potential;
 pub mod rng;
 pub mod scene;
 pub mod solvers;

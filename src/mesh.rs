@@ -274,6 +274,53 @@ pub fn norm(a: [f64; 3]) -> f64 {
 pub fn normalize(a: [f64; 3]) -> [f64; 3] {
     scale(a, 1.0 / norm(a))
 }
+/// `a / |a|`, or `None` for a zero or non-finite `a`.
+pub fn try_normalize(a: [f64; 3]) -> Option<[f64; 3]> {
+    let n = norm(a);
+    (n.is_finite() && n > 1e-300).then(|| [a[0] / n, a[1] / n, a[2] / n])
+}
+/// Why [`hull_triangles`] found no hull.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum HullError {
+    #[error("{0} points: a convex hull needs at least 4")]
+    TooFew(usize),
+    #[error("convex hull of {n} points failed: {msg}")]
+    Failed { n: usize, msg: String },
+    #[error("a vertex of the convex hull of {n} points is not among the points")]
+    NotAmongPoints { n: usize },
+}
+
+/// Triangles of the convex hull of `points`, as indices into `points`: for points on a sphere,
+/// the spherical Delaunay triangulation. parry3d returns its own vertex list; it is mapped back
+/// to the input by exact coordinates. A point inside the hull appears in no triangle.
+pub fn hull_triangles(points: &[[f64; 3]]) -> Result<Vec<[usize; 3]>, HullError> {
+    use parry3d_f64::math::Vector;
+    use std::collections::HashMap;
+    let n = points.len();
+    if n < 4 {
+        return Err(HullError::TooFew(n));
+    }
+    let pts: Vec<Vector> = points
+        .iter()
+        .map(|p| Vector::new(p[0], p[1], p[2]))
+        .collect();
+    let (hv, tris) =
+        parry3d_f64::transformation::try_convex_hull(&pts).map_err(|e| HullError::Failed {
+            n,
+            msg: format!("{e:?}"),
+        })?;
+    let key = |v: &Vector| (v.x.to_bits(), v.y.to_bits(), v.z.to_bits());
+    let index: HashMap<_, usize> = pts.iter().enumerate().map(|(i, v)| (key(v), i)).collect();
+    let map = |k: u32| -> Result<usize, HullError> {
+        hv.get(k as usize)
+            .and_then(|v| index.get(&key(v)).copied())
+            .ok_or(HullError::NotAmongPoints { n })
+    };
+    tris.iter()
+        .map(|t| Ok([map(t[0])?, map(t[1])?, map(t[2])?]))
+        .collect()
+}
+
 pub fn triangle_area(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> f64 {
     0.5 * norm(cross(sub(b, a), sub(c, a)))
 }

@@ -10,7 +10,7 @@
 //!   sphere of diameter < 1.5a every particle neighbours all others.
 
 use crate::mesh::{add, cross, dot, norm, normalize, scale, sub, SphereMesh};
-use crate::pfc::f_pot;
+use crate::potential::f_pot;
 use nalgebra::{DMatrix, DVector};
 use parry3d_f64::math::Vector;
 use std::collections::{BTreeSet, HashMap};

@@ -13,21 +13,16 @@
 //! Both conserve Σ m_i ρ_i because 1ᵀK = 0, and both have the same fixed points (steady states).
 
 use crate::assembly::SurfaceFem;
-use crate::mesh::{add, icosahedron, norm, normalize, relaxed_geodesic_points, scale, SphereMesh};
+use crate::mesh::{
+    add, icosahedron, norm, normalize, relaxed_geodesic_points, scale, sub, SphereMesh,
+};
 use crate::particles::vertex_maxima;
 use crate::rng::SplitMix64;
 use crate::scene::{Init, PfcScene, Scheme};
 use crate::solvers::direct::{Cholesky, DirectError, PatternLu};
 
-/// f(ρ) = ½(1 − ε)ρ² + ¼ρ⁴.
-pub fn f_pot(rho: f64, eps: f64) -> f64 {
-    0.5 * (1.0 - eps) * rho * rho + 0.25 * rho.powi(4)
-}
-
-/// Ideal lattice spacing of the hexagonal PFC phase, a = 4π/√3.
-pub fn lattice_spacing() -> f64 {
-    4.0 * std::f64::consts::PI / 3f64.sqrt()
-}
+/// f(ρ) and a are defined in [`crate::potential`]; re-exported for the stage-one callers.
+pub use crate::potential::{f_pot, lattice_spacing};
 
 #[derive(Debug, thiserror::Error)]
 pub enum PfcError {
@@ -82,7 +77,7 @@ fn bumps(
         .map(|x| {
             let mut v = 0.0;
             for p in pts {
-                let d = norm(crate::mesh::sub(*x, *p));
+                let d = norm(sub(*x, *p));
                 if d < cut {
                     v += amplitude * (-d * d / (2.0 * sigma * sigma)).exp();
                 }

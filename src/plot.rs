@@ -14,6 +14,7 @@
 //! * coordinates are rounded to 0.1 px to keep large meshes compact;
 //! * all user-supplied text (titles, labels, colours) is XML-escaped.
 
+use crate::mesh::{cross, dot, sub, try_normalize as normalize};
 use std::fmt::Write as _;
 
 // Writing into a `String` cannot fail, so the `fmt::Result` is noise.
@@ -1382,24 +1383,6 @@ impl Default for MeshView<'_> {
 }
 
 type V3 = [f64; 3];
-
-fn sub(a: V3, b: V3) -> V3 {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-fn dot(a: V3, b: V3) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-fn cross(a: V3, b: V3) -> V3 {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-fn normalize(a: V3) -> Option<V3> {
-    let n = dot(a, a).sqrt();
-    (n.is_finite() && n > 1e-300).then(|| [a[0] / n, a[1] / n, a[2] / n])
-}
 
 /// Orthonormal camera frame: `u` screen right, `v` screen up, `w` towards
 /// the viewer; `light` is the unit direction towards the light.

@@ -6,7 +6,7 @@
 //!   `κ_N(x) = M_N · min{ min_{i: n_i ≠ 6} |x − p_i|, a } + δκ_N`.
 //!   κ_N = δκ_N at a defect, grows linearly with the distance to the nearest defect and saturates at
 //!   `M_N a + δκ_N` one lattice spacing `a` away (the paper's `a = 4π/√3`,
-//!   [`PFC_LATTICE_SPACING`]). Without defects κ_N ≡ `M_N a + δκ_N`.
+//!   [`crate::potential::LATTICE_SPACING`]). Without defects κ_N ≡ `M_N a + δκ_N`.
 //! - **VBS**, variational bending stiffness (§5.2), [`Vbs`]: the Gaussian RBF interpolant
 //!   `g̃(x) = Σ_i w_i exp(−β |x − p_i|²)` of the particle values `g_i = g(p_i)`
 //!   (`g = f(ρ) − |∇ρ|² − ½(Δρ)²`), with `g̃(p_i) = g_i`, i.e. `A w = g`,
@@ -17,12 +17,8 @@
 //! (the `ω/κ_N` terms of (4.18)), so `delta > 0` is required.
 //!
 //! Both types implement [`Stiffness`] (`kappa`, `kappa_many`); `kappa_many` is parallel (rayon).
-//! A non-finite query point gives NaN (no panic). Positions are in the units of stage two; if the
-//! stage-two radius differs from stage one's, scale the particle positions (the `scale` argument of
-//! the `from_artifact` constructors: positions are multiplied by it about the origin, where stage
-//! one centres its sphere).
+//! A non-finite query point gives NaN (no panic). Positions are in the units of stage two.
 
-use crate::artifact::DefectsArtifact;
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
 use rayon::prelude::*;
 use std::collections::HashMap;
@@ -30,9 +26,9 @@ use std::collections::HashMap;
 /// δκ_N of the paper (§5.1): the floor added to κ_N so that the problem does not degenerate.
 pub const DEFAULT_DELTA: f64 = 1e-4;
 
-/// Lattice spacing `a = 4π/√3` of the one-mode PFC model in a perfect hexagonal arrangement
-/// (§5.1), the default saturation distance of the DDL.
-pub const PFC_LATTICE_SPACING: f64 = 4.0 * std::f64::consts::PI / 1.732_050_807_568_877_2;
+/// The lattice spacing, defined once in [`crate::potential`]; this name stays for the callers
+/// that still import it from here.
+pub use crate::potential::LATTICE_SPACING as PFC_LATTICE_SPACING;
 
 /// Largest accepted 2-norm condition number of the VBS interpolation matrix. Above it the weights
 /// carry fewer than ~4 significant digits (relative error ≲ cond · 2⁻⁵²) and g̃ oscillates
@@ -170,20 +166,6 @@ impl Ddl {
         })
     }
 
-    /// The DDL of the artifact's defect particles (`Particle::defect`, the scene's defect rule),
-    /// positions multiplied by `scale` (1 if stage two uses stage one's radius).
-    pub fn from_artifact(
-        art: &DefectsArtifact,
-        scale: f64,
-        m_n: f64,
-        a: f64,
-        delta: f64,
-    ) -> Result<Self, StiffnessError> {
-        check_param("scale", scale, scale > 0.0, "must be finite and > 0")?;
-        let defects = defect_positions(art, scale);
-        Self::new(defects, m_n, a, delta)
-    }
-
     #[inline]
     fn bin(p: [f64; 3], a: f64) -> [i64; 3] {
         // `as` saturates for huge quotients; neighbouring bins use saturating arithmetic, so
@@ -250,23 +232,6 @@ impl Stiffness for Ddl {
     fn kappa(&self, x: [f64; 3]) -> f64 {
         Ddl::kappa(self, x)
     }
-}
-
-/// Positions of the artifact's defect particles, multiplied by `scale`.
-pub fn defect_positions(art: &DefectsArtifact, scale: f64) -> Vec<[f64; 3]> {
-    art.particles
-        .iter()
-        .filter(|p| p.defect)
-        .map(|p| p.position.map(|v| v * scale))
-        .collect()
-}
-
-/// Positions (multiplied by `scale`) and `g` values of all of the artifact's particles.
-pub fn particle_positions_and_g(art: &DefectsArtifact, scale: f64) -> (Vec<[f64; 3]>, Vec<f64>) {
-    art.particles
-        .iter()
-        .map(|p| (p.position.map(|v| v * scale), p.g))
-        .unzip()
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -433,20 +398,6 @@ impl Vbs {
         }
         vbs.g_min = g_min;
         Ok(vbs)
-    }
-
-    /// The VBS of all of the artifact's particles and their `g`, positions multiplied by `scale`.
-    pub fn from_artifact(
-        art: &DefectsArtifact,
-        scale: f64,
-        beta: f64,
-        m_n: f64,
-        delta: f64,
-        g_min_over: &[[f64; 3]],
-    ) -> Result<Self, StiffnessError> {
-        check_param("scale", scale, scale > 0.0, "must be finite and > 0")?;
-        let (points, g) = particle_positions_and_g(art, scale);
-        Self::new(points, g, beta, m_n, delta, g_min_over)
     }
 
     /// The interpolant `g̃(x) = Σ_i w_i exp(−β |x − p_i|²)` (NaN for a non-finite `x`).

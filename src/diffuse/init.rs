@@ -1,18 +1,5 @@
-//! Initial fields of stage two on a [`Grid`]: the phase field φ from a signed distance, and the
-//! protein density ρ extended off the stage-one surface mesh.
-//!
-//! # Phase field
-//! `φ(x) = ½ (1 + tanh(d(x) / w))` at every cell centre, with `d` a signed distance, positive
-//! inside the capsid (for a sphere of radius R about c, `d = R − |x − c|`,
-//! [`sphere_signed_distance`]). φ = ½ on `d = 0`, → 1 inside, → 0 outside.
-//!
-//! The width `w` is the caller's choice. With the double well `G(r) = 36 r²(1 − r)²` of (4.18),
-//! the stationary 1-D profile of `κ/2 |∇φ|² + κ⁻¹ G(φ)` has `w = κ/(3√2)`
-//! ([`equilibrium_width`], ≈ 0.14 for κ = 0.6). The initial condition printed in §7,
-//! `φ = ½(1 + tanh(d/(√2 κ)))`, has `w = √2 κ` ([`paper_initial_width`]), six times wider: it is the
-//! stationary profile of `G = r²(1 − r)²`, not of the G the paper uses (see the reading notes).
-//! The stage-two driver passes the width consistent with its G; a mismatched width relaxes to the
-//! equilibrium one in the first steps, changing A_κ(φ(0)) (which sets A₀) on the way.
+//! The protein density ρ of stage two, extended off the stage-one surface mesh onto a [`Grid`].
+//! (The initial phase field is `evolution::profile` of the signed distance to the sphere.)
 //!
 //! # Density extension
 //! [`DensityExtension`]: `ρ(x) = Σ_k λ_k ρ(v_k)`, the P1 (barycentric) interpolation of the
@@ -45,8 +32,6 @@ pub enum InitError {
         value: f64,
         requirement: &'static str,
     },
-    #[error("signed distance is NaN at cell {index}")]
-    NonFiniteDistance { index: usize },
     #[error("mesh has no {what}")]
     EmptyMesh { what: &'static str },
     #[error("mesh has no point field `{name}` (fields: {available:?})")]
@@ -74,52 +59,6 @@ pub enum InitError {
     TooLarge,
     #[error("mesh has zero total area")]
     ZeroArea,
-}
-
-/// `½ (1 + tanh(d / width))`.
-#[inline]
-pub fn profile(d: f64, width: f64) -> f64 {
-    0.5 * (1.0 + (d / width).tanh())
-}
-
-/// Width `κ/(3√2)` of the stationary profile for `G(r) = 36 r²(1 − r)²`.
-pub fn equilibrium_width(kappa: f64) -> f64 {
-    kappa / (3.0 * std::f64::consts::SQRT_2)
-}
-
-/// Width `√2 κ` of the initial condition printed in §7 (stationary only for `G = r²(1 − r)²`).
-pub fn paper_initial_width(kappa: f64) -> f64 {
-    std::f64::consts::SQRT_2 * kappa
-}
-
-/// Signed distance `R − |x − c|` of the sphere of radius `radius` about `centre` (positive inside).
-pub fn sphere_signed_distance(centre: [f64; 3], radius: f64) -> impl Fn([f64; 3]) -> f64 + Sync {
-    move |x| {
-        let d = [x[0] - centre[0], x[1] - centre[1], x[2] - centre[2]];
-        radius - (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
-    }
-}
-
-/// φ = ½(1 + tanh(d(x)/width)) at every cell centre (layout of [`Grid`]). `width > 0` is the
-/// caller's choice (see the module doc). `d = ±∞` is allowed (φ = 1 or 0); NaN is an error.
-pub fn phi_from_signed_distance(
-    grid: &Grid,
-    d: impl Fn([f64; 3]) -> f64 + Sync,
-    width: f64,
-) -> Result<Vec<f64>, InitError> {
-    grid.validate()?;
-    if !(width.is_finite() && width > 0.0) {
-        return Err(InitError::BadParameter {
-            name: "width",
-            value: width,
-            requirement: "must be finite and > 0",
-        });
-    }
-    let phi = grid.sample(|x| profile(d(x), width));
-    if let Some(index) = phi.iter().position(|v| v.is_nan()) {
-        return Err(InitError::NonFiniteDistance { index });
-    }
-    Ok(phi)
 }
 
 /// ρ extended off a triangle mesh by closest-point P1 interpolation (see the module doc).
@@ -336,63 +275,6 @@ mod tests {
     }
 
     #[test]
-    fn phi_profile_on_a_sphere() {
-        let grid = Grid::from_box([-4.0; 3], [4.0; 3], 0.25).unwrap();
-        let r = 2.6;
-        let w = equilibrium_width(0.6);
-        let phi = phi_from_signed_distance(&grid, sphere_signed_distance([0.0; 3], r), w).unwrap();
-        assert_eq!(phi.len(), grid.len());
-        assert!(phi.iter().all(|&v| (0.0..=1.0).contains(&v)));
-        // ½ on the sphere, limits 1 inside and 0 outside, monotone in the distance.
-        assert!((profile(0.0, w) - 0.5).abs() < 1e-15);
-        assert!(profile(10.0 * w, w) > 1.0 - 1e-8);
-        assert!(profile(-10.0 * w, w) < 1e-8);
-        assert_eq!(profile(f64::INFINITY, w), 1.0);
-        assert_eq!(profile(f64::NEG_INFINITY, w), 0.0);
-        let d = sphere_signed_distance([0.0; 3], r);
-        assert!((d([r, 0.0, 0.0]) - 0.0).abs() < 1e-15);
-        assert!((profile(d([0.0, r, 0.0]), w) - 0.5).abs() < 1e-15);
-        // Monotone (non-increasing) along a ray from the centre, in the grid values too.
-        let (j, k) = (16, 16); // centres at y = z = 0.125
-        let mut last = f64::INFINITY;
-        for i in 16..32 {
-            let v = phi[grid.idx(i, j, k)];
-            assert!(v <= last);
-            last = v;
-        }
-        // Centre ≈ 1, corner ≈ 0.
-        assert!(phi[grid.idx(16, 16, 16)] > 1.0 - 1e-12);
-        assert!(phi[grid.idx(0, 0, 0)] < 1e-12);
-        // Widths of the notes: √2 κ is 6 × κ/(3√2).
-        assert!((paper_initial_width(0.6) / equilibrium_width(0.6) - 6.0).abs() < 1e-12);
-    }
-
-    #[test]
-    fn phi_errors() {
-        let grid = Grid::from_box([-1.0; 3], [1.0; 3], 0.5).unwrap();
-        let d = sphere_signed_distance([0.0; 3], 0.5);
-        for w in [0.0, -1.0, f64::NAN, f64::INFINITY] {
-            assert!(matches!(
-                phi_from_signed_distance(&grid, &d, w),
-                Err(InitError::BadParameter { name: "width", .. })
-            ));
-        }
-        assert!(matches!(
-            phi_from_signed_distance(&grid, |_| f64::NAN, 0.1),
-            Err(InitError::NonFiniteDistance { index: 0 })
-        ));
-        let bad = Grid {
-            n: [0, 1, 1],
-            h: 1.0,
-            origin: [0.0; 3],
-        };
-        assert!(matches!(
-            phi_from_signed_distance(&bad, &d, 0.1),
-            Err(InitError::Grid(GridError::ZeroCells { axis: 0 }))
-        ));
-    }
-
-    #[test]
     fn extension_is_constant_along_the_normal() {
         let r = 6.0;
         let errors: Vec<f64> = [8usize, 16, 32]
@@ -452,7 +334,7 @@ mod tests {
         let r = 3.0;
         let data = sphere_data(12, r, |p| 1.0 + p[0] / r);
         let grid = Grid::from_box([-4.0; 3], [4.0; 3], 0.5).unwrap();
-        let d = sphere_signed_distance([0.0; 3], r);
+        let d = |x: [f64; 3]| r - crate::mesh::norm(x);
         let mask = grid.sample(|x| if d(x).abs() < 0.6 { 1.0 } else { 0.0 });
         let ext = DensityExtension::new(&data, 1.0).unwrap();
         assert!((ext.mean() - 1.0).abs() < 1e-12);

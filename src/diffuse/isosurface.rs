@@ -36,57 +36,26 @@
 //! triangles have positive area, and positions move by at most ~10⁻⁹ h.
 
 use super::grid::{Grid, GridError};
+use crate::mesh::{cross, dot, norm, sub};
 use rayon::prelude::*;
 use std::collections::HashMap;
-use std::fmt;
 
 /// Errors of [`extract_isosurface`].
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum IsoError {
     /// The grid is invalid.
-    Grid(GridError),
+    #[error("isosurface: {0}")]
+    Grid(#[from] GridError),
     /// A field (`"phi"` or a point-data name) does not have one value per cell.
+    #[error("isosurface: field `{field}` has length {got}, the grid has {expected} cells")]
     LengthMismatch {
         field: String,
         expected: usize,
         got: usize,
     },
     /// `φ` (`field = "phi"`) or the iso value (`field = "iso"`) is NaN or infinite.
+    #[error("isosurface: `{field}` contains a non-finite value")]
     NonFinite { field: String },
-}
-
-impl fmt::Display for IsoError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            IsoError::Grid(e) => write!(f, "isosurface: {e}"),
-            IsoError::LengthMismatch {
-                field,
-                expected,
-                got,
-            } => write!(
-                f,
-                "isosurface: field `{field}` has length {got}, the grid has {expected} cells"
-            ),
-            IsoError::NonFinite { field } => {
-                write!(f, "isosurface: `{field}` contains a non-finite value")
-            }
-        }
-    }
-}
-
-impl std::error::Error for IsoError {
-    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
-        match self {
-            IsoError::Grid(e) => Some(e),
-            _ => None,
-        }
-    }
-}
-
-impl From<GridError> for IsoError {
-    fn from(e: GridError) -> Self {
-        IsoError::Grid(e)
-    }
 }
 
 /// An indexed triangle mesh with per-vertex data.
@@ -97,26 +66,6 @@ pub struct SurfaceMesh {
     pub triangles: Vec<[usize; 3]>,
     /// `(name, one value per vertex)`, in the order requested.
     pub point_data: Vec<(String, Vec<f64>)>,
-}
-
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-
-fn dot3(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-fn norm3(a: [f64; 3]) -> f64 {
-    dot3(a, a).sqrt()
 }
 
 impl SurfaceMesh {
@@ -145,7 +94,7 @@ impl SurfaceMesh {
     /// Total area.
     pub fn area(&self) -> f64 {
         (0..self.triangles.len())
-            .map(|t| 0.5 * norm3(self.triangle_normal(t)))
+            .map(|t| 0.5 * norm(self.triangle_normal(t)))
             .sum()
     }
 
@@ -169,7 +118,7 @@ impl SurfaceMesh {
             .iter()
             .map(|t| {
                 let [p0, p1, p2] = self.tri(t).map(|p| sub(p, c));
-                dot3(p0, cross(p1, p2)) / 6.0
+                dot(p0, cross(p1, p2)) / 6.0
             })
             .sum()
     }
@@ -186,7 +135,7 @@ impl SurfaceMesh {
             }
         }
         for v in &mut n {
-            let l = norm3(*v);
+            let l = norm(*v);
             if l > 0.0 {
                 *v = v.map(|c| c / l);
             }
@@ -306,7 +255,7 @@ fn freudenthal_tets() -> [Tet; 6] {
         let c2 = c1 | (1u8 << s[1]);
         let mut t = [0u8, c1, c2, 7];
         let p = t.map(corner_pos);
-        if dot3(sub(p[1], p[0]), cross(sub(p[2], p[0]), sub(p[3], p[0]))) < 0.0 {
+        if dot(sub(p[1], p[0]), cross(sub(p[2], p[0]), sub(p[3], p[0]))) < 0.0 {
             t.swap(2, 3);
         }
         t
@@ -580,7 +529,7 @@ mod tests {
 
     fn sphere_mesh(n: usize, r: f64, w: f64) -> (Grid, SurfaceMesh) {
         let g = Grid::from_box([-1.5; 3], [1.5; 3], 3.0 / n as f64).unwrap();
-        let phi = g.sample(|x| tanh_profile(r - norm3(sub(x, C)), w));
+        let phi = g.sample(|x| tanh_profile(r - norm(sub(x, C)), w));
         let m = extract_isosurface(&g, &phi, 0.5, &[]).unwrap();
         (g, m)
     }
@@ -615,7 +564,7 @@ mod tests {
             for tet in &tets {
                 let p = tet.map(corner_pos);
                 let v = tet.map(|c| vals[c as usize]);
-                let vol = dot3(sub(p[1], p[0]), cross(sub(p[2], p[0]), sub(p[3], p[0])));
+                let vol = dot(sub(p[1], p[0]), cross(sub(p[2], p[0]), sub(p[3], p[0])));
                 assert!(vol > 0.0);
                 // Gradient of the linear interpolant: solve J g = Δv with J rows p_l − p_0.
                 let (e1, e2, e3) = (sub(p[1], p[0]), sub(p[2], p[0]), sub(p[3], p[0]));
@@ -633,7 +582,7 @@ mod tests {
                     });
                     let nrm = cross(sub(q[1], q[0]), sub(q[2], q[0]));
                     assert!(
-                        dot3(nrm, grad) < 0.0,
+                        dot(nrm, grad) < 0.0,
                         "mask {mask}: normal {nrm:?}, grad {grad:?}"
                     );
                 }
@@ -661,15 +610,13 @@ mod tests {
             assert!(v > 0.0);
             // Outward: the normals point away from the centre.
             let outward = (0..m.triangles.len())
-                .filter(|&t| {
-                    dot3(m.triangle_normal(t), sub(m.vertices[m.triangles[t][0]], C)) > 0.0
-                })
+                .filter(|&t| dot(m.triangle_normal(t), sub(m.vertices[m.triangles[t][0]], C)) > 0.0)
                 .count();
             assert_eq!(outward, m.triangles.len(), "n = {n}");
             let rmax = m
                 .vertices
                 .iter()
-                .map(|p| (norm3(sub(*p, C)) - r).abs())
+                .map(|p| (norm(sub(*p, C)) - r).abs())
                 .fold(0.0, f64::max);
             assert!(
                 rmax < 0.8 * g.h * g.h,
@@ -723,8 +670,8 @@ mod tests {
         let (r, w) = (0.5, 0.08);
         let g = Grid::from_box([-1.5, -1.0, -1.0], [1.5, 1.0, 1.0], 0.05).unwrap();
         let phi = g.sample(|x| {
-            let d1 = norm3(sub(x, [-0.7, 0.0, 0.0]));
-            let d2 = norm3(sub(x, [0.7, 0.1, 0.0]));
+            let d1 = norm(sub(x, [-0.7, 0.0, 0.0]));
+            let d2 = norm(sub(x, [0.7, 0.1, 0.0]));
             tanh_profile(r - d1.min(d2), w)
         });
         let m = extract_isosurface(&g, &phi, 0.5, &[]).unwrap();
@@ -751,7 +698,7 @@ mod tests {
             assert!((sub_mesh.volume() - v_ex).abs() < 1e-2 * v_ex);
         }
         // A single ball is one component; nothing at all is zero.
-        let one = g.sample(|x| tanh_profile(r - norm3(x), w));
+        let one = g.sample(|x| tanh_profile(r - norm(x), w));
         assert_eq!(
             extract_isosurface(&g, &one, 0.5, &[])
                 .unwrap()
@@ -786,7 +733,7 @@ mod tests {
             assert_eq!(m.connected_components(), 1);
             assert_eq!(m.euler_characteristic(), 2);
             let amin = (0..m.triangles.len())
-                .map(|t| 0.5 * norm3(m.triangle_normal(t)))
+                .map(|t| 0.5 * norm(m.triangle_normal(t)))
                 .fold(f64::INFINITY, f64::min);
             assert!(amin > 0.0, "degenerate triangle");
             assert!(m.volume() > 0.0);
@@ -813,7 +760,7 @@ mod tests {
         // A ball centred on the wall x = 0: a closed half ball.
         let (r, w) = (0.6, 0.05);
         let g = Grid::from_box([0.0, -1.0, -1.0], [1.0, 1.0, 1.0], 0.025).unwrap();
-        let phi = g.sample(|x| tanh_profile(r - norm3(x), w));
+        let phi = g.sample(|x| tanh_profile(r - norm(x), w));
         let m = extract_isosurface(&g, &phi, 0.5, &[]).unwrap();
         assert!(m.is_closed_and_oriented());
         assert_eq!(m.connected_components(), 1);
@@ -834,7 +781,7 @@ mod tests {
     #[test]
     fn point_data_are_interpolated_linearly() {
         let g = Grid::from_box([-1.0; 3], [1.0; 3], 0.1).unwrap();
-        let phi = g.sample(|x| tanh_profile(0.95 - norm3(sub(x, [0.3, 0.0, 0.0])), 0.1));
+        let phi = g.sample(|x| tanh_profile(0.95 - norm(sub(x, [0.3, 0.0, 0.0])), 0.1));
         let lin = |x: [f64; 3]| 2.0 * x[0] + 3.0 * x[1] - x[2] + 1.0;
         let f1 = g.sample(lin);
         let f2 = g.sample(|x| x[0] * x[0]);
@@ -955,6 +902,6 @@ mod tests {
         assert_eq!(two.component_labels().1, vec![0, 0, 0, 0, 1, 1, 1, 1]);
         assert!((two.volume() - 2.0 / 6.0).abs() < 1e-14);
         let n = tet.vertex_normals();
-        assert!(n[0].iter().all(|&c| c < 0.0) && (norm3(n[1]) - 1.0).abs() < 1e-15);
+        assert!(n[0].iter().all(|&c| c < 0.0) && (norm(n[1]) - 1.0).abs() < 1e-15);
     }
 }
