@@ -2016,46 +2016,7 @@ mod tests {
     }
 
     fn icosphere(subdiv: usize) -> (Vec<V3>, Vec<[usize; 3]>) {
-        let t = (1.0 + 5f64.sqrt()) / 2.0;
-        let mut v: Vec<V3> = [
-            [-1.0, t, 0.0],
-            [1.0, t, 0.0],
-            [-1.0, -t, 0.0],
-            [1.0, -t, 0.0],
-            [0.0, -1.0, t],
-            [0.0, 1.0, t],
-            [0.0, -1.0, -t],
-            [0.0, 1.0, -t],
-            [t, 0.0, -1.0],
-            [t, 0.0, 1.0],
-            [-t, 0.0, -1.0],
-            [-t, 0.0, 1.0],
-        ]
-        .iter()
-        .map(|&p| normalize(p).unwrap())
-        .collect();
-        let mut f: Vec<[usize; 3]> = vec![
-            [0, 11, 5],
-            [0, 5, 1],
-            [0, 1, 7],
-            [0, 7, 10],
-            [0, 10, 11],
-            [1, 5, 9],
-            [5, 11, 4],
-            [11, 10, 2],
-            [10, 7, 6],
-            [7, 1, 8],
-            [3, 9, 4],
-            [3, 4, 2],
-            [3, 2, 6],
-            [3, 6, 8],
-            [3, 8, 9],
-            [4, 9, 5],
-            [2, 4, 11],
-            [6, 2, 10],
-            [8, 6, 7],
-            [9, 8, 1],
-        ];
+        let (mut v, mut f) = crate::mesh::icosahedron();
         for _ in 0..subdiv {
             let mut cache: HashMap<(usize, usize), usize> = HashMap::new();
             let mut mid = |a: usize, b: usize, v: &mut Vec<V3>| {
@@ -2459,13 +2420,11 @@ mod tests {
         assert_svg(&grid_svg(&[], 0, 100.0, 100.0, ""));
     }
 
-    /// Writes sample figures for visual inspection when PLOT_SVG_DIR is set.
+    /// One figure of each kind is well-formed SVG that shows what it was given (every legend
+    /// label, both histogram groups, the markers), and the grid nests every panel. With
+    /// PLOT_SVG_DIR set the figures are also written there, for looking at them.
     #[test]
-    fn write_samples() {
-        let Ok(dir) = std::env::var("PLOT_SVG_DIR") else {
-            return;
-        };
-        let dir = std::path::Path::new(&dir);
+    fn sample_figures_are_well_formed_and_grid_nests_them() {
         let xs: Vec<f64> = (0..=60).map(|i| i as f64 / 10.0).collect();
         let lp = LinePlot {
             title: "Energy relaxation".into(),
@@ -2564,15 +2523,47 @@ mod tests {
             ("hist_stacked.svg", histogram_svg(&hs)),
             ("sphere.svg", mesh_view_svg(&mv)),
         ];
-        let panels: Vec<String> = files.iter().map(|(_, s)| s.clone()).collect();
-        std::fs::create_dir_all(dir).unwrap();
-        for (n, s) in &files {
-            std::fs::write(dir.join(n), s).unwrap();
+        for (name, svg) in &files {
+            assert_svg(svg);
+            assert!(svg.len() > 500, "{name} is nearly empty");
         }
-        std::fs::write(
-            dir.join("grid.svg"),
-            grid_svg(&panels, 3, 400.0, 300.0, "Figure 1"),
-        )
-        .unwrap();
+        for label in [
+            "R = 10",
+            "R = 20",
+            "R = 40",
+            "Energy relaxation",
+            "F(t) - F_min",
+        ] {
+            assert!(files[1].1.contains(label), "line plot lacks {label}");
+        }
+        for label in ["5-fold", "7-fold", "Defect spacing"] {
+            assert!(
+                files[3].1.contains(label) && files[4].1.contains(label),
+                "{label}"
+            );
+        }
+        assert!(files[0].1.contains("k = 3"));
+        assert!(files[5].1.matches("<circle").count() >= 4, "markers drawn");
+        assert!(files[5].1.contains("<polygon") || files[5].1.contains("<path"));
+        let panels: Vec<String> = files.iter().map(|(_, s)| s.clone()).collect();
+        let grid = grid_svg(&panels, 3, 400.0, 300.0, "Figure 1");
+        assert_svg(&grid);
+        assert!(grid.contains("Figure 1"));
+        assert_eq!(
+            grid.matches("<svg").count(),
+            1 + panels.len(),
+            "one nested svg per panel"
+        );
+        for label in ["R = 10", "7-fold", "k = 3"] {
+            assert!(grid.contains(label), "grid lacks {label}");
+        }
+        if let Ok(dir) = std::env::var("PLOT_SVG_DIR") {
+            let dir = std::path::Path::new(&dir);
+            std::fs::create_dir_all(dir).unwrap();
+            for (n, s) in &files {
+                std::fs::write(dir.join(n), s).unwrap();
+            }
+            std::fs::write(dir.join("grid.svg"), grid).unwrap();
+        }
     }
 }

@@ -224,3 +224,144 @@ fn failed_particle_analysis_keeps_the_final_state() {
     assert!(!dir.join("defects.json").exists());
     std::fs::remove_dir_all(dir).unwrap();
 }
+
+/// The artifact with the wall-clock fields cleared: what must not depend on how the run was cut.
+fn without_wall_time(mut a: DefectsArtifact) -> DefectsArtifact {
+    a.run.wall_time_s = 0.0;
+    a
+}
+
+#[test]
+fn stopped_and_resumed_run_equals_the_straight_run() {
+    // The straight run writes a checkpoint at every check (checkpoint_seconds = 0); a copy of one
+    // taken mid-run is the state of a run stopped there. Resumed from it, in a fresh directory, the
+    // run must end exactly (bitwise, every particle and the whole energy history) where the
+    // straight run ended. Both schemes: each keeps state across steps only in ρ and the driver's
+    // history, which the checkpoint must carry completely.
+    for (scheme, t_max) in [(Scheme::Stabilized, 5000.0), (Scheme::Linearized, 160.0)] {
+        let mut sc = scene(6.0, 0.8, Init::Random { amplitude: 0.1 }, 11);
+        sc.scheme = scheme;
+        sc.t_max = t_max;
+        let tag = format!("{scheme:?}");
+        let straight_dir = tmpdir(&format!("straight-{tag}"));
+        let copy = tmpdir(&format!("copy-{tag}.json"));
+        let opts = RunOptions {
+            checkpoint_seconds: 0.0,
+            ..quiet()
+        };
+        let ckpt = straight_dir.join("checkpoint.json");
+        let (straight, mid_steps) = std::thread::scope(|s| {
+            let run = s.spawn(|| stage1::run(&sc, &straight_dir, &opts).unwrap());
+            // Every checkpoint seen (written atomically, so each read is whole), by step.
+            let mut seen = std::collections::BTreeMap::new();
+            while !run.is_finished() {
+                if let Ok(text) = std::fs::read_to_string(&ckpt) {
+                    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+                    seen.insert(v["steps"].as_u64().unwrap() as usize, text);
+                }
+                std::thread::sleep(std::time::Duration::from_micros(200));
+            }
+            // Stop in the middle of the checkpoints seen.
+            let (&steps, text) = seen
+                .iter()
+                .nth(seen.len() / 2)
+                .unwrap_or_else(|| panic!("{tag}: no checkpoint seen during the run"));
+            std::fs::write(&copy, text).unwrap();
+            (run.join().unwrap(), steps)
+        });
+        assert!(
+            mid_steps > 0 && mid_steps < straight.run.steps,
+            "{tag}: checkpoint at step {mid_steps} of {}",
+            straight.run.steps
+        );
+        assert!(
+            !ckpt.exists(),
+            "{tag}: a finished run removes its checkpoint"
+        );
+
+        let resumed_dir = tmpdir(&format!("resumed-{tag}"));
+        std::fs::create_dir_all(&resumed_dir).unwrap();
+        std::fs::copy(&copy, resumed_dir.join("checkpoint.json")).unwrap();
+        let resume = RunOptions {
+            resume: true,
+            ..quiet()
+        };
+        let resumed = stage1::run(&sc, &resumed_dir, &resume).unwrap();
+        println!(
+            "{tag}: stopped at step {mid_steps}, resumed to step {}",
+            resumed.run.steps
+        );
+        let (a, b) = (without_wall_time(straight), without_wall_time(resumed));
+        assert_eq!(a.run, b.run, "{tag}: run statistics differ");
+        assert_eq!(a.particles, b.particles, "{tag}: particles differ");
+        assert_eq!(a.summary, b.summary, "{tag}");
+        assert_eq!(
+            std::fs::read(straight_dir.join("mesh.vtu")).unwrap(),
+            std::fs::read(resumed_dir.join("mesh.vtu")).unwrap(),
+            "{tag}: mesh.vtu (ρ and Δρ) differs"
+        );
+
+        // The resumed run really starts from the checkpoint: a perturbed ρ in it changes the end.
+        if scheme == Scheme::Stabilized {
+            let mut v: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&copy).unwrap()).unwrap();
+            let r0 = v["rho"][0].as_f64().unwrap();
+            v["rho"][0] = serde_json::json!(r0 + 1e-3);
+            let dir = tmpdir(&format!("perturbed-{tag}"));
+            std::fs::create_dir_all(&dir).unwrap();
+            std::fs::write(dir.join("checkpoint.json"), v.to_string()).unwrap();
+            let p = stage1::run(&sc, &dir, &resume).unwrap();
+            assert_ne!(
+                p.run.final_energy, a.run.final_energy,
+                "the checkpoint's ρ is not used"
+            );
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+        for d in [&straight_dir, &resumed_dir] {
+            let _ = std::fs::remove_dir_all(d);
+        }
+        let _ = std::fs::remove_file(&copy);
+    }
+}
+
+/// F(t) of a scene stepped with step τ (τ divides t).
+fn energy_at(sc: &PfcScene, tau: f64, t: f64) -> f64 {
+    let mut sc = sc.clone();
+    sc.tau = tau;
+    let mut sim = Simulation::from_scene(&sc).unwrap();
+    let n = (t / tau).round() as usize;
+    assert!((n as f64 * tau - t).abs() < 1e-12 * t);
+    for _ in 0..n {
+        sim.step().unwrap();
+    }
+    sim.energy()
+}
+
+#[test]
+fn both_schemes_are_first_order_in_tau() {
+    // Observed order of the transient F(t = 4) from three step sizes, without a reference:
+    // p = log2((F(τ) − F(τ/2)) / (F(τ/2) − F(τ/4))). Both schemes are backward-Euler-like, so p ≈ 1
+    // (the chart's fit over finer τ on a larger sphere gives 1.17 and 1.07, docs/results.md).
+    let init = Init::Icosahedral {
+        frequency: 1,
+        amplitude: 0.8,
+        noise: 0.05,
+    };
+    let mut sc = scene(6.3, 0.9, init, 5);
+    for scheme in [Scheme::Stabilized, Scheme::Linearized] {
+        sc.scheme = scheme;
+        let t = 4.0;
+        let f: Vec<f64> = [0.125, 0.0625, 0.03125]
+            .iter()
+            .map(|&tau| energy_at(&sc, tau, t))
+            .collect();
+        let (d1, d2) = (f[0] - f[1], f[1] - f[2]);
+        let p = (d1 / d2).log2();
+        println!("{scheme:?}: F(t = {t}) = {f:?}, observed order in τ {p:.3}");
+        assert!(
+            d1.abs() > 1e-10 * f[2].abs(),
+            "{scheme:?}: no τ dependence seen"
+        );
+        assert!((0.8..1.3).contains(&p), "{scheme:?}: order {p}");
+    }
+}
