@@ -1,4 +1,6 @@
 # capsid: `make fig5` (stage one and Figs 5.1-5.4), `make test` (Rust tests + Python mesh checks).
+# The figures the README shows are copied into docs/ by the target that makes them (fig5, fig7,
+# chart), so every image in docs/ is one a make target regenerates.
 CARGO ?= cargo
 BIN := target/release/capsid
 VENV := .venv
@@ -6,6 +8,10 @@ PY := $(VENV)/bin/python
 FIG5_SCENES := n42 n92 n162 n252 n362 n73
 # Small stage-two scenes for the Python checks: run : stage-one test scene it starts from.
 TEST2_RUNS := ddl32:t32 conv_h06:t32 conv_h12:t32
+
+# The figures of each target that the README and docs/results.md show.
+DOCS_FIG5 := fig5_1.png fig5_2.svg fig5_3.png fig5_4.svg
+DOCS_FIG7 := fig7_1.png fig7_2.png fig7_4.png fig7_5.svg fig7_6.png
 
 # stage-two run : stage-one artifact it starts from (stages/fig7_s1_<n>.json)
 FIG7_RUNS := fig7_1:n32 fig7_2_n6:n6 fig7_2_n9:n9 fig7_2_n12:n12 fig7_4:n9 fig7_6_n9:n9 fig7_6_n12:n12 fig7_6_n32:n32 fig7_6_n93:n93
@@ -25,6 +31,7 @@ fig5: build
 	  sed -n 1,3p data/fig5_$$s.log; \
 	done
 	$(BIN) fig5 --data data/fig5
+	cp $(addprefix data/fig5/,$(DOCS_FIG5)) docs/
 
 # Stage one then stage two for the Fig 7 scenes; a run whose output is newer than its scene (and
 # artifact) is kept, so an interrupted `make fig7` continues where it stopped.
@@ -47,6 +54,7 @@ fig7: build
 	  fi; \
 	done
 	$(BIN) fig7 --data data/fig7
+	cp $(addprefix data/fig7/,$(DOCS_FIG7)) docs/
 
 # Opt-in, long (README states the cost): Fig 7.3 (342 particles, R = 34.5, 173^3 cells). The
 # 93-particle panel of Fig 7.6 is part of `make fig7`.
@@ -61,6 +69,9 @@ fig7-large: build
 chart: build
 	$(BIN) chart --out data/chart
 	$(BIN) chart --stage2 --out data/chart
+	@mkdir -p docs/chart
+	cp data/chart/*.svg docs/chart/
+	cp data/chart/README.md docs/chart.md
 
 $(VENV)/.installed: verify/requirements.txt
 	python3 -m venv $(VENV)
@@ -90,8 +101,12 @@ test-verify: build $(VENV)/.installed
 verify: $(VENV)/.installed
 	$(PY) verify/report.py data/fig5 $(wildcard data/fig7)
 
-bench: build
+# Stage one (capsid, then the fair SciPy baseline on the same meshes: the stabilised scheme's
+# constant matrix factorised once by splu), then stage two.
+bench: build $(VENV)/.installed
 	$(CARGO) bench --bench stage1
+	@echo
+	$(PY) verify/bench_stage1_scipy.py target/bench-stage1/capsid.json target/bench-stage1/r11_random target/bench-stage1/n362
 	$(CARGO) bench --bench stage2
 
 lint:

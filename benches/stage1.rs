@@ -1,14 +1,17 @@
 //! `make bench`: stage-one timings. Prints time per step of both schemes at R = 11.5 with ~2.5k
-//! vertices and for the N = 362 sphere, the time to steady state, and the ratio to the reference
-//! SciPy figure of the notes (0.14 s per step at 2562 vertices, sparse direct solve refactorised
-//! every step). Ratios are taken within this run; absolute times on shared machines are noisy.
+//! vertices and for the N = 362 sphere, and the time to steady state. The steady-state runs are
+//! kept under `target/bench-stage1/<run>/` with the stabilised time per step in
+//! `target/bench-stage1/capsid.json`, so that `verify/bench_stage1_scipy.py` (run next by
+//! `make bench`) times a SciPy step of the same scheme on the same meshes. Ratios are taken within
+//! one run; absolute times on shared machines are noisy.
 
 use capsid::pfc::Simulation;
 use capsid::scene::{PfcScene, Scheme};
 use capsid::stage1::{self, RunOptions};
 use std::time::Instant;
 
-const SCIPY_SECONDS_PER_STEP: f64 = 0.14;
+/// Where the steady-state runs and the time per step are kept for the SciPy baseline.
+const OUT: &str = "target/bench-stage1";
 
 fn scene(json: serde_json::Value) -> PfcScene {
     serde_json::from_value(json).unwrap()
@@ -35,16 +38,19 @@ fn main() {
         progress: false,
         ..RunOptions::default()
     };
-    println!("| scene | scheme | vertices | setup [s] | per step [ms] | speed-up vs SciPy 0.14 s/step (2562 vertices) |");
+    println!("| scene | scheme | vertices | setup [s] | per step [ms] | linearized / stabilized |");
     println!("|---|---|---|---|---|---|");
     let mut rows = Vec::new();
-    for (name, base, steps) in [
+    let mut per_step_json = serde_json::Map::new();
+    for (run, name, base, steps) in [
         (
+            "r11_random",
             "R = 11.5, random",
             serde_json::json!({"name": "b", "radius": 11.5, "h": 0.9, "init": {"kind": "random"}, "seed": 1}),
             200,
         ),
         (
+            "n362",
             "N = 362, icosahedral",
             serde_json::json!({"name": "b", "particles": 362, "h": 0.9, "init": {"kind": "icosahedral", "frequency": 6}}),
             50,
@@ -59,12 +65,18 @@ fn main() {
                 steps
             };
             let (nv, setup, dt) = per_step(&sc, n);
-            // The SciPy reference was measured at 2562 vertices only.
-            let ratio = if nv == 2562 {
-                format!("{:.0}x", SCIPY_SECONDS_PER_STEP / dt)
-            } else {
-                "-".into()
+            let ratio = match (scheme, rows.last()) {
+                (Scheme::Linearized, Some(&(_, Scheme::Stabilized, stab))) => {
+                    format!("{:.0}x", dt / stab)
+                }
+                _ => "-".into(),
             };
+            if scheme == Scheme::Stabilized {
+                per_step_json.insert(
+                    run.into(),
+                    serde_json::json!({"label": name, "vertices": nv, "per_step_s": dt}),
+                );
+            }
             println!(
                 "| {name} | {scheme:?} | {nv} | {setup:.3} | {:.3} | {ratio} |",
                 dt * 1e3
@@ -75,18 +87,20 @@ fn main() {
     println!();
     println!("| scene | scheme | steps | simulated time | wall to steady [s] | N | converged |");
     println!("|---|---|---|---|---|---|---|");
-    for (name, json) in [
+    for (run, name, json) in [
         (
+            "r11_random",
             "R = 11.5, random",
             serde_json::json!({"name": "b", "radius": 11.5, "h": 0.9, "init": {"kind": "random"}, "seed": 1, "t_max": 20000}),
         ),
         (
+            "n362",
             "N = 362, icosahedral",
             serde_json::json!({"name": "b", "particles": 362, "h": 0.9, "init": {"kind": "icosahedral", "frequency": 6}, "t_min": 100}),
         ),
     ] {
         let sc = scene(json);
-        let dir = std::env::temp_dir().join(format!("capsid-bench-{}", std::process::id()));
+        let dir = std::path::Path::new(OUT).join(run);
         let t0 = Instant::now();
         let art = stage1::run(&sc, &dir, &quiet).unwrap();
         println!(
@@ -98,6 +112,10 @@ fn main() {
             art.summary.n_particles,
             art.run.converged
         );
-        let _ = std::fs::remove_dir_all(dir);
     }
+    std::fs::write(
+        std::path::Path::new(OUT).join("capsid.json"),
+        serde_json::to_string_pretty(&per_step_json).unwrap(),
+    )
+    .unwrap();
 }

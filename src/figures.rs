@@ -71,6 +71,56 @@ fn up_for(view: [f64; 3]) -> [f64; 3] {
     }
 }
 
+/// The fonts resvg draws the SVG text with: the system's, with the generic `sans-serif` the
+/// figures ask for mapped to a family that is there (DejaVu Sans on Debian). Loaded once.
+fn fonts() -> std::sync::Arc<resvg::usvg::fontdb::Database> {
+    static DB: std::sync::OnceLock<std::sync::Arc<resvg::usvg::fontdb::Database>> =
+        std::sync::OnceLock::new();
+    DB.get_or_init(|| {
+        let mut db = resvg::usvg::fontdb::Database::new();
+        db.load_system_fonts();
+        let families: Vec<String> = db
+            .faces()
+            .flat_map(|f| f.families.iter().map(|(n, _)| n.clone()))
+            .collect();
+        for want in ["DejaVu Sans", "Liberation Sans", "Noto Sans", "FreeSans"] {
+            if families.iter().any(|f| f == want) {
+                db.set_sans_serif_family(want);
+                break;
+            }
+        }
+        std::sync::Arc::new(db)
+    })
+    .clone()
+}
+
+/// Rasterises an SVG of this crate's plotting to PNG at its own size, on white. Text is drawn
+/// with the system fonts; without any font the text is left out and the rest is drawn.
+pub fn svg_to_png(svg: &str) -> Result<Vec<u8>> {
+    use resvg::{tiny_skia, usvg};
+    let opt = usvg::Options {
+        fontdb: fonts(),
+        ..Default::default()
+    };
+    let tree = usvg::Tree::from_str(svg, &opt).context("parsing the SVG to rasterise it")?;
+    let size = tree.size().to_int_size();
+    let mut pixmap = tiny_skia::Pixmap::new(size.width(), size.height())
+        .with_context(|| format!("empty raster size {size:?}"))?;
+    pixmap.fill(tiny_skia::Color::WHITE);
+    resvg::render(&tree, tiny_skia::Transform::default(), &mut pixmap.as_mut());
+    pixmap.encode_png().context("encoding the PNG")
+}
+
+/// A figure with 3-D panels: `<stem>.png` for viewing (the SVG of a shaded sphere is megabytes
+/// of triangles) and `<stem>.svg` beside it.
+fn save_raster(dir: &Path, stem: &str, svg: &str, written: &mut Vec<PathBuf>) -> Result<()> {
+    save(dir, &format!("{stem}.svg"), svg, written)?;
+    let p = dir.join(format!("{stem}.png"));
+    write_atomic(&p, &svg_to_png(svg).with_context(|| format!("{stem}.png"))?)?;
+    written.push(p);
+    Ok(())
+}
+
 fn save(dir: &Path, name: &str, text: &str, written: &mut Vec<PathBuf>) -> Result<()> {
     let p = dir.join(name);
     write_atomic(&p, text.as_bytes())?;
@@ -141,9 +191,9 @@ pub fn fig5(data: &Path) -> Result<Vec<PathBuf>> {
         series_g.0.push((nn, val(s.pentamers.mean_g)));
         series_g.1.push((nn, val(s.hexamers.mean_g)));
     }
-    save(
+    save_raster(
         data,
-        "fig5_1.svg",
+        "fig5_1",
         &grid_svg(
             &panels,
             3,
@@ -246,9 +296,9 @@ pub fn fig5(data: &Path) -> Result<Vec<PathBuf>> {
         stacked: true,
         ..Default::default()
     });
-    save(
+    save_raster(
         data,
-        "fig5_3.svg",
+        "fig5_3",
         &grid_svg(
             &[sphere, hist],
             2,
@@ -448,9 +498,9 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
             &|s| s.asphericity.clone(),
             false,
         ));
-        save(
+        save_raster(
             data,
-            "fig7_1.svg",
+            "fig7_1",
             &grid_svg(
                 &panels,
                 3,
@@ -505,9 +555,9 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
         panels72.push(surface_view(r, last, Colour::KappaN, "32: final kappa_N")?);
     }
     if !panels72.is_empty() {
-        save(
+        save_raster(
             data,
-            "fig7_2.svg",
+            "fig7_2",
             &grid_svg(
                 &panels72,
                 3,
@@ -532,9 +582,9 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
         }
         let last = r.summary.surfaces.len() - 1;
         panels.push(surface_view(&r, last, Colour::Radius, "radius deviation")?);
-        save(
+        save_raster(
             data,
-            "fig7_4.svg",
+            "fig7_4",
             &grid_svg(
                 &panels,
                 2,
@@ -573,9 +623,9 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
         }
     }
     if !panels76.is_empty() {
-        save(
+        save_raster(
             data,
-            "fig7_6.svg",
+            "fig7_6",
             &grid_svg(&panels76, 2, 520.0, 480.0, "Fig 7.6: VBS final shapes"),
             &mut written,
         )?;
@@ -584,4 +634,45 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
         eprintln!("fig7: skipped {m}");
     }
     Ok(written)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::SphereMesh;
+
+    #[test]
+    fn raster_of_a_sphere_view_has_its_size_and_shows_the_sphere() {
+        let m = SphereMesh::geodesic(6, 1.0);
+        let vals: Vec<f64> = m.vertices.iter().map(|p| p[2]).collect();
+        let svg = mesh_view_svg(&MeshView {
+            vertices: &m.vertices,
+            triangles: &m.triangles,
+            values: &vals,
+            view_dir: [0.3, 0.2, 1.0],
+            title: "sphere".into(),
+            colorbar_label: "z".into(),
+            width: 400.0,
+            height: 300.0,
+            ..Default::default()
+        });
+        let png = svg_to_png(&svg).unwrap();
+        assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+        let img = resvg::tiny_skia::Pixmap::decode_png(&png).unwrap();
+        assert_eq!((img.width(), img.height()), (400, 300));
+        let px = |x: u32, y: u32| img.pixel(x, y).unwrap();
+        // White background in the corner, the shaded sphere (not white) in the middle.
+        let corner = px(1, img.height() - 2);
+        assert_eq!((corner.red(), corner.green(), corner.blue()), (255, 255, 255));
+        let coloured = img
+            .pixels()
+            .iter()
+            .filter(|p| p.red() != p.green() || p.green() != p.blue())
+            .count();
+        assert!(
+            coloured > (img.width() * img.height() / 10) as usize,
+            "only {coloured} coloured pixels"
+        );
+        assert!(svg_to_png("<svg").is_err(), "malformed SVG is an error");
+    }
 }

@@ -1,0 +1,104 @@
+"""A fair SciPy baseline for stage one's stabilised step (`make bench`).
+
+For each stage-one run directory given, reads `mesh.vtu` (the mesh capsid ran on and its final
+rho), builds the same P1 cotangent stiffness K and lumped mass m, the stabilised scheme's constant
+matrix A = M + tau (s K - 2 K M^-1 K + K M^-1 K M^-1 K), s = 1 - eps + S, factorises it once with
+`scipy.sparse.linalg.splu` (what a careful SciPy user does), and times the step capsid takes:
+
+    rhs = M rho - tau K (rho^3 - S rho);  rho* = A^-1 rhs
+    nu = -M^-1 K rho*,  mu = (1 - eps) rho* + S (rho* - rho) + rho^3 + 2 nu - M^-1 K nu
+    rho <- rho - tau M^-1 K mu
+
+It prints one Markdown row per run with capsid's time per step (from the JSON the Rust bench
+writes) beside SciPy's and the ratio. Parameters are read from the run's `defects.json`.
+
+usage: bench_stage1_scipy.py CAPSID_TIMES.json RUN_DIR [RUN_DIR ...]
+"""
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import meshio
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+
+def cotangent_stiffness(points, tris):
+    """K_ij = -(cot a_ij + cot b_ij)/2 off the diagonal, rows summing to zero; lumped m_i = sum A_T/3."""
+    n = len(points)
+    rows, cols, vals = [], [], []
+    mass = np.zeros(n)
+    p = points[tris]  # (T, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+    for k in range(3):
+        mass += np.bincount(tris[:, k], weights=area / 3.0, minlength=n)
+    for k in range(3):
+        i, j, o = tris[:, (k + 1) % 3], tris[:, (k + 2) % 3], tris[:, k]
+        u, v = points[i] - points[o], points[j] - points[o]
+        cot = np.einsum("ij,ij->i", u, v) / np.linalg.norm(np.cross(u, v), axis=1)
+        w = 0.5 * cot
+        rows += [i, j, i, j]
+        cols += [j, i, i, j]
+        vals += [-w, -w, w, w]
+    K = sp.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)
+    )
+    return K, mass
+
+
+def bench(run_dir, steps):
+    art = json.loads((run_dir / "defects.json").read_text())
+    scene = art["scene"]
+    eps, S, tau = scene["epsilon"], scene["stabilization"], scene["tau"]
+    mesh = meshio.read(run_dir / art["mesh"]["file"])
+    tris = mesh.cells_dict["triangle"]
+    K, m = cotangent_stiffness(mesh.points, tris)
+    rho = np.array(mesh.point_data["rho"], dtype=float)
+    s = 1.0 - eps + S
+    minv = sp.diags(1.0 / m)
+    t0 = time.perf_counter()
+    KMK = K @ minv @ K
+    A = sp.diags(m) + tau * (s * K - 2.0 * KMK + KMK @ minv @ K)
+    lu = spla.splu(A.tocsc())
+    setup = time.perf_counter() - t0
+
+    def step(rho):
+        rhs = m * rho - tau * (K @ (rho**3 - S * rho))
+        new = lu.solve(rhs)
+        nu = -(K @ new) / m
+        mu = (1 - eps) * new + S * (new - rho) + rho**3 + 2 * nu - (K @ nu) / m
+        return rho - tau * (K @ mu) / m
+
+    rho = step(rho)  # warm-up
+    t1 = time.perf_counter()
+    for _ in range(steps):
+        rho = step(rho)
+    per_step = (time.perf_counter() - t1) / steps
+    return len(m), setup, per_step, lu.L.nnz
+
+
+def main(argv):
+    if len(argv) < 3:
+        print(__doc__)
+        return 2
+    capsid = json.loads(Path(argv[1]).read_text())
+    print("| run | vertices | capsid per step [ms] | SciPy splu once, per step [ms] | SciPy setup [s] | nnz(L) | capsid speed-up |")
+    print("|---|---|---|---|---|---|---|")
+    for d in argv[2:]:
+        run = Path(d)
+        c = capsid[run.name]
+        n, setup, dt, nnz_l = bench(run, 50 if c["vertices"] > 10000 else 200)
+        if n != c["vertices"]:
+            raise SystemExit(f"{run}: {n} vertices in mesh.vtu, capsid timed {c['vertices']}")
+        print(
+            f"| {c['label']} | {n} | {c['per_step_s'] * 1e3:.2f} | {dt * 1e3:.2f} | {setup:.2f} | "
+            f"{nnz_l / 1e6:.1f} M | {dt / c['per_step_s']:.1f}x |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))
