@@ -3,7 +3,7 @@
 For each stage-one run directory given, reads `mesh.vtu` (the mesh capsid ran on and its final
 rho), builds the same P1 cotangent stiffness K and lumped mass m, the stabilised scheme's constant
 matrix A = M + tau (s K - 2 K M^-1 K + K M^-1 K M^-1 K), s = 1 - eps + S, factorises it once with
-`scipy.sparse.linalg.splu` (what a careful SciPy user does), and times the step capsid takes:
+`scipy.sparse.linalg.splu` in symmetric mode (what a careful SciPy user does), and times the step capsid takes:
 
     rhs = M rho - tau K (rho^3 - S rho);  rho* = A^-1 rhs
     nu = -M^-1 K rho*,  mu = (1 - eps) rho* + S (rho* - rho) + rho^3 + 2 nu - M^-1 K nu
@@ -62,7 +62,14 @@ def bench(run_dir, steps):
     t0 = time.perf_counter()
     KMK = K @ minv @ K
     A = sp.diags(m) + tau * (s * K - 2.0 * KMK + KMK @ minv @ K)
-    lu = spla.splu(A.tocsc())
+    # A is SPD: a symmetric minimum-degree ordering and no pivoting, the best of SuperLU's options
+    # here (COLAMD, splu's default, gives 1.6x the fill and 2x the solve time at 24012 vertices).
+    lu = spla.splu(
+        A.tocsc(),
+        permc_spec="MMD_AT_PLUS_A",
+        diag_pivot_thresh=0.0,
+        options=dict(SymmetricMode=True),
+    )
     setup = time.perf_counter() - t0
 
     def step(rho):
