@@ -663,7 +663,10 @@ mod tests {
         let px = |x: u32, y: u32| img.pixel(x, y).unwrap();
         // White background in the corner, the shaded sphere (not white) in the middle.
         let corner = px(1, img.height() - 2);
-        assert_eq!((corner.red(), corner.green(), corner.blue()), (255, 255, 255));
+        assert_eq!(
+            (corner.red(), corner.green(), corner.blue()),
+            (255, 255, 255)
+        );
         let coloured = img
             .pixels()
             .iter()

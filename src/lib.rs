@@ -6,7 +6,6 @@
 pub mod artifact;
 pub mod assembly;
 pub mod chart;
-pub mod chart2;
 pub mod diffuse;
 pub mod figures;
 pub mod io;
@@ -21,3 +20,6 @@ pub mod solvers;
 pub mod stage1;
 pub mod stage2;
 pub mod stiffness;
+
+/// The stage-two chart under its old name, for the CLI (`chart::stage2` is the place).
+pub use chart::stage2 as chart2;

@@ -5,7 +5,7 @@
 //! Error measures: the symmetric Hausdorff distance between final isosurfaces (over the vertices
 //! of each to the triangles of the other, parry3d point projection) and the asphericity error.
 
-use crate::chart::write_chart;
+use super::draw::write_chart;
 use crate::plot::{LinePlot, Series, Style};
 use crate::scene::PfcScene;
 use crate::stage1::{self, RunOptions};
