@@ -2,13 +2,34 @@
 //!
 //! Fig 5: reads the stage-one runs `data/fig5/n42 … n362` (icosahedral) and `data/fig5/n73`.
 
+use crate::artifact::ArtifactError;
 use crate::artifact::{DefectsArtifact, Particle};
+use crate::io::IoError;
 use crate::io::{write_atomic, TriMeshData};
 use crate::mesh::{dot, norm, normalize, sub};
 use crate::plot::*;
-use anyhow::{Context, Result};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+
+/// Why a figure could not be drawn; each names the file or figure concerned.
+#[derive(Debug, thiserror::Error)]
+pub enum FigureError {
+    #[error(transparent)]
+    Artifact(#[from] ArtifactError),
+    #[error(transparent)]
+    Io(#[from] IoError),
+    #[error("reading {path}: {err}")]
+    Read { path: PathBuf, err: std::io::Error },
+    #[error("parsing {path}: {err}")]
+    Parse {
+        path: PathBuf,
+        err: serde_json::Error,
+    },
+    #[error("rasterising {figure}: {msg}")]
+    Raster { figure: String, msg: String },
+}
+
+type Result<T, E = FigureError> = std::result::Result<T, E>;
 
 /// Pentamer and hexamer points of one plot.
 type PairSeries = (Vec<(f64, f64)>, Vec<(f64, f64)>);
@@ -18,8 +39,7 @@ pub const FIG5_ICOSAHEDRAL: [usize; 5] = [42, 92, 162, 252, 362];
 
 fn load_run(dir: &Path) -> Result<(DefectsArtifact, TriMeshData)> {
     let json = dir.join("defects.json");
-    let (art, mesh_path) =
-        DefectsArtifact::load(&json).with_context(|| format!("loading {}", json.display()))?;
+    let (art, mesh_path) = DefectsArtifact::load(&json)?;
     let mesh = art.load_mesh(&json, &mesh_path)?;
     Ok((art, mesh))
 }
@@ -98,17 +118,23 @@ fn fonts() -> std::sync::Arc<resvg::usvg::fontdb::Database> {
 /// with the system fonts; without any font the text is left out and the rest is drawn.
 pub fn svg_to_png(svg: &str) -> Result<Vec<u8>> {
     use resvg::{tiny_skia, usvg};
+    let raster = |msg: String| FigureError::Raster {
+        figure: "SVG".into(),
+        msg,
+    };
     let opt = usvg::Options {
         fontdb: fonts(),
         ..Default::default()
     };
-    let tree = usvg::Tree::from_str(svg, &opt).context("parsing the SVG to rasterise it")?;
+    let tree = usvg::Tree::from_str(svg, &opt).map_err(|e| raster(format!("parsing: {e}")))?;
     let size = tree.size().to_int_size();
     let mut pixmap = tiny_skia::Pixmap::new(size.width(), size.height())
-        .with_context(|| format!("empty raster size {size:?}"))?;
+        .ok_or_else(|| raster(format!("empty raster size {size:?}")))?;
     pixmap.fill(tiny_skia::Color::WHITE);
     resvg::render(&tree, tiny_skia::Transform::default(), &mut pixmap.as_mut());
-    pixmap.encode_png().context("encoding the PNG")
+    pixmap
+        .encode_png()
+        .map_err(|e| raster(format!("encoding the PNG: {e}")))
 }
 
 /// A figure with 3-D panels: `<stem>.png` for viewing (the SVG of a shaded sphere is megabytes
@@ -116,7 +142,14 @@ pub fn svg_to_png(svg: &str) -> Result<Vec<u8>> {
 fn save_raster(dir: &Path, stem: &str, svg: &str, written: &mut Vec<PathBuf>) -> Result<()> {
     save(dir, &format!("{stem}.svg"), svg, written)?;
     let p = dir.join(format!("{stem}.png"));
-    write_atomic(&p, &svg_to_png(svg).with_context(|| format!("{stem}.png"))?)?;
+    let png = svg_to_png(svg).map_err(|e| match e {
+        FigureError::Raster { msg, .. } => FigureError::Raster {
+            figure: format!("{stem}.png"),
+            msg,
+        },
+        e => e,
+    })?;
+    write_atomic(&p, &png)?;
     written.push(p);
     Ok(())
 }
@@ -322,13 +355,21 @@ struct MorphRun {
 fn load_morph(dir: &Path) -> Result<MorphRun> {
     let read = |name: &str| -> Result<String> {
         let p = dir.join(name);
-        std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))
+        std::fs::read_to_string(&p).map_err(|err| FigureError::Read { path: p, err })
     };
     Ok(MorphRun {
-        summary: serde_json::from_str(&read("summary.json")?)
-            .with_context(|| format!("parsing {}/summary.json", dir.display()))?,
-        series: serde_json::from_str(&read("timeseries.json")?)
-            .with_context(|| format!("parsing {}/timeseries.json", dir.display()))?,
+        summary: serde_json::from_str(&read("summary.json")?).map_err(|err| {
+            FigureError::Parse {
+                path: dir.join("summary.json"),
+                err,
+            }
+        })?,
+        series: serde_json::from_str(&read("timeseries.json")?).map_err(|err| {
+            FigureError::Parse {
+                path: dir.join("timeseries.json"),
+                err,
+            }
+        })?,
         dir: dir.to_path_buf(),
     })
 }
@@ -470,7 +511,7 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
         match load_morph(&data.join(name)) {
             Ok(r) => Some(r),
             Err(e) => {
-                missing.push(format!("{name}: {e:#}"));
+                missing.push(format!("{name}: {e}"));
                 None
             }
         }
