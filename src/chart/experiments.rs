@@ -16,7 +16,7 @@ pub(super) fn scheme_name(s: Scheme) -> &'static str {
 
 /// A scene from JSON, validated like a scene file (so a bad plan is an error, not a panic).
 pub(super) fn make_scene(v: Value) -> Result<PfcScene> {
-    let sc: PfcScene = serde_json::from_value(v).context("chart scene")?;
+    let sc: PfcScene = serde_json::from_value(v)?;
     sc.validate("chart scene")?;
     Ok(sc)
 }

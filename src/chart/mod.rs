@@ -31,13 +31,45 @@ use crate::plot::{line_plot_svg, LinePlot, Series, Style};
 use crate::scene::{PfcScene, Scheme, Validate};
 use crate::stage1::{self, RunOptions, Stage1Error, ENERGY_RISE_TOL};
 use crate::stiffness::{StiffnessError, Vbs, VBS_MAX_CONDITION};
-use anyhow::{bail, Context, Result};
 use serde::Serialize;
 use serde_json::{json, Value};
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+
+/// Why a chart run stopped; failures the charts measure (an unstable τ, a refused β) are data,
+/// not errors.
+#[derive(Debug, thiserror::Error)]
+pub enum ChartError {
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
+    #[error("creating {path}: {err}")]
+    CreateDir { path: PathBuf, err: std::io::Error },
+    #[error("chart scene: {0}")]
+    Scene(#[from] serde_json::Error),
+    #[error(transparent)]
+    SceneInvalid(#[from] crate::scene::SceneError),
+    #[error(transparent)]
+    Stage1(#[from] Stage1Error),
+    #[error(transparent)]
+    Pfc(#[from] PfcError),
+    #[error(transparent)]
+    Stage2(#[from] crate::stage2::Stage2Error),
+    #[error(transparent)]
+    Bisect(#[from] BisectError),
+    #[error("{0}")]
+    Failed(String),
+}
+
+type Result<T, E = ChartError> = std::result::Result<T, E>;
+
+/// `return Err(ChartError::Failed(format!(…)))`.
+macro_rules! bail {
+    ($($arg:tt)*) => {
+        return Err(ChartError::Failed(format!($($arg)*)))
+    };
+}
 
 mod draw;
 pub mod experiments;
@@ -353,7 +385,10 @@ pub fn chart(out: &Path, opts: &ChartOptions) -> Result<ChartReport> {
         out.display(),
         if opts.quick { " --quick" } else { "" }
     );
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    std::fs::create_dir_all(out).map_err(|err| ChartError::CreateDir {
+        path: out.to_path_buf(),
+        err,
+    })?;
     let mut ctx = Ctx {
         out,
         progress: opts.progress,

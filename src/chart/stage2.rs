@@ -6,11 +6,11 @@
 //! of each to the triangles of the other, parry3d point projection) and the asphericity error.
 
 use super::draw::write_chart;
+use super::{ChartError, Result};
 use crate::plot::{LinePlot, Series, Style};
 use crate::scene::PfcScene;
 use crate::stage1::{self, RunOptions};
 use crate::stage2::{self, MorphScene, Outcome, Stage2Options};
-use anyhow::Result;
 use parry3d_f64::math::Vector;
 use parry3d_f64::query::PointQuery;
 use parry3d_f64::shape::TriMesh;
@@ -28,7 +28,7 @@ fn to_parry(m: &crate::io::TriMeshData) -> Result<TriMesh> {
         .iter()
         .map(|t| [t[0] as u32, t[1] as u32, t[2] as u32])
         .collect();
-    TriMesh::new(v, t).map_err(|e| anyhow::anyhow!("isosurface: {e:?}"))
+    TriMesh::new(v, t).map_err(|e| ChartError::Failed(format!("isosurface: {e:?}")))
 }
 
 /// Symmetric Hausdorff distance over the vertices of each mesh to the other mesh.
@@ -61,7 +61,7 @@ fn run_one(
     let p = probe2(base, extra, from, dir)?;
     let surface = match (&p.error, p.surface) {
         (None, Some(s)) => s,
-        (None, None) => anyhow::bail!("{label}: no surface"),
+        (None, None) => bail!("{label}: no surface"),
         (Some(_), _) => Default::default(),
     };
     Ok(Run {
@@ -111,11 +111,9 @@ pub fn chart_stage2(out: &Path, quick: bool) -> Result<Vec<PathBuf>> {
         &from,
         &work.join("ref"),
     )?;
-    anyhow::ensure!(
-        reference.error.is_none(),
-        "reference run failed: {:?}",
-        reference.error
-    );
+    if reference.error.is_some() {
+        bail!("reference run failed: {:?}", reference.error);
+    }
     let mut rows = Vec::new();
     let mut pts_h = Vec::new();
     let mut pts_a = Vec::new();
@@ -286,7 +284,7 @@ fn probe2(base: &MorphScene, extra: serde_json::Value, from: &Path, dir: &Path) 
                 cells: s.grid_cells.iter().product(),
             }
         }
-        Ok(Outcome::Stopped { .. }) => anyhow::bail!("unexpected stop"),
+        Ok(Outcome::Stopped { .. }) => bail!("unexpected stop"),
         Err(e) => Probe2 {
             ok: false,
             error: Some(e.to_string()),
