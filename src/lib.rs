@@ -20,6 +20,3 @@ pub mod solvers;
 pub mod stage1;
 pub mod stage2;
 pub mod stiffness;
-
-/// The stage-two chart under its old name, for the CLI (`chart::stage2` is the place).
-pub use chart::stage2 as chart2;

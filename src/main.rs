@@ -197,7 +197,7 @@ fn run() -> Result<()> {
             quick,
             stage2: true,
         } => {
-            for f in capsid::chart2::chart_stage2(&out, quick)? {
+            for f in capsid::chart::stage2::chart_stage2(&out, quick)? {
                 println!("wrote {}", f.display());
             }
         }

@@ -258,7 +258,7 @@ mod tests {
     fn euclidean_rule_saturates_on_small_spheres() {
         let (v, _) = icosahedron();
         let small: Vec<[f64; 3]> = v.iter().map(|p| scale(*p, 4.0)).collect();
-        let c = coordination_euclid(&small, 1.5 * crate::pfc::lattice_spacing());
+        let c = coordination_euclid(&small, 1.5 * crate::potential::LATTICE_SPACING);
         assert!(c.iter().all(|&n| n == 11), "{c:?}");
     }
 

@@ -288,6 +288,8 @@ impl Validate for MorphScene {
 
 #[derive(Debug, thiserror::Error)]
 pub enum Stage2Error {
+    #[error("artifact: {0}")]
+    Params(#[from] crate::potential::ParamsError),
     #[error(transparent)]
     Artifact(#[from] crate::artifact::ArtifactError),
     #[error("field `box_half_width`/`box_scale`: the box half-width {half} leaves a margin {margin:.3} around R = {radius}, less than the interface layer ({layer:.3}); enlarge the box")]
@@ -408,7 +410,7 @@ pub fn particles_3d(m: &Morph) -> Result<Vec<Particle3>, MorphError> {
                 }
                 let r = s.rho[c];
                 let lk = div[c] / band[c];
-                let f = 0.5 * (1.0 - m.p.epsilon) * r * r + 0.25 * r.powi(4);
+                let f = crate::potential::f_pot(r, m.p.epsilon);
                 found.push((
                     Particle3 {
                         position: x,
@@ -424,7 +426,7 @@ pub fn particles_3d(m: &Morph) -> Result<Vec<Particle3>, MorphError> {
     // thick, so a particle can show two maxima); keep the higher ρ̃. Without this, VBS sees two
     // nearly coincident interpolation points and its weights explode.
     found.sort_by(|a, b| b.1.total_cmp(&a.1));
-    let min_sep = 0.5 * crate::pfc::lattice_spacing();
+    let min_sep = 0.5 * crate::potential::LATTICE_SPACING;
     let mut kept: Vec<(Particle3, f64)> = Vec::new();
     for f in found {
         if kept
@@ -781,11 +783,8 @@ pub fn run(
             limit: MAX_CELLS,
         });
     }
-    let epsilon = art
-        .scene
-        .get("epsilon")
-        .and_then(|v| v.as_f64())
-        .unwrap_or(0.4);
+    let crate::potential::PfcParams { epsilon, rho_mean } =
+        crate::potential::PfcParams::from_scene(&art.scene)?;
     if scene.couple_density && scene.stabilization < epsilon {
         return Err(Stage2Error::Stabilization {
             epsilon,
@@ -821,11 +820,6 @@ pub fn run(
         printed_signs: false,
     };
     let ckpt_path = out_dir.join("checkpoint.json");
-    let rho_mean = art
-        .scene
-        .get("rho_mean")
-        .and_then(|v| v.as_f64())
-        .unwrap_or(-0.3);
     let ext = DensityExtension::new(&mesh, 1.0)?.with_fill(rho_mean)?;
     let n = grid.len();
     let mut m = Morph::new(

@@ -26,10 +26,6 @@ use std::collections::HashMap;
 /// δκ_N of the paper (§5.1): the floor added to κ_N so that the problem does not degenerate.
 pub const DEFAULT_DELTA: f64 = 1e-4;
 
-/// The lattice spacing, defined once in [`crate::potential`]; this name stays for the callers
-/// that still import it from here.
-pub use crate::potential::LATTICE_SPACING as PFC_LATTICE_SPACING;
-
 /// Largest accepted 2-norm condition number of the VBS interpolation matrix. Above it the weights
 /// carry fewer than ~4 significant digits (relative error ≲ cond · 2⁻⁵²) and g̃ oscillates
 /// wildly between the particles, which would make κ_N meaningless.
@@ -455,7 +451,7 @@ mod tests {
     #[test]
     fn lattice_spacing_is_4pi_over_sqrt3() {
         assert!(close(
-            PFC_LATTICE_SPACING,
+            crate::potential::LATTICE_SPACING,
             4.0 * std::f64::consts::PI / 3f64.sqrt(),
             1e-15
         ));
@@ -489,7 +485,13 @@ mod tests {
         let defects: Vec<[f64; 3]> = (0..300)
             .map(|_| [0; 3].map(|_| rng.range(-20.0, 20.0)))
             .collect();
-        let ddl = Ddl::new(defects.clone(), 3.0, PFC_LATTICE_SPACING, DEFAULT_DELTA).unwrap();
+        let ddl = Ddl::new(
+            defects.clone(),
+            3.0,
+            crate::potential::LATTICE_SPACING,
+            DEFAULT_DELTA,
+        )
+        .unwrap();
         let xs: Vec<[f64; 3]> = (0..2000)
             .map(|_| [0; 3].map(|_| rng.range(-25.0, 25.0)))
             .collect();
@@ -499,7 +501,7 @@ mod tests {
                 .iter()
                 .map(|&p| dist2(*x, p).sqrt())
                 .fold(f64::INFINITY, f64::min)
-                .min(PFC_LATTICE_SPACING);
+                .min(crate::potential::LATTICE_SPACING);
             assert!(close(*k, 3.0 * d + DEFAULT_DELTA, 1e-14), "{k} vs {d}");
         }
     }

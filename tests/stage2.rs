@@ -11,10 +11,11 @@ use capsid::diffuse::grid::Grid;
 use capsid::diffuse::init::DensityExtension;
 use capsid::diffuse::isosurface::extract_isosurface;
 use capsid::mesh::icosahedron;
+use capsid::potential::LATTICE_SPACING as PFC_LATTICE_SPACING;
 use capsid::scene::{self, Init, PfcScene};
 use capsid::stage1::{self, RunOptions};
 use capsid::stage2::{self, MorphScene, MorphSummary, Outcome, Stage2Error, Stage2Options};
-use capsid::stiffness::{Ddl, DEFAULT_DELTA, PFC_LATTICE_SPACING};
+use capsid::stiffness::{Ddl, DEFAULT_DELTA};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -1233,7 +1234,7 @@ fn iso_hausdorff(a: &Morph, b: &Morph) -> f64 {
             point_data: vec![],
         }
     };
-    capsid::chart2::hausdorff(&mesh(a), &mesh(b)).unwrap()
+    capsid::chart::stage2::hausdorff(&mesh(a), &mesh(b)).unwrap()
 }
 
 /// The band solve is the whole-grid solve up to the band tolerance: on the artifact's scene with
@@ -1279,7 +1280,10 @@ fn band_phi_solver_matches_the_full_grid() {
         rel(ef.helfrich, eb.helfrich),
         rel(ef.pfc, eb.pfc)
     );
-    assert!(dphi < capsid::diffuse::evolution::DEFAULT_PHI_BAND_TOL, "{dphi}");
+    assert!(
+        dphi < capsid::diffuse::evolution::DEFAULT_PHI_BAND_TOL,
+        "{dphi}"
+    );
     assert!(hd <= 0.01 * 0.6, "{hd}");
     assert!(rel(af, ab) < 1e-6, "{af} {ab}");
     for (a, b) in [
@@ -1317,11 +1321,20 @@ fn band_phi_iterations_stay_bounded_in_h_tau_and_m_n() {
     let mut band = Vec::new();
     for &(what, h, tau, m_n) in &cases {
         let b = mean_its(h, tau, m_n, PhiSolver::Band);
-        let f = if h < 0.5 { f64::NAN } else { mean_its(h, tau, m_n, PhiSolver::Full) };
+        let f = if h < 0.5 {
+            f64::NAN
+        } else {
+            mean_its(h, tau, m_n, PhiSolver::Full)
+        };
         println!("{what}: band {b:.1}, full {f:.1} iterations per step");
         band.push(b);
     }
     for (i, &(what, ..)) in cases.iter().enumerate().skip(1) {
-        assert!(band[i] <= 2.0 * band[0], "{what}: {} vs base {}", band[i], band[0]);
+        assert!(
+            band[i] <= 2.0 * band[0],
+            "{what}: {} vs base {}",
+            band[i],
+            band[0]
+        );
     }
 }

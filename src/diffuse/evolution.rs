@@ -24,15 +24,15 @@
 //! Then A_κ = (√2/6)·area for a sharp layer; A₀ = A_κ(φ(0)) absorbs the factor in P_A.
 
 use super::band::Band;
-use super::phi_band::{CoarseSpace as PhiCoarse, PhiBand};
 use super::grid::{Grid, GridError};
+use super::phi_band::{CoarseSpace as PhiCoarse, FourthOrder, PhiBand};
 use super::spectral::NeumannSpectral;
 use crate::solvers::krylov::{
     fgmres, gmres, FnOperator, FnPrecond, KrylovError, KrylovInfo, KrylovParams, LinearOperator,
     Preconditioner,
 };
-use std::cell::Cell;
 use rayon::prelude::*;
+use std::cell::Cell;
 
 /// G(r) = r²(1 − r)².
 pub fn g_dw(r: f64) -> f64 {
@@ -328,10 +328,6 @@ pub struct Morph {
     pub last_profile_margin: f64,
 }
 
-fn pfc_f(r: f64, eps: f64) -> f64 {
-    0.5 * (1.0 - eps) * r * r + 0.25 * r.powi(4)
-}
-
 impl Morph {
     /// A₀ and V₀ are taken from the initial φ (paper §7).
     pub fn new(
@@ -454,7 +450,9 @@ impl Morph {
             &(0..band.len())
                 .map(|l| {
                     let c = band.cells[l];
-                    (pfc_f(rho_b[l], self.p.epsilon) - g2[c] + 0.5 * lk[l] * lk[l]) * band.e[l]
+                    (crate::potential::f_pot(rho_b[l], self.p.epsilon) - g2[c]
+                        + 0.5 * lk[l] * lk[l])
+                        * band.e[l]
                 })
                 .collect::<Vec<f64>>(),
         );
@@ -709,10 +707,19 @@ impl Morph {
                     }
                 };
                 let q_inv_diag: Vec<f64> = q_diag.iter().map(|d| 1.0 / d).collect();
-                let near_null: Vec<f64> =
-                    band.gather_core(&phi_m).iter().map(|f| f * (1.0 - f)).collect();
-                let coarse =
-                    PhiCoarse::new(&band, grid, PHI_COARSE_BLOCK, &near_null, &q_mass, sk * inv_h2);
+                let near_null: Vec<f64> = band
+                    .gather_core(&phi_m)
+                    .iter()
+                    .map(|f| f * (1.0 - f))
+                    .collect();
+                let coarse = PhiCoarse::new(
+                    &band,
+                    grid,
+                    PHI_COARSE_BLOCK,
+                    &near_null,
+                    &q_mass,
+                    sk * inv_h2,
+                );
                 let q_jacobi = |r: &[f64], z: &mut [f64]| match &coarse {
                     Some(cs) => cs.cycle(&q_apply, &q_inv_diag, PHI_SMOOTHER_WEIGHT, r, z),
                     None => {
@@ -748,10 +755,12 @@ impl Morph {
                     grid,
                     PHI_COARSE_BLOCK,
                     &near_null,
-                    c0,
-                    k,
-                    &ddg_e,
-                    &kn_e,
+                    FourthOrder {
+                        c0,
+                        kappa: k,
+                        ddg: &ddg_e,
+                        kn: &kn_e,
+                    },
                 );
                 let pre_band = FnPrecond(|r: &[f64], z: &mut [f64]| {
                     z.iter_mut().for_each(|v| *v = 0.0);

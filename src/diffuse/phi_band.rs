@@ -186,6 +186,16 @@ impl PhiBand {
     }
 }
 
+/// The coefficients of the band operator c₀ + κ⁻¹ L K L, L = −κΔ + κ⁻¹ diag(G''), on the listed
+/// cells (core then ghost).
+#[derive(Clone, Copy)]
+pub struct FourthOrder<'a> {
+    pub c0: f64,
+    pub kappa: f64,
+    pub ddg: &'a [f64],
+    pub kn: &'a [f64],
+}
+
 /// A coarse space for second-order operators on the band's core whose slow modes are a known
 /// profile times a function that varies slowly along the interface (aggregation with a given
 /// near-null vector, as in smoothed-aggregation multigrid): the core is cut into blocks of
@@ -210,7 +220,12 @@ impl CoarseSpace {
     /// 10⁻³ max n are left out. `None` when the coarse matrix is not positive definite.
     /// The blocks of the core (`block`³ grid cells) on which n reaches 10⁻³ max |n|: the
     /// coarse index of each core cell (`u32::MAX` outside them) and their number.
-    fn aggregates(band: &PhiBand, grid: &Grid, block: usize, near_null: &[f64]) -> (Vec<u32>, usize) {
+    fn aggregates(
+        band: &PhiBand,
+        grid: &Grid,
+        block: usize,
+        near_null: &[f64],
+    ) -> (Vec<u32>, usize) {
         let nc = band.n_core;
         let nmax = near_null.iter().fold(0.0f64, |a, v| a.max(v.abs()));
         let bn = grid.n.map(|m| m.div_ceil(block));
@@ -232,7 +247,10 @@ impl CoarseSpace {
                 n_coarse += 1;
             }
         }
-        ((0..nc).map(|l| index[block_of(band.cells[l])]).collect(), n_coarse)
+        (
+            (0..nc).map(|l| index[block_of(band.cells[l])]).collect(),
+            n_coarse,
+        )
     }
 
     fn from_rows(
@@ -300,8 +318,7 @@ impl CoarseSpace {
                 if q == l || q >= nc || agg[q] == u32::MAX {
                     continue;
                 }
-                *rows[a as usize].entry(agg[q] as usize).or_insert(0.0) -=
-                    nl * diff * near_null[q];
+                *rows[a as usize].entry(agg[q] as usize).or_insert(0.0) -= nl * diff * near_null[q];
             }
         }
         Self::from_rows(agg, near_null, rows)
@@ -316,11 +333,9 @@ impl CoarseSpace {
         grid: &Grid,
         block: usize,
         near_null: &[f64],
-        c0: f64,
-        kappa: f64,
-        ddg: &[f64],
-        kn: &[f64],
+        op: FourthOrder<'_>,
     ) -> Option<Self> {
+        let FourthOrder { c0, kappa, ddg, kn } = op;
         let (nc, ne) = (band.n_core, band.len());
         assert_eq!(near_null.len(), nc);
         assert_eq!(ddg.len(), ne);
@@ -352,7 +367,10 @@ impl CoarseSpace {
                 }
             }
             if i < nc && agg[i] != u32::MAX {
-                add(agg[i], diff * faces * near_null[i] + ddg[i] * near_null[i] / kappa);
+                add(
+                    agg[i],
+                    diff * faces * near_null[i] + ddg[i] * near_null[i] / kappa,
+                );
                 // c₀ PᵀP: diagonal, Σ n² over the block.
                 *rows[agg[i] as usize].entry(agg[i] as usize).or_insert(0.0) +=
                     c0 * near_null[i] * near_null[i];
@@ -471,13 +489,15 @@ mod tests {
         let tol = 1e-4;
         let b0 = PhiBand::new(&g, &phi, tol, 0);
         let b2 = PhiBand::new(&g, &phi, tol, 2);
-        let core0: std::collections::HashSet<usize> = b0.cells[..b0.n_core].iter().copied().collect();
+        let core0: std::collections::HashSet<usize> =
+            b0.cells[..b0.n_core].iter().copied().collect();
         for (c, f) in phi.iter().enumerate() {
             assert_eq!(core0.contains(&c), *f > tol && *f < 1.0 - tol);
         }
         assert!(b2.n_core > b0.n_core);
         // Every cell of the pad-0 core is in the pad-2 core.
-        let core2: std::collections::HashSet<usize> = b2.cells[..b2.n_core].iter().copied().collect();
+        let core2: std::collections::HashSet<usize> =
+            b2.cells[..b2.n_core].iter().copied().collect();
         assert!(core0.is_subset(&core2));
         // Cells are sorted within core and within ghost ring.
         assert!(b2.cells[..b2.n_core].windows(2).all(|w| w[0] < w[1]));

@@ -1207,7 +1207,10 @@ mod tests {
             .fold(0.0, |acc, p| acc + p);
         assert_eq!(dot(&b, &b).to_bits(), serial.to_bits());
         // ... and it is run on the rayon pool: the same value inside a one-thread pool.
-        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
         assert_eq!(one.install(|| dot(&b, &b)).to_bits(), serial.to_bits());
     }
 
