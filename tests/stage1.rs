@@ -257,7 +257,7 @@ fn stopped_and_resumed_run_equals_the_straight_run() {
             while !run.is_finished() {
                 if let Ok(text) = std::fs::read_to_string(&ckpt) {
                     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
-                    seen.insert(v["steps"].as_u64().unwrap() as usize, text);
+                    seen.insert(v["content"]["steps"].as_u64().unwrap() as usize, text);
                 }
                 std::thread::sleep(std::time::Duration::from_micros(200));
             }
@@ -305,11 +305,18 @@ fn stopped_and_resumed_run_equals_the_straight_run() {
         if scheme == Scheme::Stabilized {
             let mut v: serde_json::Value =
                 serde_json::from_str(&std::fs::read_to_string(&copy).unwrap()).unwrap();
-            let r0 = v["rho"][0].as_f64().unwrap();
-            v["rho"][0] = serde_json::json!(r0 + 1e-3);
+            let r0 = v["content"]["rho"][0].as_f64().unwrap();
+            v["content"]["rho"][0] = serde_json::json!(r0 + 1e-3);
             let dir = tmpdir(&format!("perturbed-{tag}"));
             std::fs::create_dir_all(&dir).unwrap();
-            std::fs::write(dir.join("checkpoint.json"), v.to_string()).unwrap();
+            // Written as a valid checkpoint (schema, version, checksum of the new content).
+            capsid::io::write_checked_json(
+                &dir.join("checkpoint.json"),
+                stage1::CHECKPOINT_SCHEMA,
+                stage1::CHECKPOINT_VERSION,
+                &v["content"],
+            )
+            .unwrap();
             let p = stage1::run(&sc, &dir, &resume).unwrap();
             assert_ne!(
                 p.run.final_energy, a.run.final_energy,

@@ -131,6 +131,8 @@ pub const DEFAULT_PHI_BAND_TOL: f64 = 1e-6;
 /// tried (docs/performance.md).
 const PHI_INNER_TOL: f64 = 1e-2;
 const PHI_INNER_MAX: usize = 2;
+/// FGMRES iterations after which the band solve gives way to the whole-grid solve of that step.
+const PHI_BAND_MAX_ITERS: usize = 300;
 /// Coarse blocks of the inner two-level cycle (grid cells per side) and its Jacobi weight.
 const PHI_COARSE_BLOCK: usize = 4;
 const PHI_SMOOTHER_WEIGHT: f64 = 0.7;
@@ -644,10 +646,13 @@ impl Morph {
             profile_margin: margin,
             ..Default::default()
         };
+        let solve_full = |phi: &mut Vec<f64>| -> Result<KrylovInfo, KrylovError> {
+            phi.copy_from_slice(&phi_m);
+            gmres(&op, &pre, &rhs, phi, &params)
+        };
         match p.phi_solver {
             PhiSolver::Full => {
-                let info: KrylovInfo =
-                    gmres(&op, &pre, &rhs, &mut phi, &params).map_err(solver_err)?;
+                let info = solve_full(&mut phi).map_err(solver_err)?;
                 stats.phi_iterations = info.iterations;
                 stats.phi_cells = n;
             }
@@ -783,15 +788,31 @@ impl Morph {
                 let band_params = KrylovParams {
                     rel_tol: 0.0,
                     abs_tol: p.solver_tol * rhs_core,
+                    max_iters: params.max_iters.min(PHI_BAND_MAX_ITERS),
                     ..params
                 };
                 let mut delta = vec![0.0; nc];
-                let info = fgmres(&op_band, &pre_band, &res, &mut delta, &band_params)
-                    .map_err(solver_err)?;
-                band.add_core(&delta, &mut phi);
-                stats.phi_iterations = info.iterations;
+                match fgmres(&op_band, &pre_band, &res, &mut delta, &band_params) {
+                    Ok(info) => {
+                        band.add_core(&delta, &mut phi);
+                        stats.phi_iterations = info.iterations;
+                        stats.phi_cells = nc;
+                    }
+                    // Q can be indefinite (large τ, small R: √(c₀κ/κ_N) below the lowest
+                    // eigenvalue of L), then the band preconditioner fails: this step is
+                    // solved on the whole grid instead (`phi_cells` = all cells says so).
+                    Err(e) => {
+                        let tried = match e {
+                            KrylovError::NoConvergence { iterations, .. }
+                            | KrylovError::Breakdown { iterations, .. } => iterations,
+                            _ => 0,
+                        };
+                        let info = solve_full(&mut phi).map_err(solver_err)?;
+                        stats.phi_iterations = tried + info.iterations;
+                        stats.phi_cells = n;
+                    }
+                }
                 stats.phi_inner_iterations = inner.get();
-                stats.phi_cells = nc;
             }
         }
         if phi.iter().any(|v| !v.is_finite()) {
