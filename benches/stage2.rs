@@ -1,10 +1,12 @@
 //! `make bench` (stage two): the Fig 7.1 scene (32 particles, R = 11.5, h = 0.6, τ = 0.001) for
 //! 50 steps: seconds per step, GMRES and CG iterations per step, peak memory, and the projected
-//! time of the full T = 1 run; both φ preconditioners. Then the Fig 7.4 scene (VBS, 9 particles,
-//! τ = 0.1) for 20 steps with both density preconditioners. Absolute times are noisy on shared
-//! machines; compare the rows of one run.
+//! time of the full T = 1 run; the whole-grid φ solve with both DCT preconditioners and the band
+//! solve. Then the 93-particle Fig 7.6 scene (VBS, M_N = 300, τ = 0.1, 78³ cells) for 5 steps,
+//! whole grid against band, and the Fig 7.4 scene (VBS, 9 particles, τ = 0.1) for 20 steps with
+//! both density preconditioners. Absolute times are noisy on shared machines; compare the rows of
+//! one run.
 
-use capsid::diffuse::evolution::{DensityPreconditioner, PhiPreconditioner};
+use capsid::diffuse::evolution::{DensityPreconditioner, PhiPreconditioner, PhiSolver};
 use capsid::scene::{self, PfcScene};
 use capsid::stage1::{self, RunOptions};
 use capsid::stage2::{self, MorphScene, Outcome, Stage2Options};
@@ -41,18 +43,27 @@ fn main() {
         progress: false,
         ..Default::default()
     };
-    println!("| scene | φ preconditioner | cells | steps | s/step | GMRES it/step | CG it/step | peak memory [MiB] | projected T = 1 [min] |");
+    println!("| scene | φ solve | cells | steps | s/step | GMRES it/step | CG it/step | peak memory [MiB] | projected T = 1 [min] |");
     println!("|---|---|---|---|---|---|---|---|---|");
-    // Both preconditioners in one run, so their ratio is measured under the same load.
-    for pc in [PhiPreconditioner::Mean, PhiPreconditioner::Scaled] {
+    // All φ solves in one run, so their ratios are measured under the same load.
+    for (solver, pc) in [
+        (PhiSolver::Full, PhiPreconditioner::Mean),
+        (PhiSolver::Full, PhiPreconditioner::Scaled),
+        (PhiSolver::Band, PhiPreconditioner::Scaled),
+    ] {
+        sc.phi_solver = solver;
         sc.phi_preconditioner = pc;
+        let label = match solver {
+            PhiSolver::Full => format!("full, DCT {pc:?}"),
+            PhiSolver::Band => "band, FGMRES two-level".to_string(),
+        };
         let t0 = std::time::Instant::now();
         let out = stage2::run(&sc, &tmp.join("s1/defects.json"), &tmp.join("s2"), &opts)
             .expect("stage two");
         let wall = t0.elapsed().as_secs_f64();
         if let Outcome::Finished(s) = out {
             println!(
-                "| fig7_1 (first {steps} steps) | {pc:?} | {} | {} | {:.3} | {:.1} | {:.1} | {:.0} | {:.1} |",
+                "| fig7_1 (first {steps} steps) | {label} | {} | {} | {:.3} | {:.1} | {:.1} | {:.0} | {:.1} |",
                 s.grid_cells.iter().product::<usize>(),
                 s.steps,
                 s.seconds_per_step,
@@ -64,6 +75,7 @@ fn main() {
             println!("(wall {wall:.1} s including set-up)");
         }
     }
+    n93(&tmp, &opts);
     density_preconditioners(&tmp, &opts);
     let _ = std::fs::remove_dir_all(tmp);
 }
@@ -103,6 +115,41 @@ fn density_preconditioners(tmp: &Path, opts: &Stage2Options) {
                 s.seconds_per_step,
                 s.mean_phi_iterations,
                 s.mean_rho_iterations,
+            );
+        }
+    }
+}
+
+/// The 93-particle panel of Fig 7.6 (78³ cells), 5 steps, whole-grid against band φ solve.
+fn n93(tmp: &Path, opts: &Stage2Options) {
+    let steps = 5;
+    let mut sc = prepare(
+        "stages/fig7_s1_n93.json",
+        &tmp.join("s1_n93"),
+        "stages/fig7_6_n93.json",
+        steps,
+    );
+    println!();
+    println!("| scene | φ solve | cells | steps | s/step | GMRES it/step | CG it/step | peak memory [MiB] |");
+    println!("|---|---|---|---|---|---|---|---|");
+    for solver in [PhiSolver::Full, PhiSolver::Band] {
+        sc.phi_solver = solver;
+        let out = stage2::run(
+            &sc,
+            &tmp.join("s1_n93/defects.json"),
+            &tmp.join("s2_n93"),
+            opts,
+        )
+        .expect("stage two");
+        if let Outcome::Finished(s) = out {
+            println!(
+                "| fig7_6_n93 (first {steps} steps) | {solver:?} | {} | {} | {:.3} | {:.1} | {:.1} | {:.0} |",
+                s.grid_cells.iter().product::<usize>(),
+                s.steps,
+                s.seconds_per_step,
+                s.mean_phi_iterations,
+                s.mean_rho_iterations,
+                s.peak_memory_mb,
             );
         }
     }
