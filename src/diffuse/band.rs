@@ -43,21 +43,11 @@ impl Band {
         for (l, &c) in cells.iter().enumerate() {
             local[c] = l as u32;
         }
-        let [nx, ny, nz] = grid.n;
-        let (sx, sy) = (nx, nx * ny);
         let (nbr, coef): (Vec<[u32; 6]>, Vec<[f64; 6]>) = cells
             .par_iter()
             .enumerate()
             .map(|(l, &p)| {
-                let [i, j, k] = grid.ijk(p);
-                let candidates = [
-                    (i > 0).then(|| p - 1),
-                    (i + 1 < nx).then(|| p + 1),
-                    (j > 0).then(|| p - sx),
-                    (j + 1 < ny).then(|| p + sx),
-                    (k > 0).then(|| p - sy),
-                    (k + 1 < nz).then(|| p + sy),
-                ];
+                let candidates = grid.face_neighbours(p);
                 let mut nb = [l as u32; 6];
                 let mut cf = [0.0; 6];
                 for (f, q) in candidates.iter().enumerate() {

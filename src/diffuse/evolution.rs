@@ -146,8 +146,10 @@ const PHI_SMOOTHER_WEIGHT: f64 = 0.7;
 /// P = QKQ, Q = κ^{-½}L + √c₀ K^{-½}, L = −κΔ + κ⁻¹G''(φ_m), K = diag(κ_N): the operator is
 /// A = c₀ + κ⁻¹LKL (+ σ⁺L and the rank-one penalties), and P − A = √(c₀/κ)(LK^½ + K^½L), so
 /// for constant κ_N the eigenvalues of P⁻¹A lie in [½, 1] whatever τ, κ_N and h. Unlike the
-/// DCT preconditioner, P sees the layer (G'' ≠ 2), where the slow shape modes live. Q is a
-/// second-order operator, applied inversely by Jacobi-preconditioned CG on the band.
+/// DCT preconditioner, P sees the layer (G'' ≠ 2). The slow shape modes φ_m'·f are taken out
+/// first by a coarse correction with the Galerkin matrix PᵀAP ([`PhiCoarse::fourth_order`]);
+/// Q⁻¹ is applied by [`PHI_INNER_MAX`] CG iterations preconditioned by a two-level cycle for Q.
+/// A step whose FGMRES fails is solved on the whole grid.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum PhiSolver {
@@ -725,7 +727,8 @@ impl Morph {
                     &q_mass,
                     sk * inv_h2,
                 );
-                let q_jacobi = |r: &[f64], z: &mut [f64]| match &coarse {
+                // CG preconditioner for Q: the two-level cycle, Jacobi where no coarse space exists.
+                let q_precond = |r: &[f64], z: &mut [f64]| match &coarse {
                     Some(cs) => cs.cycle(&q_apply, &q_inv_diag, PHI_SMOOTHER_WEIGHT, r, z),
                     None => {
                         for l in 0..nc {
@@ -738,19 +741,15 @@ impl Morph {
                 // breakdown (FGMRES takes any preconditioner; only the true residual decides).
                 let q_solve = |r: &[f64], z: &mut [f64]| {
                     z.iter_mut().for_each(|v| *v = 0.0);
-                    let its = match conjugate_gradient(
+                    let its = conjugate_gradient(
                         &q_apply,
-                        &q_jacobi,
+                        &q_precond,
                         r,
                         z,
                         PHI_INNER_TOL,
                         PHI_INNER_MAX,
-                    ) {
-                        Ok(i) => i,
-                        Err(KrylovError::NoConvergence { iterations, .. }) => iterations,
-                        Err(KrylovError::Breakdown { iterations, .. }) => iterations,
-                        Err(_) => 0,
-                    };
+                    )
+                    .unwrap_or_else(|e| e.iterations());
                     inner.set(inner.get() + its);
                 };
                 // Two levels for A: the shape modes exactly in the coarse space (PᵀAP factorised),
@@ -802,13 +801,8 @@ impl Morph {
                     // eigenvalue of L), then the band preconditioner fails: this step is
                     // solved on the whole grid instead (`phi_cells` = all cells says so).
                     Err(e) => {
-                        let tried = match e {
-                            KrylovError::NoConvergence { iterations, .. }
-                            | KrylovError::Breakdown { iterations, .. } => iterations,
-                            _ => 0,
-                        };
                         let info = solve_full(&mut phi).map_err(solver_err)?;
-                        stats.phi_iterations = tried + info.iterations;
+                        stats.phi_iterations = e.iterations() + info.iterations;
                         stats.phi_cells = n;
                     }
                 }

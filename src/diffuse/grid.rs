@@ -215,6 +215,22 @@ impl Grid {
         [i, r % self.n[1], r / self.n[1]]
     }
 
+    /// The face neighbours of cell `p` in the face order of [`div_a_grad_with`](Self::div_a_grad_with)
+    /// (−x, +x, −y, +y, −z, +z), `None` at a box wall.
+    pub fn face_neighbours(&self, p: usize) -> [Option<usize>; 6] {
+        let [i, j, k] = self.ijk(p);
+        let [nx, ny, nz] = self.n;
+        let (sx, sy) = (nx, nx * ny);
+        [
+            (i > 0).then(|| p - 1),
+            (i + 1 < nx).then(|| p + 1),
+            (j > 0).then(|| p - sx),
+            (j + 1 < ny).then(|| p + sx),
+            (k > 0).then(|| p - sy),
+            (k + 1 < nz).then(|| p + sy),
+        ]
+    }
+
     /// Centre of cell `(i, j, k)`.
     #[inline]
     pub fn centre(&self, i: usize, j: usize, k: usize) -> [f64; 3] {

@@ -42,19 +42,7 @@ impl PhiBand {
     pub fn new(grid: &Grid, phi: &[f64], tol: f64, pad: usize) -> Self {
         assert_eq!(phi.len(), grid.len(), "phi band: φ has the grid's length");
         let n = grid.len();
-        let [nx, ny, nz] = grid.n;
-        let (sx, sy) = (nx, nx * ny);
-        let neighbours = |p: usize| -> [Option<usize>; 6] {
-            let [i, j, k] = grid.ijk(p);
-            [
-                (i > 0).then(|| p - 1),
-                (i + 1 < nx).then(|| p + 1),
-                (j > 0).then(|| p - sx),
-                (j + 1 < ny).then(|| p + sx),
-                (k > 0).then(|| p - sy),
-                (k + 1 < nz).then(|| p + sy),
-            ]
-        };
+        let neighbours = |p: usize| grid.face_neighbours(p);
         // 0: outside, 1: core, 2: ghost.
         let mut mark: Vec<u8> = phi
             .par_iter()

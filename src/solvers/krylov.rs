@@ -233,6 +233,17 @@ impl fmt::Display for KrylovError {
 
 impl std::error::Error for KrylovError {}
 
+impl KrylovError {
+    /// Iterations done before a stall or a breakdown (0 for the other failures).
+    pub fn iterations(&self) -> usize {
+        match self {
+            KrylovError::NoConvergence { iterations, .. }
+            | KrylovError::Breakdown { iterations, .. } => *iterations,
+            _ => 0,
+        }
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // Vector kernels. Reductions use fixed chunks so the result does not depend on the thread count.
 
