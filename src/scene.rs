@@ -268,6 +268,17 @@ impl Validate for PfcScene {
         positive(file, "tau", self.tau)?;
         positive(file, "t_max", self.t_max)?;
         positive(file, "tolerance", self.tolerance)?;
+        // The run ends at the step nearest t_max; a τ above t_max could not end there.
+        if self.tau > self.t_max {
+            return Err(SceneError::field(
+                file,
+                "tau",
+                format!(
+                    "must be ≤ t_max = {} (got {}): the run stops at the step nearest t_max",
+                    self.t_max, self.tau
+                ),
+            ));
+        }
         if self.check_interval == 0 {
             return Err(SceneError::field(file, "check_interval", "must be ≥ 1"));
         }

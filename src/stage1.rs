@@ -13,8 +13,8 @@
 //! refused) and carries its schema version and a SHA-256 of its content (an edited or damaged one
 //! is refused).
 //!
-//! The run stops at the first step that reaches `t_max` (a check is made there), not at the next
-//! regular check.
+//! The run stops at the first step within half a step of `t_max` (a check is made there), not at
+//! the next regular check; a scene with τ > `t_max` is refused.
 //!
 //! Output: one run at a time per directory (`<out>/.capsid.lock`, see [`crate::io::DirLock`]);
 //! `mesh.vtu` and `defects.json` are written into `<out>/.run-<pid>` and swapped in together
@@ -208,7 +208,7 @@ pub fn run(
             Err(e) => format!("No checkpoint: {e}"),
         }
     };
-    // The run ends at the first step that reaches t_max (half a step of slack for round-off).
+    // The run ends at the first step within half a step of t_max (the step nearest it).
     let at_t_max = |t: f64| t >= scene.t_max - 0.5 * scene.tau;
     let (converged, stop_reason) = loop {
         let mut failure: Option<Stage1Error> = None;

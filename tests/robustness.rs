@@ -579,6 +579,20 @@ fn stage_one_stops_at_t_max() {
     assert_eq!(art["run"]["simulated_time"], 30.0);
     assert_eq!(art["run"]["steps"], 15);
     assert_eq!(art["run"]["converged"], false);
+    // τ = 100 cannot stop at t_max = 3 (the case of the issue ran to t = 1000): refused, naming
+    // `tau` and t_max, with nothing written.
+    std::fs::write(
+        &sc,
+        r#"{"name": "t", "radius": 9.5, "h": 0.9, "init": {"kind": "t3"}, "tau": 100, "t_max": 3}"#,
+    )
+    .unwrap();
+    let refused = dir.join("refused");
+    let o = pfc(&sc, &refused, &[]);
+    let err = stderr(&o);
+    println!("{err}");
+    assert!(!o.status.success(), "τ > t_max accepted");
+    assert!(err.contains("`tau`") && err.contains("t_max"), "{err}");
+    assert!(!refused.exists());
     std::fs::remove_dir_all(dir).unwrap();
 }
 

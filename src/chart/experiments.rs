@@ -41,7 +41,7 @@ pub fn ico42_scene(
         "stabilization": stabilization,
         "check_interval": check_interval,
         "tolerance": tolerance,
-        "t_max": 5000.0,
+        "t_max": f64::max(5000.0, tau),
     }))
 }
 
@@ -66,7 +66,7 @@ pub(super) fn stability_scene(
             "scheme": scheme_name(scheme),
             "stabilization": stabilization,
             "check_interval": 1,
-            "t_max": 5000.0,
+            "t_max": f64::max(5000.0, tau),
         })),
     }
 }
