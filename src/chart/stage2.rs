@@ -7,10 +7,11 @@
 
 use super::draw::write_chart;
 use super::{ChartError, Result};
+use crate::diffuse::evolution::MorphError;
 use crate::plot::{LinePlot, Series, Style};
 use crate::scene::PfcScene;
 use crate::stage1::{self, RunOptions};
-use crate::stage2::{self, MorphScene, Outcome, Stage2Options};
+use crate::stage2::{self, MorphScene, Outcome, Stage2Error, Stage2Options};
 use parry3d_f64::math::Vector;
 use parry3d_f64::query::PointQuery;
 use parry3d_f64::shape::TriMesh;
@@ -289,8 +290,8 @@ fn probe2(base: &MorphScene, extra: serde_json::Value, from: &Path, dir: &Path) 
             ok: false,
             error: Some(e.to_string()),
             t_reached: ts.time.last().cloned().unwrap_or(0.0),
-            // The failing step's margin is only in the message (the series ends one step before).
-            min_margin: match (min_margin, margin_in_message(&e.to_string())) {
+            // The failing step's margin is only in the error (the series ends one step before).
+            min_margin: match (min_margin, failing_margin(&e)) {
                 (Some(a), Some(b)) => Some(a.min(b)),
                 (a, b) => a.or(b),
             },
@@ -306,11 +307,15 @@ fn probe2(base: &MorphScene, extra: serde_json::Value, from: &Path, dir: &Path) 
     })
 }
 
-/// The margin quoted by a profile blow-up ("… profile margin min κ_N/((2/3)κ²|σ⁻|) = X (…").
-fn margin_in_message(msg: &str) -> Option<f64> {
-    let rest = &msg[msg.find("profile margin")?..];
-    let rest = &rest[rest.find("= ")? + 2..];
-    rest.split_whitespace().next()?.parse().ok()
+/// The profile margin of the step that failed, where the failure is φ leaving its bounds.
+fn failing_margin(e: &Stage2Error) -> Option<f64> {
+    match e {
+        Stage2Error::Evolution {
+            err: MorphError::PhiBounds { margin, .. },
+            ..
+        } => Some(*margin),
+        _ => None,
+    }
 }
 
 /// `base` with the top-level keys of `extra` replaced.
@@ -634,16 +639,29 @@ mod tests {
     }
 
     #[test]
-    fn margin_is_read_back_from_the_blow_up_message() {
-        let msg = crate::diffuse::evolution::phi_bounds_message(-0.1, 2.5, 3.25e-4);
-        assert_eq!(
-            margin_in_message(&format!("blow-up at step 3: {msg}")),
-            Some(3.25e-4)
-        );
-        assert_eq!(
-            margin_in_message("phi solve at step 1: NoConvergence"),
-            None
-        );
+    fn margin_is_read_from_the_typed_error() {
+        let bounds = Stage2Error::Evolution {
+            err: MorphError::PhiBounds {
+                step: 3,
+                time: 0.3,
+                lo: -1.5,
+                hi: 2.5,
+                margin: 3.25e-4,
+            },
+            checkpoint: String::new(),
+        };
+        assert_eq!(failing_margin(&bounds), Some(3.25e-4));
+        // The message still quotes the margin for the user.
+        assert!(bounds.to_string().contains("3.250e-4"), "{bounds}");
+        let other = Stage2Error::Evolution {
+            err: MorphError::BlowUp {
+                step: 1,
+                time: 0.1,
+                what: "non-finite phase field".into(),
+            },
+            checkpoint: String::new(),
+        };
+        assert_eq!(failing_margin(&other), None);
     }
 
     #[test]

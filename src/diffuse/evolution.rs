@@ -210,6 +210,16 @@ pub enum MorphError {
         time: f64,
         what: String,
     },
+    /// φ left [`PHI_BOUNDS`]: the interface profile was lost; `margin` is the step's
+    /// [`profile_margin`], the usual culprit when it is below 1.
+    #[error("blow-up at step {step} (t = {time}): {}", phi_bounds_message(*lo, *hi, *margin))]
+    PhiBounds {
+        step: usize,
+        time: f64,
+        lo: f64,
+        hi: f64,
+        margin: f64,
+    },
     #[error("parameter `{field}`: {why}")]
     Parameter { field: &'static str, why: String },
 }
@@ -822,10 +832,12 @@ impl Morph {
             .iter()
             .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
         if lo < PHI_BOUNDS.0 || hi > PHI_BOUNDS.1 {
-            return Err(MorphError::BlowUp {
+            return Err(MorphError::PhiBounds {
                 step: self.state.step + 1,
                 time: self.state.time + tau,
-                what: phi_bounds_message(lo, hi, margin),
+                lo,
+                hi,
+                margin,
             });
         }
         if p.couple_density {
