@@ -2,7 +2,7 @@
 //! (`capsid chart --out data/chart [--quick]`).
 //!
 //! The parts: [`experiments`] runs what is measured, `draw` turns the [`Summary`] into charts,
-//! `report` writes its `README.md` (the measured tables, copied to `docs/chart.md` by `make chart`),
+//! `report` fills the template `report.md` with the measured values and tables (its `README.md`, copied to `docs/chart.md` by `make chart`),
 //! this file holds the plan and the driver [`chart`]; [`stage2`] is the stage-two chart
 //! (`capsid chart --stage2`).
 //!
@@ -34,7 +34,6 @@ use crate::stiffness::{StiffnessError, Vbs, VBS_MAX_CONDITION};
 use serde::Serialize;
 use serde_json::{json, Value};
 use std::collections::{BTreeMap, BTreeSet, HashMap};
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
