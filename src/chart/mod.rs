@@ -3,8 +3,8 @@
 //!
 //! The parts: [`experiments`] runs what is measured, `draw` turns the [`Summary`] into charts,
 //! `report` fills the template `report.md` with the measured values and tables (its `README.md`,
-//! copied to `docs/chart.md` by `make chart`), this file holds the plan and the driver [`chart`]; [`stage2`] is the stage-two chart
-//! (`capsid chart --stage2`).
+//! copied to `docs/chart.md` by `make chart`), this file holds the plan and the driver
+//! [`chart`]; [`stage2`] is the stage-two chart (`capsid chart --stage2`).
 //!
 //! Every chart is an SVG ([`crate::plot`]) with a JSON beside it holding every plotted point and
 //! the command that produced it; `summary.json` and `README.md` collect the measured numbers.
