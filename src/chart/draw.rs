@@ -174,12 +174,7 @@ pub(super) fn draw_charts(
         let mut series = Vec::new();
         let mut first = Vec::new();
         for (k, q) in QUANTITIES.iter().enumerate() {
-            let pts: Vec<(f64, f64)> = s
-                .h_series
-                .iter()
-                .filter(|p| p.scheme == Scheme::Stabilized)
-                .map(|p| (p.h_mean, rel_err(p.values[k], r.values[k])))
-                .collect();
+            let pts = stabilized_h_errors(&s.h_series, k, r);
             if k == 0 {
                 first = pts.clone();
             }

@@ -346,6 +346,15 @@ impl Ctx<'_> {
     }
 }
 
+/// (mean edge, relative error of quantity `k` against `r`) along the stabilised h-series.
+fn stabilized_h_errors(series: &[SteadyPoint], k: usize, r: &SteadyPoint) -> Vec<(f64, f64)> {
+    series
+        .iter()
+        .filter(|p| p.scheme == Scheme::Stabilized)
+        .map(|p| (p.h_mean, rel_err(p.values[k], r.values[k])))
+        .collect()
+}
+
 /// Everything measured, for `summary.json` and the README.
 #[derive(Serialize)]
 struct Summary {

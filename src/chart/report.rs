@@ -370,12 +370,7 @@ fn orders(s: &Summary, v: &mut Vars) {
         let o = s.order_h.get(*q).cloned().unwrap_or_default();
         let (local, diff) = match &s.reference_h {
             Some(r) => {
-                let pts: Vec<(f64, f64)> = s
-                    .h_series
-                    .iter()
-                    .filter(|p| p.scheme == Scheme::Stabilized)
-                    .map(|p| (p.h_mean, rel_err(p.values[k], r.values[k])))
-                    .collect();
+                let pts = stabilized_h_errors(&s.h_series, k, r);
                 let local: Vec<String> = pts.windows(2).map(|w| f3(log_slope(w))).collect();
                 let diff = s
                     .h_series
