@@ -219,16 +219,40 @@ impl Grid {
     /// (−x, +x, −y, +y, −z, +z), `None` at a box wall.
     pub fn face_neighbours(&self, p: usize) -> [Option<usize>; 6] {
         let [i, j, k] = self.ijk(p);
+        let f = self.faces(p, i, j, k);
+        let mut out = [None; 6];
+        for a in 0..3 {
+            out[2 * a] = f.lo[a].then(|| p - f.stride[a]);
+            out[2 * a + 1] = f.hi[a].then(|| p + f.stride[a]);
+        }
+        out
+    }
+
+    /// The faces of cell `p = (i, j, k)`.
+    #[inline(always)]
+    fn faces(&self, p: usize, i: usize, j: usize, k: usize) -> Faces {
         let [nx, ny, nz] = self.n;
-        let (sx, sy) = (nx, nx * ny);
-        [
-            (i > 0).then(|| p - 1),
-            (i + 1 < nx).then(|| p + 1),
-            (j > 0).then(|| p - sx),
-            (j + 1 < ny).then(|| p + sx),
-            (k > 0).then(|| p - sy),
-            (k + 1 < nz).then(|| p + sy),
-        ]
+        Faces {
+            p,
+            lo: [i > 0, j > 0, k > 0],
+            hi: [i + 1 < nx, j + 1 < ny, k + 1 < nz],
+            stride: [1, nx, nx * ny],
+        }
+    }
+
+    /// `out[p] = cell(faces of p)` for every cell, in parallel over z-slabs: the one loop of the
+    /// 7-point operators below.
+    fn map_cells(&self, out: &mut [f64], cell: impl Fn(Faces) -> f64 + Sync) {
+        let [nx, ny, _] = self.n;
+        let sy = nx * ny;
+        out.par_chunks_mut(sy).enumerate().for_each(|(k, slab)| {
+            for j in 0..ny {
+                for i in 0..nx {
+                    let p = i + nx * j + sy * k;
+                    slab[i + nx * j] = cell(self.faces(p, i, j, k));
+                }
+            }
+        });
     }
 
     /// Centre of cell `(i, j, k)`.
@@ -313,37 +337,12 @@ impl Grid {
         self.check("a", a)?;
         self.check("u", u)?;
         self.check("out", out)?;
-        let [nx, ny, nz] = self.n;
-        let (sx, sy) = (nx, nx * ny);
         let inv_h2 = 1.0 / (self.h * self.h);
-        out.par_chunks_mut(sy).enumerate().for_each(|(k, slab)| {
-            for j in 0..ny {
-                for i in 0..nx {
-                    let p = i + sx * j + sy * k;
-                    let (up, ap) = (u[p], a[p]);
-                    let mut s = 0.0;
-                    let mut face = |q: usize| s += mean.eval(ap, a[q]) * (u[q] - up);
-                    if i > 0 {
-                        face(p - 1);
-                    }
-                    if i + 1 < nx {
-                        face(p + 1);
-                    }
-                    if j > 0 {
-                        face(p - sx);
-                    }
-                    if j + 1 < ny {
-                        face(p + sx);
-                    }
-                    if k > 0 {
-                        face(p - sy);
-                    }
-                    if k + 1 < nz {
-                        face(p + sy);
-                    }
-                    slab[i + sx * j] = s * inv_h2;
-                }
-            }
+        self.map_cells(out, |f| {
+            let (up, ap) = (u[f.p], a[f.p]);
+            let mut s = 0.0;
+            f.each(|q| s += mean.eval(ap, a[q]) * (u[q] - up));
+            s * inv_h2
         });
         Ok(())
     }
@@ -358,37 +357,12 @@ impl Grid {
     ) -> Result<(), GridError> {
         self.check("a", a)?;
         self.check("out", out)?;
-        let [nx, ny, nz] = self.n;
-        let (sx, sy) = (nx, nx * ny);
         let inv_h2 = 1.0 / (self.h * self.h);
-        out.par_chunks_mut(sy).enumerate().for_each(|(k, slab)| {
-            for j in 0..ny {
-                for i in 0..nx {
-                    let p = i + sx * j + sy * k;
-                    let ap = a[p];
-                    let mut s = 0.0;
-                    let mut face = |q: usize| s += mean.eval(ap, a[q]);
-                    if i > 0 {
-                        face(p - 1);
-                    }
-                    if i + 1 < nx {
-                        face(p + 1);
-                    }
-                    if j > 0 {
-                        face(p - sx);
-                    }
-                    if j + 1 < ny {
-                        face(p + sx);
-                    }
-                    if k > 0 {
-                        face(p - sy);
-                    }
-                    if k + 1 < nz {
-                        face(p + sy);
-                    }
-                    slab[i + sx * j] = -s * inv_h2;
-                }
-            }
+        self.map_cells(out, |f| {
+            let ap = a[f.p];
+            let mut s = 0.0;
+            f.each(|q| s += mean.eval(ap, a[q]));
+            -s * inv_h2
         });
         Ok(())
     }
@@ -397,37 +371,12 @@ impl Grid {
     pub fn laplacian(&self, u: &[f64], out: &mut [f64]) -> Result<(), GridError> {
         self.check("u", u)?;
         self.check("out", out)?;
-        let [nx, ny, nz] = self.n;
-        let (sx, sy) = (nx, nx * ny);
         let inv_h2 = 1.0 / (self.h * self.h);
-        out.par_chunks_mut(sy).enumerate().for_each(|(k, slab)| {
-            for j in 0..ny {
-                for i in 0..nx {
-                    let p = i + sx * j + sy * k;
-                    let up = u[p];
-                    let mut s = 0.0;
-                    let mut face = |q: usize| s += u[q] - up;
-                    if i > 0 {
-                        face(p - 1);
-                    }
-                    if i + 1 < nx {
-                        face(p + 1);
-                    }
-                    if j > 0 {
-                        face(p - sx);
-                    }
-                    if j + 1 < ny {
-                        face(p + sx);
-                    }
-                    if k > 0 {
-                        face(p - sy);
-                    }
-                    if k + 1 < nz {
-                        face(p + sy);
-                    }
-                    slab[i + sx * j] = s * inv_h2;
-                }
-            }
+        self.map_cells(out, |f| {
+            let up = u[f.p];
+            let mut s = 0.0;
+            f.each(|q| s += u[q] - up);
+            s * inv_h2
         });
         Ok(())
     }
@@ -474,43 +423,45 @@ impl Grid {
     /// Second-order accurate like the central form.
     pub fn grad_norm_sq(&self, u: &[f64]) -> Result<Vec<f64>, GridError> {
         self.check("u", u)?;
-        let [nx, ny, nz] = self.n;
-        let (sx, sy) = (nx, nx * ny);
         let half_inv_h2 = 0.5 / (self.h * self.h);
         let mut out = vec![0.0; self.len()];
-        out.par_chunks_mut(sy).enumerate().for_each(|(k, slab)| {
-            for j in 0..ny {
-                for i in 0..nx {
-                    let p = i + sx * j + sy * k;
-                    let up = u[p];
-                    let mut s = 0.0;
-                    let mut face = |q: usize| {
-                        let d = u[q] - up;
-                        s += d * d;
-                    };
-                    if i > 0 {
-                        face(p - 1);
-                    }
-                    if i + 1 < nx {
-                        face(p + 1);
-                    }
-                    if j > 0 {
-                        face(p - sx);
-                    }
-                    if j + 1 < ny {
-                        face(p + sx);
-                    }
-                    if k > 0 {
-                        face(p - sy);
-                    }
-                    if k + 1 < nz {
-                        face(p + sy);
-                    }
-                    slab[i + sx * j] = s * half_inv_h2;
-                }
-            }
+        self.map_cells(&mut out, |f| {
+            let up = u[f.p];
+            let mut s = 0.0;
+            f.each(|q| {
+                let d = u[q] - up;
+                s += d * d;
+            });
+            s * half_inv_h2
         });
         Ok(out)
+    }
+}
+
+/// The face neighbours of one cell: `p`, whether each axis has a neighbour below (`lo`) and
+/// above (`hi`), and the index strides.
+#[derive(Clone, Copy)]
+struct Faces {
+    p: usize,
+    lo: [bool; 3],
+    hi: [bool; 3],
+    stride: [usize; 3],
+}
+
+impl Faces {
+    /// `f(q)` for each neighbour q inside the box, in the order −x, +x, −y, +y, −z, +z (a wall
+    /// face has none: zero flux). The order fixes the summation order, so results are bitwise
+    /// reproducible.
+    #[inline(always)]
+    fn each(self, mut f: impl FnMut(usize)) {
+        for a in 0..3 {
+            if self.lo[a] {
+                f(self.p - self.stride[a]);
+            }
+            if self.hi[a] {
+                f(self.p + self.stride[a]);
+            }
+        }
     }
 }
 
