@@ -91,27 +91,24 @@ pub(super) fn draw_charts(
     // 1a. error against wall time, one chart per quantity.
     for (k, q) in QUANTITIES.iter().enumerate() {
         let mut series = Vec::new();
+        // (wall time, error) of one scheme's runs of a series, and the swept parameter.
+        let wall_errors = |series: &[SteadyPoint],
+                           r: &SteadyPoint,
+                           sch: Scheme,
+                           swept: fn(&SteadyPoint) -> f64| {
+            let runs: Vec<&SteadyPoint> = series.iter().filter(|p| p.scheme == sch).collect();
+            let pts: Vec<(f64, f64)> = runs
+                .iter()
+                .map(|p| (p.wall_time_s, rel_err(p.values[k], r.values[k])))
+                .collect();
+            let swept: Vec<f64> = runs.iter().map(|p| swept(p)).collect();
+            (pts, span(&swept))
+        };
         if let Some(r) = &s.reference_h {
             for sch in schemes {
-                let pts: Vec<(f64, f64)> = s
-                    .h_series
-                    .iter()
-                    .filter(|p| p.scheme == sch)
-                    .map(|p| (p.wall_time_s, rel_err(p.values[k], r.values[k])))
-                    .collect();
-                let hs: Vec<f64> = s
-                    .h_series
-                    .iter()
-                    .filter(|p| p.scheme == sch)
-                    .map(|p| p.h)
-                    .collect();
+                let (pts, hs) = wall_errors(&s.h_series, r, sch, |p| p.h);
                 series.push(Series::new(
-                    format!(
-                        "{}: h = {}, τ = {}",
-                        scheme_name(sch),
-                        span(&hs),
-                        plan.tau_h
-                    ),
+                    format!("{}: h = {hs}, τ = {}", scheme_name(sch), plan.tau_h),
                     pts,
                     Style::LineMarkers,
                 ));
@@ -119,25 +116,9 @@ pub(super) fn draw_charts(
         }
         if let Some(r) = &s.reference_tau {
             for sch in schemes {
-                let pts: Vec<(f64, f64)> = s
-                    .tau_series
-                    .iter()
-                    .filter(|p| p.scheme == sch)
-                    .map(|p| (p.wall_time_s, rel_err(p.values[k], r.values[k])))
-                    .collect();
-                let ts: Vec<f64> = s
-                    .tau_series
-                    .iter()
-                    .filter(|p| p.scheme == sch)
-                    .map(|p| p.tau)
-                    .collect();
+                let (pts, ts) = wall_errors(&s.tau_series, r, sch, |p| p.tau);
                 series.push(Series::new(
-                    format!(
-                        "{}: τ = {}, h = {}",
-                        scheme_name(sch),
-                        span(&ts),
-                        plan.h_tau
-                    ),
+                    format!("{}: τ = {ts}, h = {}", scheme_name(sch), plan.h_tau),
                     pts,
                     Style::Markers,
                 ));
