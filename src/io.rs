@@ -137,6 +137,156 @@ pub fn read_checked_json<T: serde::de::DeserializeOwned>(
 }
 
 // ---------------------------------------------------------------------------------------------
+// Checked binary (large checkpoints): the same header as checked JSON, then raw f64 arrays.
+// ---------------------------------------------------------------------------------------------
+
+/// First bytes of a file written by [`write_checked_binary`].
+pub const BINARY_MAGIC: &[u8; 8] = b"CAPSIDB\x01";
+
+/// Write `meta` and the named `arrays` as: [`BINARY_MAGIC`]; the header length (u64 LE); a JSON
+/// header `{"schema","schema_version","sha256","meta_bytes","arrays":[[name, len], …]}`; the
+/// compact JSON of `meta`; the arrays as f64 little-endian, in order. The SHA-256 covers the array
+/// list, the meta JSON and the array bytes; the file is written atomically. A 173³ grid's three
+/// fields take 8 bytes a value here against about 20 as JSON text.
+pub fn write_checked_binary<T: serde::Serialize>(
+    path: &Path,
+    schema: &str,
+    version: u32,
+    meta: &T,
+    arrays: &[(&str, &[f64])],
+) -> Result<(), IoError> {
+    let json_err = |e: serde_json::Error| IoError::Json {
+        path: path.display().to_string(),
+        msg: e.to_string(),
+    };
+    let meta = serde_json::to_vec(meta).map_err(json_err)?;
+    let list: Vec<(&str, usize)> = arrays.iter().map(|(n, a)| (*n, a.len())).collect();
+    let list_json = serde_json::to_vec(&list).map_err(json_err)?;
+    let n_values: usize = arrays.iter().map(|(_, a)| a.len()).sum();
+    let mut body = Vec::with_capacity(meta.len() + 8 * n_values);
+    body.extend_from_slice(&meta);
+    for (_, a) in arrays {
+        for v in a.iter() {
+            body.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    let mut hash = Sha256::new();
+    hash.update(&list_json);
+    hash.update(&body);
+    let header = serde_json::json!({
+        "schema": schema,
+        "schema_version": version,
+        "sha256": format!("{:x}", hash.finalize()),
+        "meta_bytes": meta.len(),
+        "arrays": list,
+    })
+    .to_string();
+    let mut out = Vec::with_capacity(16 + header.len() + body.len());
+    out.extend_from_slice(BINARY_MAGIC);
+    out.extend_from_slice(&(header.len() as u64).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    out.extend_from_slice(&body);
+    write_atomic(path, &out)
+}
+
+/// Read a file written by [`write_checked_binary`]: `meta` and the arrays by name, in the order
+/// written. Refused, with a message saying which, when the file is not one (magic), the schema
+/// name or version differs, the file's length disagrees with its array list (arrays of the wrong
+/// length or a truncated file), the checksum does not match (edited or damaged), or the meta does
+/// not parse as `T`.
+#[allow(clippy::type_complexity)]
+pub fn read_checked_binary<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    schema: &str,
+    version: u32,
+) -> Result<(T, Vec<(String, Vec<f64>)>), IoError> {
+    let err = |msg: String| IoError::Json {
+        path: path.display().to_string(),
+        msg,
+    };
+    let bytes = std::fs::read(path).map_err(|e| io_err(path, e))?;
+    if bytes.len() < 16 || &bytes[..8] != BINARY_MAGIC {
+        return Err(err(format!(
+            "not a {schema} file (no capsid binary header)"
+        )));
+    }
+    let hlen = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes")) as usize;
+    let header = bytes
+        .get(16..16usize.saturating_add(hlen))
+        .ok_or_else(|| err("truncated header".into()))?;
+    #[derive(serde::Deserialize)]
+    struct Header {
+        schema: Option<String>,
+        schema_version: Option<u64>,
+        sha256: Option<String>,
+        meta_bytes: usize,
+        arrays: Vec<(String, usize)>,
+    }
+    let h: Header =
+        serde_json::from_slice(header).map_err(|e| err(format!("header: not JSON: {e}")))?;
+    if h.schema.as_deref() != Some(schema) {
+        return Err(err(format!(
+            "field `schema`: not a {schema} file (found {})",
+            h.schema.map_or("none".into(), |s| format!("{s:?}"))
+        )));
+    }
+    if h.schema_version != Some(version as u64) {
+        return Err(err(format!(
+            "field `schema_version`: version {} is not supported (this build reads {version})",
+            h.schema_version.map_or("(none)".into(), |v| v.to_string())
+        )));
+    }
+    let body = &bytes[16 + hlen..];
+    let n_values = h
+        .arrays
+        .iter()
+        .try_fold(0usize, |s, (_, n)| s.checked_add(*n))
+        .ok_or_else(|| err("field `arrays`: lengths overflow".into()))?;
+    let expected = n_values
+        .checked_mul(8)
+        .and_then(|b| b.checked_add(h.meta_bytes));
+    if expected != Some(body.len()) {
+        return Err(err(format!(
+            "field `arrays`: the arrays of the header ({}) need {} bytes after it, the file holds              {}: arrays of the wrong length or a truncated file",
+            h.arrays
+                .iter()
+                .map(|(n, l)| format!("{n} {l}"))
+                .collect::<Vec<_>>()
+                .join(", "),
+            expected.map_or("more than addressable".into(), |e| e.to_string()),
+            body.len()
+        )));
+    }
+    let list_json = serde_json::to_vec(&h.arrays).map_err(|e| err(e.to_string()))?;
+    let mut hash = Sha256::new();
+    hash.update(&list_json);
+    hash.update(body);
+    let found = format!("{:x}", hash.finalize());
+    if h.sha256.as_deref() != Some(found.as_str()) {
+        return Err(err(format!(
+            "field `sha256`: the content does not match its checksum (expected {:?}, found {found}): edited or damaged",
+            h.sha256.unwrap_or_default()
+        )));
+    }
+    let meta =
+        serde_json::from_slice(&body[..h.meta_bytes]).map_err(|e| err(format!("meta: {e}")))?;
+    let mut at = h.meta_bytes;
+    let arrays = h
+        .arrays
+        .into_iter()
+        .map(|(name, n)| {
+            let a = body[at..at + 8 * n]
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+                .collect();
+            at += 8 * n;
+            (name, a)
+        })
+        .collect();
+    Ok((meta, arrays))
+}
+
+// ---------------------------------------------------------------------------------------------
 // Output directories: a lock per directory, and results staged then swapped in as a whole.
 // ---------------------------------------------------------------------------------------------
 
@@ -516,5 +666,67 @@ mod tests {
             "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
         );
         std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn checked_binary_round_trips_bitwise_and_refuses_damage() {
+        let dir = std::env::temp_dir().join(format!("capsid-io-bin-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let p = dir.join("c.bin");
+        let phi = [
+            0.0,
+            1.0,
+            -0.0,
+            f64::MIN_POSITIVE,
+            1.0 / 3.0,
+            f64::INFINITY,
+            f64::NAN,
+        ];
+        let mu: Vec<f64> = (0..1000).map(|i| (i as f64).sin()).collect();
+        let meta = serde_json::json!({"step": 7, "time": 0.07});
+        write_checked_binary(&p, "s", 3, &meta, &[("phi", &phi), ("mu", &mu)]).unwrap();
+        let (m, arrays): (serde_json::Value, _) = read_checked_binary(&p, "s", 3).unwrap();
+        assert_eq!(m, meta);
+        assert_eq!(arrays.len(), 2);
+        assert_eq!(arrays[0].0, "phi");
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&arrays[0].1), bits(&phi));
+        assert_eq!(bits(&arrays[1].1), bits(&mu));
+        // 8 bytes a value plus a short header.
+        let len = std::fs::metadata(&p).unwrap().len() as usize;
+        assert!(len < 8 * 1007 + 400, "{len}");
+
+        let msg = |p: &Path| {
+            read_checked_binary::<serde_json::Value>(p, "s", 3)
+                .map(|_| ())
+                .unwrap_err()
+                .to_string()
+        };
+        let good = std::fs::read(&p).unwrap();
+        let q = dir.join("d.bin");
+        // One flipped bit in the last value: checksum.
+        let mut b = good.clone();
+        *b.last_mut().unwrap() ^= 1;
+        std::fs::write(&q, &b).unwrap();
+        assert!(msg(&q).contains("`sha256`"), "{}", msg(&q));
+        // Truncated: the length check names the arrays.
+        std::fs::write(&q, &good[..good.len() - 8]).unwrap();
+        assert!(
+            msg(&q).contains("wrong length") && msg(&q).contains("mu 1000"),
+            "{}",
+            msg(&q)
+        );
+        // Another schema or version, or not a binary file at all.
+        assert!(read_checked_binary::<serde_json::Value>(&p, "t", 3)
+            .unwrap_err()
+            .to_string()
+            .contains("`schema`"));
+        assert!(read_checked_binary::<serde_json::Value>(&p, "s", 2)
+            .unwrap_err()
+            .to_string()
+            .contains("`schema_version`"));
+        std::fs::write(&q, b"{\"schema\": \"s\"}").unwrap();
+        assert!(msg(&q).contains("no capsid binary header"), "{}", msg(&q));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
