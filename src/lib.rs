@@ -15,6 +15,7 @@ pub mod pfc;
 pub mod plot;
 pub mod potential;
 pub mod rng;
+pub mod rstar;
 pub mod scene;
 pub mod solvers;
 pub mod stage1;

@@ -56,6 +56,25 @@ enum Command {
         #[arg(long)]
         stop_after: Option<usize>,
     },
+    /// R*(N): the radius of least stage-one energy per area that keeps the icosahedral N-particle
+    /// state (golden section around the scene's radius; writes <out>/rstar.json and the points).
+    Rstar {
+        /// Stage-one scene (JSON), e.g. stages/fig5_n42.json.
+        #[arg(long)]
+        scene: PathBuf,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Bracket half-width relative to the scene's radius R0.
+        #[arg(long, default_value_t = 0.06)]
+        width: f64,
+        /// Final bracket width relative to R0.
+        #[arg(long, default_value_t = 2e-3)]
+        tol: f64,
+        /// Most stage-one runs.
+        #[arg(long, default_value_t = 40)]
+        max_evals: usize,
+    },
     /// Print a readable summary of a defects artifact.
     Inspect {
         /// defects.json of a stage-one run.
@@ -187,6 +206,42 @@ fn run() -> Result<()> {
                     );
                 }
             }
+        }
+        Command::Rstar {
+            scene,
+            out,
+            width,
+            tol,
+            max_evals,
+        } => {
+            let sc: PfcScene = scene::load(&scene)?;
+            let opts = capsid::rstar::SearchOptions {
+                rel_width: width,
+                rel_tol: tol,
+                max_evals,
+            };
+            let r = capsid::rstar::search(&sc, &scene.display().to_string(), &out, &opts)
+                .with_context(|| format!("R* search for scene {}", scene.display()))?;
+            let diff = |a: Option<f64>, b: Option<f64>| a.zip(b).map_or(f64::NAN, |(a, b)| a - b);
+            let p = &r.at_r_star;
+            println!(
+                "{}: N = {}, R0 = {:.4}, R* = {:.4} (R*/R0 = {:.4}, bracket [{:.4}, {:.4}], {} points, converged {}, excluded ends {}/{}), e/A = {:.6}, e pent - hex = {:.4}, g pent - hex = {:.4}",
+                r.scene_name,
+                r.particles,
+                r.radius_rule,
+                r.r_star,
+                r.r_star / r.radius_rule,
+                r.final_bracket[0],
+                r.final_bracket[1],
+                r.points.len(),
+                r.converged,
+                r.excluded_lower,
+                r.excluded_upper,
+                r.energy_per_area_star,
+                diff(p.e_pentamer, p.e_hexamer),
+                diff(p.g_pentamer, p.g_hexamer)
+            );
+            println!("wrote {}", out.join("rstar.json").display());
         }
         Command::Inspect { defects } => {
             let (art, _) = DefectsArtifact::load_checked(&defects)?;
