@@ -176,6 +176,81 @@ pub struct MorphScene {
     /// Particle count the scene is meant for (checked against the artifact when given).
     #[serde(default)]
     pub particles: Option<usize>,
+    /// Stop at a steady state ([`Steady`]); absent: run to `t_end`. With it `t_end` is a limit.
+    #[serde(default)]
+    pub steady: Option<Steady>,
+}
+
+fn d_asph_floor() -> f64 {
+    1e-5
+}
+
+/// The steady-state criterion of stage two, checked at every time-series row: over the window
+/// [t − window, t] (from the last row at or before t − window to the row at t),
+///
+/// - asphericity: (max A − min A) / (window · max(Ā, asphericity_floor)) < asphericity_rate,
+///   A = ⟨ΔR²⟩/R̄², Ā its mean over the window;
+/// - energy: (max E − min E) / (window · S) < energy_rate, E = F_H + P_A + P_V (+ F_PFC when the
+///   density is coupled), S the sum of the absolute values of those terms at t.
+///
+/// Both must hold; the run then ends at t (its surface is written as the last one). The rates are
+/// a function of the time series alone, which the checkpoint carries, so a resumed run stops at
+/// the same step as a straight one.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Steady {
+    /// Simulated time over which both rates must stay below their tolerances.
+    pub window: f64,
+    /// Tolerance of the relative change of the asphericity per unit time.
+    pub asphericity_rate: f64,
+    /// Tolerance of the relative change of the total energy per unit time.
+    pub energy_rate: f64,
+    /// Asphericities below this count as round: the scale of the relative change (default
+    /// 1e-5; an exact sphere on these grids reads ≈ 1e-6, a regular icosahedron 2.3e-3).
+    #[serde(default = "d_asph_floor")]
+    pub asphericity_floor: f64,
+}
+
+/// The two rates of [`Steady`] over the window ending at the last row of `series`; `None` while
+/// the series does not cover a whole window.
+pub fn steady_rates(series: &TimeSeries, st: &Steady, couple_density: bool) -> Option<(f64, f64)> {
+    let i = series.time.len().checked_sub(1)?;
+    let t = series.time[i];
+    let from = t - st.window * (1.0 - 1e-9);
+    let j = series.time.iter().rposition(|&s| s <= from)?;
+    let energy = |k: usize| {
+        let pfc = if couple_density { series.f_pfc[k] } else { 0.0 };
+        let terms = [
+            series.f_helfrich[k],
+            series.penalty_area[k],
+            series.penalty_volume[k],
+            pfc,
+        ];
+        (terms.iter().sum::<f64>(), terms.iter().map(|x| x.abs()).sum::<f64>())
+    };
+    let range = |v: &mut dyn Iterator<Item = f64>| {
+        v.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| (lo.min(x), hi.max(x)))
+    };
+    let (alo, ahi) = range(&mut series.asphericity[j..=i].iter().copied());
+    let amean = series.asphericity[j..=i].iter().sum::<f64>() / (i - j + 1) as f64;
+    let (elo, ehi) = range(&mut (j..=i).map(|k| energy(k).0));
+    let scale = energy(i).1.max(1e-300);
+    Some((
+        (ahi - alo) / (st.window * amean.abs().max(st.asphericity_floor)),
+        (ehi - elo) / (st.window * scale),
+    ))
+}
+
+/// How a finished run ended.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct StopInfo {
+    /// "steady" (the `steady` criterion held) or "t_end".
+    pub reason: String,
+    /// Simulated time of the stop.
+    pub time: f64,
+    /// The rates of [`Steady`] at the stop (absent without `steady` or before a whole window).
+    pub asphericity_rate: Option<f64>,
+    pub energy_rate: Option<f64>,
 }
 
 impl Validate for MorphScene {
@@ -254,6 +329,23 @@ impl Validate for MorphScene {
                 "output_times",
                 format!("must lie in [0, t_end = {}]", self.t_end),
             ));
+        }
+        if let Some(st) = &self.steady {
+            pos(file, "steady.window", st.window)?;
+            pos(file, "steady.asphericity_rate", st.asphericity_rate)?;
+            pos(file, "steady.energy_rate", st.energy_rate)?;
+            pos(file, "steady.asphericity_floor", st.asphericity_floor)?;
+            let row = self.record_every as f64 * self.tau;
+            if st.window < row || st.window >= self.t_end {
+                return Err(SceneError::field(
+                    file,
+                    "steady.window",
+                    format!(
+                        "must lie in [record_every · tau = {row}, t_end = {}) so that it holds two rows of the time series and can end before t_end (got {})",
+                        self.t_end, st.window
+                    ),
+                ));
+            }
         }
         if self.relax_time < 0.0 {
             return Err(SceneError::field(file, "relax_time", "must be ≥ 0"));
@@ -615,6 +707,9 @@ pub struct MorphSummary {
     pub peak_memory_mb: f64,
     pub final_energies: Energies,
     pub final_particles: Vec<Particle3>,
+    /// Steady state or t_end, and when (absent in summaries of older builds).
+    #[serde(default)]
+    pub stop: Option<StopInfo>,
 }
 
 /// Schema of the stage-two checkpoint ([`crate::io::write_checked_json`]).
@@ -883,7 +978,7 @@ pub fn run(
         }
         let rows = c.series.time.len();
         if c.next_output > outputs.len()
-            || c.surfaces.len() > outputs.len()
+            || c.surfaces.len() > outputs.len() + 1
             || c.series.wall_s.len() != rows
             || c.series.phi_iterations.len() != rows
             || c.series.profile_margin.len() != rows
@@ -970,6 +1065,7 @@ pub fn run(
     let steps_total = (scene.t_end / scene.tau).round() as usize;
     let mut last_ckpt = Instant::now();
     let mut steps_here = 0usize;
+    let mut steady_stop = false;
     // The state (and κ_N) after the last step that passed, restored into the checkpoint on failure.
     let mut good = (
         m.state.clone(),
@@ -1055,6 +1151,22 @@ pub fn run(
                     }
                     last_total = Some(total);
                 }
+                // A steady stop writes its surface as the last one, output time or not.
+                let steady_here = scene.steady.as_ref().is_some_and(|st| {
+                    steady_rates(&series, st, scene.couple_density).is_some_and(|(ra, re)| {
+                        ra < st.asphericity_rate && re < st.energy_rate
+                    })
+                });
+                if steady_here && !is_output {
+                    let file = format!("surface_{next_output:04}.vtu");
+                    let data = TriMeshData {
+                        points: surf.vertices.clone(),
+                        triangles: surf.triangles.clone(),
+                        point_data: surf.point_data.clone(),
+                    };
+                    surface_vtu.push(vtu_string(&data));
+                    surfaces.push(SurfaceRef { file, time: t });
+                }
                 if is_output {
                     let file = format!("surface_{next_output:04}.vtu");
                     let data = TriMeshData {
@@ -1070,6 +1182,16 @@ pub fn run(
                         next_output += 1;
                     }
                 }
+            }
+        }
+        // From the series alone (so a run resumed from the final state stops here too).
+        let recorded = series.time.last().is_some_and(|&lt| (lt - t).abs() < 1e-12);
+        if let (Some(st), true) = (&scene.steady, recorded) {
+            if steady_rates(&series, st, scene.couple_density)
+                .is_some_and(|(ra, re)| ra < st.asphericity_rate && re < st.energy_rate)
+            {
+                steady_stop = true;
+                break;
             }
         }
         if m.state.step >= steps_total {
@@ -1177,6 +1299,18 @@ pub fn run(
         peak_memory_mb: peak_memory_mb(),
         final_energies: m.energies().map_err(evo)?,
         final_particles: parts,
+        stop: Some({
+            let rates = scene
+                .steady
+                .as_ref()
+                .and_then(|st| steady_rates(&series, st, scene.couple_density));
+            StopInfo {
+                reason: if steady_stop { "steady" } else { "t_end" }.into(),
+                time: m.state.time,
+                asphericity_rate: rates.map(|r| r.0),
+                energy_rate: rates.map(|r| r.1),
+            }
+        }),
     };
     // The result set: staged, then swapped in as a whole.
     let written = (|| {

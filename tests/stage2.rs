@@ -1338,3 +1338,114 @@ fn band_phi_iterations_stay_bounded_in_h_tau_and_m_n() {
         );
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// Steady state (scene field `steady`): stops a settled sphere, not a faceting shell.
+// ---------------------------------------------------------------------------------------------
+
+/// Tolerances of both steady-state tests: a window of 0.02 (20 steps), asphericity and energy
+/// changing by less than 1e-3 and 1e-4 of themselves per unit time.
+fn steady_fields() -> serde_json::Value {
+    serde_json::json!({"window": 0.02, "asphericity_rate": 1e-3, "energy_rate": 1e-4})
+}
+
+/// A sphere with uniform κ_N (DDL with M_N = 0: κ_N = δκ_N = 1 everywhere), ρ frozen: only the
+/// tanh profile relaxes, and the run must end at a steady state well before the limit t_end.
+#[test]
+fn steady_criterion_stops_a_settled_sphere() {
+    let sc = morph_scene(serde_json::json!({
+        "stiffness": {"kind": "ddl", "m_n": 0.0, "delta": 1.0}, "couple_density": false,
+        "rebuild_every": 0, "tau": 0.002, "t_end": 1.0, "output_times": [0.0, 1.0],
+        "steady": steady_fields()
+    }));
+    let dir = tmpdir("steady-sphere");
+    let s = finished(stage2::run(&sc, stage_one(), &dir, &quiet()).unwrap());
+    let stop = s.stop.clone().unwrap();
+    println!("settled sphere: {stop:?}, asphericity {:.3e}", s.asphericity);
+    assert_eq!(stop.reason, "steady", "{stop:?}");
+    assert!(stop.time < 0.5 * sc.t_end, "{stop:?}");
+    assert!(stop.asphericity_rate.unwrap() < 1e-3 && stop.energy_rate.unwrap() < 1e-4);
+    assert_eq!(s.simulated_time, stop.time);
+    // The summary says so, and the stop's surface is the last one written.
+    let json = read_json(&dir.join("summary.json"));
+    assert_eq!(json["stop"]["reason"], "steady");
+    let last = s.surfaces.last().unwrap();
+    assert_eq!(last.time, stop.time);
+    assert!(dir.join(&last.file).exists());
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// The DDL shell of 12 defects (M_N = 120) is still faceting at t = 0.05: with the same
+/// tolerances the run goes on to t_end, and its rates at the end are far above them.
+#[test]
+fn steady_criterion_does_not_stop_a_faceting_shell() {
+    let sc = morph_scene(serde_json::json!({
+        "tau": 0.001, "t_end": 0.05, "output_times": [0.0, 0.05], "record_every": 2,
+        "rebuild_every": 10, "steady": steady_fields()
+    }));
+    let dir = tmpdir("steady-facet");
+    let s = finished(stage2::run(&sc, stage_one(), &dir, &quiet()).unwrap());
+    let stop = s.stop.clone().unwrap();
+    println!("faceting shell: {stop:?}, asphericity {:.3e}", s.asphericity);
+    assert_eq!(stop.reason, "t_end", "{stop:?}");
+    assert!((stop.time - 0.05).abs() < 1e-9);
+    assert!(
+        stop.asphericity_rate.unwrap() > 10.0 * 1e-3 || stop.energy_rate.unwrap() > 10.0 * 1e-4,
+        "{stop:?}"
+    );
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// A run that stops at a steady state after a resume stops at the same step, bitwise.
+#[test]
+fn steady_stop_after_resume_is_bitwise() {
+    let sc = morph_scene(serde_json::json!({
+        "stiffness": {"kind": "ddl", "m_n": 0.0, "delta": 1.0}, "couple_density": false,
+        "rebuild_every": 0, "tau": 0.002, "t_end": 1.0, "output_times": [0.0, 1.0],
+        "steady": steady_fields()
+    }));
+    let (sa, sb, a, b) = straight_and_resumed(&sc, ("steady-straight", "steady-split"), |_| {});
+    assert_eq!(sa.stop, sb.stop);
+    assert_eq!(sa.stop.as_ref().unwrap().reason, "steady");
+    assert_eq!(sa.steps, sb.steps);
+    assert_eq!(
+        sa.final_energies.helfrich.to_bits(),
+        sb.final_energies.helfrich.to_bits()
+    );
+    let series = |d: &Path| {
+        let mut v = read_json(&d.join("timeseries.json"));
+        v.as_object_mut().unwrap().remove("wall_s");
+        v
+    };
+    assert_eq!(series(&a), series(&b));
+    assert_eq!(sa.surfaces, sb.surfaces);
+    std::fs::remove_dir_all(a).unwrap();
+    std::fs::remove_dir_all(b).unwrap();
+}
+
+/// Bad `steady` fields are refused when the scene loads, naming the field.
+#[test]
+fn bad_steady_fields_are_refused() {
+    let dir = tmpdir("steady-bad");
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("scene.json");
+    let cases = [
+        (serde_json::json!({"window": 0.0, "asphericity_rate": 1e-3, "energy_rate": 1e-4}), "steady.window"),
+        (serde_json::json!({"window": 0.01, "asphericity_rate": 1e-3, "energy_rate": 1e-4}), "steady.window"),
+        (serde_json::json!({"window": 0.002, "asphericity_rate": -1.0, "energy_rate": 1e-4}), "steady.asphericity_rate"),
+        (serde_json::json!({"window": 0.002, "asphericity_rate": 1e-3, "energy_rate": 0.0}), "steady.energy_rate"),
+        (serde_json::json!({"window": 0.002, "asphericity_rate": 1e-3, "energy_rate": 1e-4, "floor": 1.0}), "floor"),
+    ];
+    for (steady, field) in cases {
+        write_scene(&path, serde_json::json!({ "steady": steady }));
+        let err = scene::load::<MorphScene>(&path).err().expect("must fail").to_string();
+        println!("{err}");
+        assert!(err.contains(&path.display().to_string()) && err.contains(field), "{err}");
+    }
+    write_scene(
+        &path,
+        serde_json::json!({"steady": {"window": 0.002, "asphericity_rate": 1e-3, "energy_rate": 1e-4}}),
+    );
+    assert!(scene::load::<MorphScene>(&path).is_ok());
+    std::fs::remove_dir_all(dir).unwrap();
+}
