@@ -182,7 +182,7 @@ pub struct MorphScene {
 }
 
 fn d_asph_floor() -> f64 {
-    1e-5
+    1e-3
 }
 
 /// The steady-state criterion of stage two, checked at every time-series row: over the window
@@ -205,8 +205,10 @@ pub struct Steady {
     pub asphericity_rate: f64,
     /// Tolerance of the relative change of the total energy per unit time.
     pub energy_rate: f64,
-    /// Asphericities below this count as round: the scale of the relative change (default
-    /// 1e-5; an exact sphere on these grids reads ≈ 1e-6, a regular icosahedron 2.3e-3).
+    /// Asphericities below this count as round: the scale of the relative change, so that a
+    /// shape changes by less than `asphericity_rate · max(A, floor)` per unit time (default 1e-3,
+    /// about half the regular icosahedron's 2.3e-3; a sphere on these grids reads ≈ 2e-6 and
+    /// wanders by ≈ 2e-7 per unit time as its radius drifts).
     #[serde(default = "d_asph_floor")]
     pub asphericity_floor: f64,
 }

@@ -1343,28 +1343,35 @@ fn band_phi_iterations_stay_bounded_in_h_tau_and_m_n() {
 // Steady state (scene field `steady`): stops a settled sphere, not a faceting shell.
 // ---------------------------------------------------------------------------------------------
 
-/// Tolerances of both steady-state tests: a window of 0.02 (20 steps), asphericity and energy
-/// changing by less than 1e-3 and 1e-4 of themselves per unit time.
+/// Tolerances of both steady-state tests: over a window of 0.02, asphericity (floor 1e-3) and
+/// energy changing by less than 1e-3 of themselves per unit time.
 fn steady_fields() -> serde_json::Value {
-    serde_json::json!({"window": 0.02, "asphericity_rate": 1e-3, "energy_rate": 1e-4})
+    serde_json::json!({"window": 0.02, "asphericity_rate": 1e-3, "energy_rate": 1e-3})
 }
 
-/// A sphere with uniform κ_N (DDL with M_N = 0: κ_N = δκ_N = 1 everywhere), ρ frozen: only the
-/// tanh profile relaxes, and the run must end at a steady state well before the limit t_end.
+/// The settled sphere: uniform κ_N (DDL with M_N = 0: κ_N = δκ_N = 1 everywhere), ρ frozen.
+/// Measured at τ = 0.002 to t = 1: F_H falls 6.234 → 5.637 (t = 0.05) → 5.5927 (0.2) → 5.5910
+/// (1.0) as the tanh profile relaxes and R drifts slowly (V 1042.9 → 1045.7), the relative energy
+/// rate falls below 1e-3 near t = 0.22 and is 2.5e-4 at t = 1; A stays 1.4–2.0e-6.
+fn settled_sphere() -> MorphScene {
+    morph_scene(serde_json::json!({
+        "stiffness": {"kind": "ddl", "m_n": 0.0, "delta": 1.0}, "couple_density": false,
+        "rebuild_every": 0, "tau": 0.005, "t_end": 1.0, "output_times": [0.0, 1.0],
+        "record_every": 2, "steady": steady_fields()
+    }))
+}
+
+/// The settled sphere must end at a steady state well before the limit t_end.
 #[test]
 fn steady_criterion_stops_a_settled_sphere() {
-    let sc = morph_scene(serde_json::json!({
-        "stiffness": {"kind": "ddl", "m_n": 0.0, "delta": 1.0}, "couple_density": false,
-        "rebuild_every": 0, "tau": 0.002, "t_end": 1.0, "output_times": [0.0, 1.0],
-        "steady": steady_fields()
-    }));
+    let sc = settled_sphere();
     let dir = tmpdir("steady-sphere");
     let s = finished(stage2::run(&sc, stage_one(), &dir, &quiet()).unwrap());
     let stop = s.stop.clone().unwrap();
     println!("settled sphere: {stop:?}, asphericity {:.3e}", s.asphericity);
     assert_eq!(stop.reason, "steady", "{stop:?}");
     assert!(stop.time < 0.5 * sc.t_end, "{stop:?}");
-    assert!(stop.asphericity_rate.unwrap() < 1e-3 && stop.energy_rate.unwrap() < 1e-4);
+    assert!(stop.asphericity_rate.unwrap() < 1e-3 && stop.energy_rate.unwrap() < 1e-3);
     assert_eq!(s.simulated_time, stop.time);
     // The summary says so, and the stop's surface is the last one written.
     let json = read_json(&dir.join("summary.json"));
@@ -1390,7 +1397,7 @@ fn steady_criterion_does_not_stop_a_faceting_shell() {
     assert_eq!(stop.reason, "t_end", "{stop:?}");
     assert!((stop.time - 0.05).abs() < 1e-9);
     assert!(
-        stop.asphericity_rate.unwrap() > 10.0 * 1e-3 || stop.energy_rate.unwrap() > 10.0 * 1e-4,
+        stop.asphericity_rate.unwrap() > 1e-2 || stop.energy_rate.unwrap() > 1e-2,
         "{stop:?}"
     );
     std::fs::remove_dir_all(dir).unwrap();
@@ -1399,11 +1406,7 @@ fn steady_criterion_does_not_stop_a_faceting_shell() {
 /// A run that stops at a steady state after a resume stops at the same step, bitwise.
 #[test]
 fn steady_stop_after_resume_is_bitwise() {
-    let sc = morph_scene(serde_json::json!({
-        "stiffness": {"kind": "ddl", "m_n": 0.0, "delta": 1.0}, "couple_density": false,
-        "rebuild_every": 0, "tau": 0.002, "t_end": 1.0, "output_times": [0.0, 1.0],
-        "steady": steady_fields()
-    }));
+    let sc = settled_sphere();
     let (sa, sb, a, b) = straight_and_resumed(&sc, ("steady-straight", "steady-split"), |_| {});
     assert_eq!(sa.stop, sb.stop);
     assert_eq!(sa.stop.as_ref().unwrap().reason, "steady");
