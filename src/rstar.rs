@@ -86,9 +86,15 @@ pub fn golden_section<E>(
     let mut excluded = (false, false);
     // Interior points, None when to be (re)computed from the bracket.
     let mut inner: Option<((f64, f64), (f64, f64))> = None;
+    // A restart can land on a point already sampled: it is looked up, not evaluated again.
+    let mut seen: Vec<(f64, Option<f64>)> = vec![(x0, Some(f0))];
     let mut eval = |x: f64, best: &mut (f64, f64), evals: &mut usize| -> Result<Option<f64>, E> {
+        if let Some(&(_, v)) = seen.iter().find(|(s, _)| (s - x).abs() <= 1e-12 * x.abs()) {
+            return Ok(v);
+        }
         *evals += 1;
         let v = f(x)?;
+        seen.push((x, v));
         if let Some(y) = v {
             if y < best.1 {
                 *best = (x, y);
@@ -96,7 +102,9 @@ pub fn golden_section<E>(
         }
         Ok(v)
     };
-    while b - a >= tol && evals < max_evals {
+    let mut guard = 0usize; // cached look-ups cost no evaluation: bound the loop as well
+    while b - a >= tol && evals < max_evals && guard < 100 * max_evals {
+        guard += 1;
         let ((c, fc), (d, fd)) = match inner {
             Some(p) => p,
             None => {
@@ -280,8 +288,8 @@ pub fn point(
         progress: false,
         ..RunOptions::default()
     };
-    let art = stage1::run(&sc, dir, &opts)
-        .map_err(|source| RstarError::Stage1 { radius: r, source })?;
+    let art =
+        stage1::run(&sc, dir, &opts).map_err(|source| RstarError::Stage1 { radius: r, source })?;
     let s = &art.summary;
     Ok(RstarPoint {
         radius: r,
@@ -433,13 +441,18 @@ mod tests {
         assert!(m.x >= 1.0 && m.x - 1.0 < 2e-4, "{m:?}");
         assert!(m.excluded_ends.0 && !m.excluded_ends.1, "{m:?}");
         assert!(m.converged);
-        // An interior minimum with excluded points on both sides near the ends.
+        // An interior minimum with excluded points on both sides near the ends; no point is
+        // evaluated twice across the restarts.
+        let mut xs = Vec::new();
         let m = golden_section(0.0, 4.0, 2.0, 1e-5, 200, |x| {
+            xs.push(x);
             Ok::<_, ()>((0.9..3.5).contains(&x).then_some((x - 2.6f64).powi(2)))
         })
         .unwrap()
         .unwrap();
         assert!((m.x - 2.6).abs() < 1e-5, "{m:?}");
+        xs.sort_by(f64::total_cmp);
+        assert!(xs.windows(2).all(|w| w[1] - w[0] > 1e-12), "{xs:?}");
         // Excluded start: no minimum.
         let none = golden_section(0.0, 1.0, 0.5, 1e-3, 10, |_| Ok::<_, ()>(None)).unwrap();
         assert!(none.is_none());

@@ -228,10 +228,15 @@ pub fn steady_rates(series: &TimeSeries, st: &Steady, couple_density: bool) -> O
             series.penalty_volume[k],
             pfc,
         ];
-        (terms.iter().sum::<f64>(), terms.iter().map(|x| x.abs()).sum::<f64>())
+        (
+            terms.iter().sum::<f64>(),
+            terms.iter().map(|x| x.abs()).sum::<f64>(),
+        )
     };
     let range = |v: &mut dyn Iterator<Item = f64>| {
-        v.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| (lo.min(x), hi.max(x)))
+        v.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| {
+            (lo.min(x), hi.max(x))
+        })
     };
     let (alo, ahi) = range(&mut series.asphericity[j..=i].iter().copied());
     let amean = series.asphericity[j..=i].iter().sum::<f64>() / (i - j + 1) as f64;
@@ -1155,9 +1160,8 @@ pub fn run(
                 }
                 // A steady stop writes its surface as the last one, output time or not.
                 let steady_here = scene.steady.as_ref().is_some_and(|st| {
-                    steady_rates(&series, st, scene.couple_density).is_some_and(|(ra, re)| {
-                        ra < st.asphericity_rate && re < st.energy_rate
-                    })
+                    steady_rates(&series, st, scene.couple_density)
+                        .is_some_and(|(ra, re)| ra < st.asphericity_rate && re < st.energy_rate)
                 });
                 if steady_here && !is_output {
                     let file = format!("surface_{next_output:04}.vtu");

@@ -95,7 +95,13 @@ fn search_finds_the_minimum_of_a_densely_sampled_curve() {
     let pts = json["points"].as_array().unwrap();
     assert_eq!(pts.len(), res.points.len());
     for p in pts {
-        for key in ["radius", "energy_per_area", "n_particles", "n_defects", "converged"] {
+        for key in [
+            "radius",
+            "energy_per_area",
+            "n_particles",
+            "n_defects",
+            "converged",
+        ] {
             assert!(!p[key].is_null(), "{key} missing in {p}");
         }
         assert!(out.join(p["defects"].as_str().unwrap()).exists());

@@ -1368,7 +1368,10 @@ fn steady_criterion_stops_a_settled_sphere() {
     let dir = tmpdir("steady-sphere");
     let s = finished(stage2::run(&sc, stage_one(), &dir, &quiet()).unwrap());
     let stop = s.stop.clone().unwrap();
-    println!("settled sphere: {stop:?}, asphericity {:.3e}", s.asphericity);
+    println!(
+        "settled sphere: {stop:?}, asphericity {:.3e}",
+        s.asphericity
+    );
     assert_eq!(stop.reason, "steady", "{stop:?}");
     assert!(stop.time < 0.5 * sc.t_end, "{stop:?}");
     assert!(stop.asphericity_rate.unwrap() < 1e-3 && stop.energy_rate.unwrap() < 1e-3);
@@ -1393,7 +1396,10 @@ fn steady_criterion_does_not_stop_a_faceting_shell() {
     let dir = tmpdir("steady-facet");
     let s = finished(stage2::run(&sc, stage_one(), &dir, &quiet()).unwrap());
     let stop = s.stop.clone().unwrap();
-    println!("faceting shell: {stop:?}, asphericity {:.3e}", s.asphericity);
+    println!(
+        "faceting shell: {stop:?}, asphericity {:.3e}",
+        s.asphericity
+    );
     assert_eq!(stop.reason, "t_end", "{stop:?}");
     assert!((stop.time - 0.05).abs() < 1e-9);
     assert!(
@@ -1433,17 +1439,38 @@ fn bad_steady_fields_are_refused() {
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("scene.json");
     let cases = [
-        (serde_json::json!({"window": 0.0, "asphericity_rate": 1e-3, "energy_rate": 1e-4}), "steady.window"),
-        (serde_json::json!({"window": 0.01, "asphericity_rate": 1e-3, "energy_rate": 1e-4}), "steady.window"),
-        (serde_json::json!({"window": 0.002, "asphericity_rate": -1.0, "energy_rate": 1e-4}), "steady.asphericity_rate"),
-        (serde_json::json!({"window": 0.002, "asphericity_rate": 1e-3, "energy_rate": 0.0}), "steady.energy_rate"),
-        (serde_json::json!({"window": 0.002, "asphericity_rate": 1e-3, "energy_rate": 1e-4, "floor": 1.0}), "floor"),
+        (
+            serde_json::json!({"window": 0.0, "asphericity_rate": 1e-3, "energy_rate": 1e-4}),
+            "steady.window",
+        ),
+        (
+            serde_json::json!({"window": 0.01, "asphericity_rate": 1e-3, "energy_rate": 1e-4}),
+            "steady.window",
+        ),
+        (
+            serde_json::json!({"window": 0.002, "asphericity_rate": -1.0, "energy_rate": 1e-4}),
+            "steady.asphericity_rate",
+        ),
+        (
+            serde_json::json!({"window": 0.002, "asphericity_rate": 1e-3, "energy_rate": 0.0}),
+            "steady.energy_rate",
+        ),
+        (
+            serde_json::json!({"window": 0.002, "asphericity_rate": 1e-3, "energy_rate": 1e-4, "floor": 1.0}),
+            "floor",
+        ),
     ];
     for (steady, field) in cases {
         write_scene(&path, serde_json::json!({ "steady": steady }));
-        let err = scene::load::<MorphScene>(&path).err().expect("must fail").to_string();
+        let err = scene::load::<MorphScene>(&path)
+            .err()
+            .expect("must fail")
+            .to_string();
         println!("{err}");
-        assert!(err.contains(&path.display().to_string()) && err.contains(field), "{err}");
+        assert!(
+            err.contains(&path.display().to_string()) && err.contains(field),
+            "{err}"
+        );
     }
     write_scene(
         &path,
