@@ -1463,8 +1463,7 @@ fn bad_steady_fields_are_refused() {
     for (steady, field) in cases {
         write_scene(&path, serde_json::json!({ "steady": steady }));
         let err = scene::load::<MorphScene>(&path)
-            .err()
-            .expect("must fail")
+            .expect_err("must fail")
             .to_string();
         println!("{err}");
         assert!(
