@@ -318,7 +318,8 @@ pub fn point(
 }
 
 /// Search R* for `scene` (file name `file` for messages); writes each point's artifact under
-/// `<out>/points/` and the result to `<out>/rstar.json` (atomically).
+/// `<out>/points/` and the result to `<out>/rstar.json` (atomically, at the end; a failed search
+/// leaves an earlier `rstar.json` as it was).
 pub fn search(
     scene: &PfcScene,
     file: &str,
@@ -351,6 +352,8 @@ pub fn search(
         ));
     }
     let n = target_particles(scene).ok_or_else(|| RstarError::NoTarget { file: file.into() })?;
+    // One search at a time per directory (each point's run locks its own subdirectory).
+    let _lock = crate::io::DirLock::acquire(out)?;
     let start = std::time::Instant::now();
     let (r0, rule) = scene.resolved_radius();
     let (lo, hi) = (r0 * (1.0 - opts.rel_width), r0 * (1.0 + opts.rel_width));
