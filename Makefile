@@ -46,7 +46,7 @@ fig7: build
 	  o=data/fig7/$$run/summary.json; \
 	  if [ ! -f $$o ] || [ stages/$$run.json -nt $$o ] || [ $$a -nt $$o ]; then \
 	    echo "stage two: $$run (from $$a)"; \
-	    c=data/fig7/$$run/checkpoint.json; r=""; \
+	    c=data/fig7/$$run/checkpoint.bin; r=""; \
 	    if [ -f $$c ] && [ stages/$$run.json -nt $$c ]; then rm $$c; fi; \
 	    [ -f $$c ] && r=--resume; \
 	    $(BIN) morph --scene stages/$$run.json --from $$a --out data/fig7/$$run $$r > data/fig7/$$run.log 2>&1 || { cat data/fig7/$$run.log; exit 1; }; \

@@ -191,9 +191,8 @@ pub fn write_checked_binary<T: serde::Serialize>(
 
 /// Read a file written by [`write_checked_binary`]: `meta` and the arrays by name, in the order
 /// written. Refused, with a message saying which, when the file is not one (magic), the schema
-/// name or version differs, the file's length disagrees with its array list (arrays of the wrong
-/// length or a truncated file), the checksum does not match (edited or damaged), or the meta does
-/// not parse as `T`.
+/// name or version differs, the checksum does not match (edited, damaged or truncated), the
+/// header's lengths disagree with the file, or the meta does not parse as `T`.
 #[allow(clippy::type_complexity)]
 pub fn read_checked_binary<T: serde::de::DeserializeOwned>(
     path: &Path,
@@ -207,7 +206,8 @@ pub fn read_checked_binary<T: serde::de::DeserializeOwned>(
     let bytes = std::fs::read(path).map_err(|e| io_err(path, e))?;
     if bytes.len() < 16 || &bytes[..8] != BINARY_MAGIC {
         return Err(err(format!(
-            "not a {schema} file (no capsid binary header)"
+            "field `schema`: not a {schema} file (no capsid binary header; an older capsid wrote \
+             its checkpoints as JSON)"
         )));
     }
     let hlen = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes")) as usize;
@@ -237,6 +237,18 @@ pub fn read_checked_binary<T: serde::de::DeserializeOwned>(
         )));
     }
     let body = &bytes[16 + hlen..];
+    // The checksum first: an edit anywhere in the meta or the arrays reads as one.
+    let list_json = serde_json::to_vec(&h.arrays).map_err(|e| err(e.to_string()))?;
+    let mut hash = Sha256::new();
+    hash.update(&list_json);
+    hash.update(body);
+    let found = format!("{:x}", hash.finalize());
+    if h.sha256.as_deref() != Some(found.as_str()) {
+        return Err(err(format!(
+            "field `sha256`: the content does not match its checksum (expected {:?}, found {found}): edited or damaged",
+            h.sha256.unwrap_or_default()
+        )));
+    }
     let n_values = h
         .arrays
         .iter()
@@ -247,7 +259,8 @@ pub fn read_checked_binary<T: serde::de::DeserializeOwned>(
         .and_then(|b| b.checked_add(h.meta_bytes));
     if expected != Some(body.len()) {
         return Err(err(format!(
-            "field `arrays`: the arrays of the header ({}) need {} bytes after it, the file holds              {}: arrays of the wrong length or a truncated file",
+            "fields `arrays`/`meta_bytes`: the header's arrays ({}) and meta need {} bytes after \
+             it, the file holds {}",
             h.arrays
                 .iter()
                 .map(|(n, l)| format!("{n} {l}"))
@@ -255,17 +268,6 @@ pub fn read_checked_binary<T: serde::de::DeserializeOwned>(
                 .join(", "),
             expected.map_or("more than addressable".into(), |e| e.to_string()),
             body.len()
-        )));
-    }
-    let list_json = serde_json::to_vec(&h.arrays).map_err(|e| err(e.to_string()))?;
-    let mut hash = Sha256::new();
-    hash.update(&list_json);
-    hash.update(body);
-    let found = format!("{:x}", hash.finalize());
-    if h.sha256.as_deref() != Some(found.as_str()) {
-        return Err(err(format!(
-            "field `sha256`: the content does not match its checksum (expected {:?}, found {found}): edited or damaged",
-            h.sha256.unwrap_or_default()
         )));
     }
     let meta =
@@ -709,10 +711,17 @@ mod tests {
         *b.last_mut().unwrap() ^= 1;
         std::fs::write(&q, &b).unwrap();
         assert!(msg(&q).contains("`sha256`"), "{}", msg(&q));
-        // Truncated: the length check names the arrays.
+        // Truncated: the checksum no longer matches.
         std::fs::write(&q, &good[..good.len() - 8]).unwrap();
+        assert!(msg(&q).contains("`sha256`"), "{}", msg(&q));
+        // A header whose lengths disagree with the file (the checksum does not cover them).
+        let key = b"\"meta_bytes\":";
+        let i = good.windows(key.len()).position(|w| w == key).unwrap() + key.len();
+        let mut b = good.clone();
+        b[i] = if b[i] == b'9' { b'8' } else { b[i] + 1 };
+        std::fs::write(&q, &b).unwrap();
         assert!(
-            msg(&q).contains("wrong length") && msg(&q).contains("mu 1000"),
+            msg(&q).contains("`meta_bytes`") && msg(&q).contains("mu 1000"),
             "{}",
             msg(&q)
         );

@@ -46,7 +46,7 @@ enum Command {
         /// Output directory.
         #[arg(long)]
         out: PathBuf,
-        /// Continue from <out>/checkpoint.json.
+        /// Continue from <out>/checkpoint.bin.
         #[arg(long)]
         resume: bool,
         /// Wall-clock seconds between checkpoints (finite, ≥ 0).
@@ -202,7 +202,7 @@ fn run() -> Result<()> {
                 capsid::stage2::Outcome::Stopped { step } => {
                     println!(
                         "stopped after step {step}; checkpoint in {}",
-                        out.join("checkpoint.json").display()
+                        out.join(capsid::stage2::CHECKPOINT_FILE).display()
                     );
                 }
             }

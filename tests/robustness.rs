@@ -125,7 +125,7 @@ fn series(dir: &Path) -> serde_json::Value {
 
 /// A good run, then the same directory with τ = 1e-300 (the φ solve of step 1 fails): exit 1,
 /// and the earlier results are exactly as they were; the failed run's checkpoint is
-/// `<out>/checkpoint.json`, and nothing hidden is left.
+/// `<out>/checkpoint.bin`, and nothing hidden is left.
 #[test]
 fn failed_stage_two_rerun_keeps_the_earlier_results() {
     let dir = tmp("failed-rerun");
@@ -146,10 +146,10 @@ fn failed_stage_two_rerun_keeps_the_earlier_results() {
     let err = stderr(&o);
     println!("{err}");
     assert_eq!(o.status.code(), Some(1), "{err}");
-    let ck = out.join("checkpoint.json");
+    let ck = out.join(capsid::stage2::CHECKPOINT_FILE);
     assert!(err.contains(&ck.display().to_string()), "{err}");
     let mut after = snapshot(&out);
-    assert!(after.remove("checkpoint.json").is_some());
+    assert!(after.remove(capsid::stage2::CHECKPOINT_FILE).is_some());
     assert_eq!(
         after.keys().collect::<Vec<_>>(),
         before.keys().collect::<Vec<_>>()
@@ -370,7 +370,7 @@ fn resume_after_a_kill_at_a_recording_step_repeats_the_straight_run() {
     let mut run = morph_cmd(&sc, &from, &b, &["--checkpoint-seconds", "0"])
         .spawn()
         .unwrap();
-    wait_for(&b.join("checkpoint.json"));
+    wait_for(&b.join(capsid::stage2::CHECKPOINT_FILE));
     std::thread::sleep(Duration::from_millis(250));
     assert!(
         run.try_wait().unwrap().is_none(),
@@ -403,20 +403,22 @@ fn resume_after_a_kill_at_a_recording_step_repeats_the_straight_run() {
     std::fs::remove_dir_all(dir).unwrap();
 }
 
-/// A checkpoint whose content was edited, whose schema version is another, or whose arrays have
-/// the wrong length (with a checksum made to fit) is refused, saying which.
+/// A checkpoint whose content was edited, whose schema version is another, whose arrays have the
+/// wrong length (with a checksum made to fit), or that is an older capsid's JSON is refused,
+/// saying which.
 #[test]
 fn edited_or_damaged_checkpoints_are_refused() {
+    use capsid::stage2::{read_checkpoint, CHECKPOINT_FILE, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION};
     let dir = tmp("checkpoint");
     let from = artifact(&dir);
     let out = dir.join("out");
     let sc = morph_scene(&dir.join("sc.json"), serde_json::json!({}));
     let o = morph(&sc, &from, &out, &["--stop-after", "2"]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let ck = out.join("checkpoint.json");
-    let original = std::fs::read_to_string(&ck).unwrap();
-    let resume_err = |text: &str| {
-        std::fs::write(&ck, text).unwrap();
+    let ck = out.join(CHECKPOINT_FILE);
+    let original = std::fs::read(&ck).unwrap();
+    let resume_err = |bytes: &[u8]| {
+        std::fs::write(&ck, bytes).unwrap();
         let o = morph(&sc, &from, &out, &["--resume"]);
         let err = stderr(&o);
         println!("{err}");
@@ -424,37 +426,53 @@ fn edited_or_damaged_checkpoints_are_refused() {
         assert!(!out.join("summary.json").exists());
         err
     };
+    // The first occurrence of `from` in `bytes` replaced by `to`.
+    let replaced = |bytes: &[u8], from: &str, to: &str| -> Vec<u8> {
+        let (f, t) = (from.as_bytes(), to.as_bytes());
+        let i = bytes
+            .windows(f.len())
+            .position(|w| w == f)
+            .unwrap_or_else(|| panic!("{from} not in the checkpoint"));
+        [&bytes[..i], t, &bytes[i + f.len()..]].concat()
+    };
 
-    // Edited fields (the steps taken, the next output).
+    // Edited fields (the steps taken, the next output) and one flipped bit of φ.
     for (from_s, to_s) in [
         ("\"step\":2", "\"step\":9"),
         ("\"next_output\":1", "\"next_output\":99"),
     ] {
-        let edited = original.replacen(from_s, to_s, 1);
-        assert_ne!(edited, original, "{from_s} not in the checkpoint");
-        let err = resume_err(&edited);
+        let err = resume_err(&replaced(&original, from_s, to_s));
         assert!(err.contains("sha256") && err.contains("checksum"), "{err}");
     }
-    // Another schema version; none at all (an older capsid's checkpoint).
-    let edited = original.replacen("\"schema_version\":2", "\"schema_version\":1", 1);
-    assert_ne!(edited, original);
-    let err = resume_err(&edited);
+    let mut flipped = original.clone();
+    let last = flipped.len() - 1;
+    flipped[last] ^= 1;
+    let err = resume_err(&flipped);
+    assert!(err.contains("sha256") && err.contains("checksum"), "{err}");
+    // Another schema version; an older capsid's JSON checkpoint.
+    let v = format!("\"schema_version\":{CHECKPOINT_VERSION}");
+    let err = resume_err(&replaced(&original, &v, "\"schema_version\":1"));
     assert!(
         err.contains("schema_version") && err.contains("version"),
         "{err}"
     );
-    let v: serde_json::Value = serde_json::from_str(&original).unwrap();
-    let err = resume_err(&v["content"].to_string());
+    let err = resume_err(br#"{"schema":"capsid-morph-checkpoint","schema_version":2}"#);
     assert!(err.contains("schema"), "{err}");
-    // φ one value short, the checksum recomputed.
-    let mut content = v["content"].clone();
-    content["state"]["phi"].as_array_mut().unwrap().pop();
-    let body = content.to_string();
-    let text = format!(
-        "{{\"schema\":\"capsid-morph-checkpoint\",\"schema_version\":2,\"sha256\":\"{}\",\"content\":{body}}}\n",
-        capsid::io::sha256_hex(body.as_bytes())
-    );
-    let err = resume_err(&text);
+    // φ one value short, the checksum made to fit.
+    let (meta, mut arrays) = read_checkpoint(&{
+        std::fs::write(&ck, &original).unwrap();
+        ck.clone()
+    })
+    .unwrap();
+    arrays[0].1.pop();
+    let named: Vec<(&str, &[f64])> = arrays
+        .iter()
+        .map(|(n, a)| (n.as_str(), a.as_slice()))
+        .collect();
+    let short = dir.join("short.bin");
+    capsid::io::write_checked_binary(&short, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION, &meta, &named)
+        .unwrap();
+    let err = resume_err(&std::fs::read(&short).unwrap());
     assert!(
         err.contains("state.phi") && err.contains("entries") && !err.contains("another scene"),
         "{err}"
@@ -463,6 +481,28 @@ fn edited_or_damaged_checkpoints_are_refused() {
     std::fs::write(&ck, &original).unwrap();
     let o = morph(&sc, &from, &out, &["--resume"]);
     assert!(o.status.success(), "{}", stderr(&o));
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// A directory holding an older capsid's `checkpoint.json` (and no `checkpoint.bin`): `--resume`
+/// says so instead of starting afresh.
+#[test]
+fn resume_names_an_older_json_checkpoint() {
+    let dir = tmp("old-checkpoint");
+    let from = artifact(&dir);
+    let out = dir.join("out");
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("checkpoint.json"), "{}").unwrap();
+    let sc = morph_scene(&dir.join("sc.json"), serde_json::json!({}));
+    let o = morph(&sc, &from, &out, &["--resume"]);
+    let err = stderr(&o);
+    println!("{err}");
+    assert!(!o.status.success());
+    assert!(
+        err.contains("checkpoint.json") && err.contains("older capsid"),
+        "{err}"
+    );
+    assert!(!out.join("summary.json").exists());
     std::fs::remove_dir_all(dir).unwrap();
 }
 

@@ -216,6 +216,11 @@ fn read_json(p: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
 }
 
+/// A run's checkpoint: its JSON header and its arrays by name.
+fn read_ckpt(dir: &Path) -> (serde_json::Value, Vec<(String, Vec<f64>)>) {
+    stage2::read_checkpoint(&dir.join(stage2::CHECKPOINT_FILE)).unwrap()
+}
+
 // ---------------------------------------------------------------------------------------------
 // 1. A sphere with uniform κ_N stays a sphere.
 // ---------------------------------------------------------------------------------------------
@@ -490,7 +495,7 @@ fn end_to_end_scene_writes_consistent_outputs() {
     assert_eq!(s.steps, 4);
     assert_eq!((s.particles_stage1, s.particles_initial), (12, 12));
     assert_eq!(s.defects_initial, 12);
-    assert!(!out.join("checkpoint.json").exists());
+    assert!(!out.join(stage2::CHECKPOINT_FILE).exists());
     // summary.json on disk is the returned summary.
     let back: MorphSummary =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
@@ -566,7 +571,7 @@ fn straight_and_resumed(
         Outcome::Stopped { step } => assert_eq!(step, 3),
         Outcome::Finished(_) => panic!("did not stop"),
     }
-    assert!(b.join("checkpoint.json").exists());
+    assert!(b.join(stage2::CHECKPOINT_FILE).exists());
     assert!(!b.join("summary.json").exists());
     inspect(&b);
     let resume = Stage2Options {
@@ -581,8 +586,7 @@ fn straight_and_resumed(
 fn resume_reproduces_the_straight_run_bitwise() {
     let sc = morph_scene(serde_json::json!({"t_end": 0.006, "output_times": [0.0, 0.006]}));
     let (sa, sb, a, b) = straight_and_resumed(&sc, ("straight", "split"), |b| {
-        let ck = read_json(&b.join("checkpoint.json"));
-        let c = &ck["content"];
+        let (c, _) = read_ckpt(b);
         assert_eq!(c["state"]["step"], 3);
         // Entries for steps 0, 1, 2: step 3 (a recording step) is the resumed run's to write.
         assert_eq!(
@@ -809,12 +813,11 @@ fn bad_input_is_a_clear_error_and_overwrites_nothing() {
 
 /// The checkpoint holds the last good state: step 0 here, finite.
 fn assert_good_checkpoint(dir: &Path) {
-    let c = read_json(&dir.join("checkpoint.json"));
-    let st = &c["content"]["state"];
-    assert_eq!(st["step"], 0, "checkpoint step");
-    for f in ["phi", "rho"] {
-        let v = st[f].as_array().unwrap();
-        assert!(!v.is_empty() && v.iter().all(|x| x.as_f64().is_some_and(f64::is_finite)));
+    let (c, arrays) = read_ckpt(dir);
+    assert_eq!(c["state"]["step"], 0, "checkpoint step");
+    for f in ["state.phi", "state.rho"] {
+        let (_, v) = arrays.iter().find(|(n, _)| n == f).unwrap();
+        assert!(!v.is_empty() && v.iter().all(|x| x.is_finite()), "{f}");
     }
     assert!(!dir.join("summary.json").exists());
 }
@@ -832,7 +835,7 @@ fn blow_up_is_a_documented_error_with_a_checkpoint() {
         .err()
         .expect("must fail");
     println!("blow-up, solver: {e}");
-    let ck = out.join("checkpoint.json").display().to_string();
+    let ck = out.join(stage2::CHECKPOINT_FILE).display().to_string();
     match &e {
         Stage2Error::Evolution {
             err:
@@ -869,7 +872,7 @@ fn blow_up_is_a_documented_error_with_a_checkpoint() {
             assert!(*rel > 1e-9 && *time == 1.0, "{e}");
             assert_eq!(
                 checkpoint,
-                &out.join("checkpoint.json").display().to_string()
+                &out.join(stage2::CHECKPOINT_FILE).display().to_string()
             );
         }
         other => panic!("unexpected error {other:?}"),
@@ -1171,8 +1174,8 @@ fn resume_after_a_density_fallback_is_bitwise() {
         "tau": 0.1, "t_end": 0.6, "output_times": [0.0, 0.6], "max_iters": 200, "rebuild_every": 0
     }));
     let (sa, sb, _, _) = straight_and_resumed(&sc, ("fallback_straight", "fallback_split"), |b| {
-        let ck = read_json(&b.join("checkpoint.json"));
-        let st = &ck["content"]["state"];
+        let (ck, _) = read_ckpt(b);
+        let st = &ck["state"];
         println!(
             "checkpoint density_spectral_tau = {}",
             st["density_spectral_tau"]

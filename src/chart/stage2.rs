@@ -217,7 +217,7 @@ struct Probe2 {
     phi_iterations: f64,
     rho_iterations: f64,
     wall: f64,
-    /// A failed run left checkpoint.json (the last good state).
+    /// A failed run left its checkpoint (the last good state).
     checkpoint: bool,
     surface: Option<crate::io::TriMeshData>,
     asphericity: f64,
@@ -298,7 +298,7 @@ fn probe2(base: &MorphScene, extra: serde_json::Value, from: &Path, dir: &Path) 
             phi_iterations: mean(&ts.phi_iterations),
             rho_iterations: mean(&ts.rho_iterations),
             wall,
-            checkpoint: dir.join("checkpoint.json").exists(),
+            checkpoint: dir.join(stage2::CHECKPOINT_FILE).exists(),
             surface: None,
             asphericity: f64::NAN,
             mass_drift,
@@ -359,7 +359,7 @@ fn failure_charts(
     }))?;
 
     // 1. Stability map: 10 steps at τ, stable = the run finishes (solves converge, φ and ρ
-    //    stay bounded, no NaN); every failure must leave checkpoint.json.
+    //    stay bounded, no NaN); every failure must leave its checkpoint.
     let hs: Vec<f64> = if quick { vec![0.6] } else { vec![0.6, 0.5] };
     let steps = 10.0;
     let (lo, hi, ratio) = (1e-3, 10.0, 1.5);

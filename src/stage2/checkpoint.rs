@@ -1,0 +1,243 @@
+//! The stage-two checkpoint, `<out>/checkpoint.bin` ([`crate::io::write_checked_binary`]): the
+//! fields φ, ρ, μ and κ_N as raw f64, everything else (scene, artifact checksum, step, the run's
+//! record so far) as JSON in its header. Schema version and SHA-256 are checked on reading, and
+//! the arrays against the grid.
+
+use super::outputs::{SurfaceRef, TimeSeries};
+use super::Stage2Error;
+use crate::diffuse::evolution::{Morph, MorphState, StepStats};
+use crate::io::{read_checked_binary, write_checked_binary, IoError};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// File name of the checkpoint in the output directory.
+pub const CHECKPOINT_FILE: &str = "checkpoint.bin";
+/// The JSON checkpoint of capsid before the binary form: refused with a message, not ignored.
+pub const OLD_CHECKPOINT_FILE: &str = "checkpoint.json";
+/// Schema of the stage-two checkpoint.
+pub const CHECKPOINT_SCHEMA: &str = "capsid-morph-checkpoint";
+/// 3: the binary form (2 was checked JSON).
+pub const CHECKPOINT_VERSION: u32 = 3;
+
+/// [`StepStats`] in a checkpoint (the profile margin is ∞ without negative tension, which JSON
+/// cannot hold: `None` there).
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub(super) struct LastStats {
+    pub phi_iterations: usize,
+    pub rho_iterations: usize,
+    pub band_cells: usize,
+    #[serde(default)]
+    pub phi_inner_iterations: usize,
+    #[serde(default)]
+    pub phi_cells: usize,
+    pub profile_margin: Option<f64>,
+}
+
+impl From<StepStats> for LastStats {
+    fn from(s: StepStats) -> Self {
+        LastStats {
+            phi_iterations: s.phi_iterations,
+            rho_iterations: s.rho_iterations,
+            band_cells: s.band_cells,
+            phi_inner_iterations: s.phi_inner_iterations,
+            phi_cells: s.phi_cells,
+            profile_margin: Some(s.profile_margin).filter(|v| v.is_finite()),
+        }
+    }
+}
+
+/// A run's record besides the fields: what a resumed run needs to repeat the straight one.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub(super) struct Record {
+    pub series: TimeSeries,
+    pub surfaces: Vec<SurfaceRef>,
+    /// The VTU text of each surface in `surfaces`, written to `<out>` when the run ends.
+    pub surface_vtu: Vec<String>,
+    pub next_output: usize,
+    /// Sums of the φ and ρ iterations over the steps taken.
+    pub iter_sums: (usize, usize),
+    /// Solver statistics of the last step (they go into the next time-series entry).
+    pub last_stats: LastStats,
+    /// F_H + P_A + P_V at the last recording (the decay check with ρ frozen).
+    pub last_total: Option<f64>,
+    pub particles_initial: usize,
+    pub defects_initial: usize,
+}
+
+/// The scalar part of [`MorphState`]; its fields travel as arrays.
+#[derive(Serialize, Deserialize)]
+struct StateMeta {
+    time: f64,
+    step: usize,
+    density_spectral_tau: Option<f64>,
+}
+
+/// The JSON header of a checkpoint.
+#[derive(Serialize, Deserialize)]
+struct Meta {
+    scene: serde_json::Value,
+    from_sha256: String,
+    state: StateMeta,
+    a0: f64,
+    v0: f64,
+    wall_s: f64,
+    #[serde(flatten)]
+    record: Record,
+}
+
+/// What a checkpoint restores.
+pub(super) struct Resumed {
+    pub state: MorphState,
+    pub kappa_n: Vec<f64>,
+    pub a0: f64,
+    pub v0: f64,
+    pub wall_s: f64,
+    pub record: Record,
+}
+
+/// Writes and reads the checkpoint of one run (scene and artifact fixed).
+pub(super) struct Checkpointer {
+    pub path: PathBuf,
+    scene: serde_json::Value,
+    from_sha256: String,
+    /// Where the time series is also written at each checkpoint, for inspecting a stopped run;
+    /// `None` when the directory holds an earlier run's results, which are never touched.
+    timeseries: Option<PathBuf>,
+}
+
+impl Checkpointer {
+    pub fn new(
+        out_dir: &Path,
+        scene: serde_json::Value,
+        from_sha256: String,
+        earlier_results: bool,
+    ) -> Checkpointer {
+        Checkpointer {
+            path: out_dir.join(CHECKPOINT_FILE),
+            scene,
+            from_sha256,
+            timeseries: (!earlier_results).then(|| out_dir.join("timeseries.json")),
+        }
+    }
+
+    pub fn save(&self, m: &Morph, record: &Record, wall_s: f64) -> Result<(), IoError> {
+        let meta = Meta {
+            scene: self.scene.clone(),
+            from_sha256: self.from_sha256.clone(),
+            state: StateMeta {
+                time: m.state.time,
+                step: m.state.step,
+                density_spectral_tau: m.state.density_spectral_tau,
+            },
+            a0: m.a0,
+            v0: m.v0,
+            wall_s,
+            record: record.clone(),
+        };
+        write_checked_binary(
+            &self.path,
+            CHECKPOINT_SCHEMA,
+            CHECKPOINT_VERSION,
+            &meta,
+            &[
+                ("state.phi", &m.state.phi),
+                ("state.rho", &m.state.rho),
+                ("state.mu", &m.state.mu),
+                ("kappa_n", &m.kappa_n),
+            ],
+        )?;
+        if let Some(p) = &self.timeseries {
+            let text = serde_json::to_string_pretty(&record.series).expect("serialises") + "\n";
+            crate::io::write_atomic(p, text.as_bytes())?;
+        }
+        Ok(())
+    }
+
+    /// The checkpoint as an error names it: its path, or why it could not be written.
+    pub fn name(&self, saved: Result<(), IoError>) -> String {
+        match saved {
+            Ok(()) => self.path.display().to_string(),
+            Err(e) => format!("(none: {e})"),
+        }
+    }
+
+    /// Read the checkpoint of this scene and artifact for a grid of `cells` cells and a scene
+    /// with `n_outputs` output times; refused, saying which field, when it does not fit.
+    pub fn load(&self, cells: usize, n_outputs: usize) -> Result<Resumed, Stage2Error> {
+        let refuse = |msg: String| Stage2Error::Checkpoint {
+            path: self.path.display().to_string(),
+            msg,
+        };
+        let (meta, arrays): (Meta, _) =
+            read_checked_binary(&self.path, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION)
+                .map_err(Stage2Error::CheckpointRead)?;
+        if meta.scene != self.scene || meta.from_sha256 != self.from_sha256 {
+            return Err(refuse(
+                "belongs to another scene or artifact (field `scene`); remove it or run without --resume".into(),
+            ));
+        }
+        let names = ["state.phi", "state.rho", "state.mu", "kappa_n"];
+        let mut fields: Vec<Vec<f64>> = Vec::new();
+        for want in names {
+            let Some((_, a)) = arrays.iter().find(|(n, _)| n == want) else {
+                return Err(refuse(format!(
+                    "array `{want}` is missing; remove it or run without --resume"
+                )));
+            };
+            if a.len() != cells {
+                return Err(refuse(format!(
+                    "array `{want}` has {} entries, {cells} expected (the grid has {cells} cells); remove it or run without --resume",
+                    a.len()
+                )));
+            }
+            fields.push(a.clone());
+        }
+        let rec = &meta.record;
+        let rows = rec.series.time.len();
+        if rec.surface_vtu.len() != rec.surfaces.len() {
+            return Err(refuse(format!(
+                "array `surface_vtu` has {} entries, {} expected (one per surface); remove it or run without --resume",
+                rec.surface_vtu.len(),
+                rec.surfaces.len()
+            )));
+        }
+        if rec.next_output > n_outputs
+            || rec.surfaces.len() > n_outputs + 1
+            || rec.series.wall_s.len() != rows
+            || rec.series.phi_iterations.len() != rows
+            || rec.series.profile_margin.len() != rows
+        {
+            return Err(refuse(
+                "fields `next_output`, `surfaces` or `series` do not fit the scene's output times; remove it or run without --resume".into(),
+            ));
+        }
+        let kappa_n = fields.pop().expect("four fields");
+        let mu = fields.pop().expect("four fields");
+        let rho = fields.pop().expect("four fields");
+        let phi = fields.pop().expect("four fields");
+        Ok(Resumed {
+            state: MorphState {
+                phi,
+                rho,
+                mu,
+                time: meta.state.time,
+                step: meta.state.step,
+                density_spectral_tau: meta.state.density_spectral_tau,
+            },
+            kappa_n,
+            a0: meta.a0,
+            v0: meta.v0,
+            wall_s: meta.wall_s,
+            record: meta.record,
+        })
+    }
+}
+
+/// A checkpoint's header and fields, for inspection (tests, scripts): the JSON header and the
+/// arrays by name.
+#[allow(clippy::type_complexity)]
+pub fn read_checkpoint(
+    path: &Path,
+) -> Result<(serde_json::Value, Vec<(String, Vec<f64>)>), IoError> {
+    read_checked_binary(path, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION)
+}

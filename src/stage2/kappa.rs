@@ -1,0 +1,57 @@
+//! κ_N on the grid from the 3-D particles: DDL from the defects, VBS from every particle's g.
+
+use super::particles::Particle3;
+use super::scene::{MorphScene, StiffnessModel};
+use super::Stage2Error;
+use crate::diffuse::evolution::Morph;
+use crate::stiffness::{Ddl, Vbs};
+
+/// κ_N at every cell centre for the scene's stiffness model.
+pub(super) fn build_kappa(
+    scene: &MorphScene,
+    m: &Morph,
+    parts: &[Particle3],
+    a: f64,
+) -> Result<Vec<f64>, Stage2Error> {
+    let g = &m.grid;
+    let centres: Vec<[f64; 3]> = (0..g.len())
+        .map(|p| {
+            let [i, j, k] = g.ijk(p);
+            g.centre(i, j, k)
+        })
+        .collect();
+    Ok(match scene.stiffness {
+        StiffnessModel::Ddl { m_n, delta } => {
+            let defects: Vec<[f64; 3]> = parts
+                .iter()
+                .filter(|p| p.coordination != 6)
+                .map(|p| p.position)
+                .collect();
+            Ddl::new(defects, m_n, a, delta)?.kappa_many(&centres)
+        }
+        StiffnessModel::Vbs { m_n, beta, delta } => {
+            let e = m
+                .e_kappa(&m.state.phi)
+                .map_err(|err| Stage2Error::Evolution {
+                    err,
+                    checkpoint: "(none)".into(),
+                })?;
+            let band = m.band(&e);
+            let band_pts: Vec<[f64; 3]> = centres
+                .iter()
+                .zip(&band)
+                .filter(|(_, b)| **b > 0.0)
+                .map(|(c, _)| *c)
+                .collect();
+            let vbs = Vbs::new(
+                parts.iter().map(|p| p.position).collect(),
+                parts.iter().map(|p| p.g).collect(),
+                beta,
+                m_n,
+                delta,
+                &band_pts,
+            )?;
+            vbs.kappa_many(&centres)
+        }
+    })
+}

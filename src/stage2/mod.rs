@@ -1,0 +1,699 @@
+//! Stage two driver: defects artifact → diffuse initial state → coupled evolution → isosurfaces,
+//! time series, summary, with checkpoints and `--resume`.
+//!
+//! - Shape: a sphere of the stage-one radius R in the box [−L, L]³, L = `box_half_width`, or
+//!   `box_scale`·R (the paper's Fig 7.1 margin is 15/11.5); L − R must exceed the layer width.
+//!   φ = ½(1 + tanh(d/(√2κ))), d = R − |x|.
+//! - ρ: the stage-one density extended constant along the normal (closest point on the stage-one
+//!   mesh, barycentric interpolation), on the band where e_κ > band_cut · max e_κ.
+//! - Optional first step of the paper (`relax_time` > 0): the diffuse PFC alone, φ fixed.
+//! - Particles in 3-D: cells where ρ̃ = e_κρ > 0 is a maximum over its 26 neighbours, refined by a
+//!   parabola per axis; coordination from the convex hull of their directions from the centroid.
+//! - κ_N (DDL or VBS) is built from the 3-D particles at the start and rebuilt every
+//!   `rebuild_every` steps (default 50 for DDL, 0 = never for VBS), so it follows the particles.
+//!
+//! Output directory: one run at a time (`<out>/.capsid.lock`, [`crate::io::DirLock`]; a second run
+//! is refused naming the first one's pid, a crashed run's lock is taken over). The results
+//! (`summary.json`, `timeseries.json`, `surfaces.pvd`, `surface_*.vtu`) are kept in memory during
+//! the run, written into `<out>/.run-<pid>` at the end and swapped in as a whole
+//! ([`crate::io::Staging`]); a failed or killed run leaves an earlier run's results as they were.
+//! Its checkpoint is `<out>/checkpoint.bin` ([`checkpoint`]; every `checkpoint_seconds`, on
+//! failure, and on a failed final write), which `--resume` continues; it holds the fields as raw
+//! f64, the surfaces written so far and the time series, carries a schema version and a SHA-256
+//! of its content, and is refused when either does not match. Where `<out>` holds no earlier result set (no `summary.json`), each checkpoint
+//! also writes the time series so far to `<out>/timeseries.json`, so that a stopped or failed run
+//! can be inspected (`capsid chart --stage2` reads it); an earlier result set is never touched.
+
+//!
+//! The pieces: [`scene`] (fields and validation), [`particles`] (maxima in 3-D), [`kappa`] (κ_N
+//! from them), [`steady`] (the stopping criterion), [`outputs`] (time series, surfaces, summary),
+//! [`checkpoint`]; this file is the driver [`run`]: set-up, start or resume, the time loop (record,
+//! step, rebuild κ_N, checkpoint), and the final write. The numerics are in [`crate::diffuse`].
+
+pub mod checkpoint;
+mod kappa;
+pub mod outputs;
+pub mod particles;
+pub mod scene;
+pub mod steady;
+
+pub use checkpoint::{read_checkpoint, CHECKPOINT_FILE, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION};
+pub use outputs::{asphericity, peak_memory_mb, MorphSummary, SurfaceRef, TimeSeries};
+pub use particles::{centroid, particles_3d, Particle3};
+pub use scene::{MorphScene, StiffnessModel};
+pub use steady::{steady_rates, Steady, StopInfo};
+
+use crate::artifact::DefectsArtifact;
+use crate::diffuse::evolution::{layer_width, profile, Morph, MorphError, MorphParams, MorphState};
+use crate::diffuse::grid::Grid;
+use crate::diffuse::init::DensityExtension;
+use crate::io::{sha256_file, vtu_string, DirLock, IoError, Staging, TriMeshData};
+use crate::mesh::{norm, normalize, sub};
+use checkpoint::{Checkpointer, Record, OLD_CHECKPOINT_FILE};
+use outputs::{is_result_file, pvd_string, surface_of};
+use std::io::IsTerminal;
+use std::path::Path;
+use std::time::Instant;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Stage2Error {
+    #[error("artifact: {0}")]
+    Params(#[from] crate::potential::ParamsError),
+    #[error(transparent)]
+    Artifact(#[from] crate::artifact::ArtifactError),
+    #[error("field `box_half_width`/`box_scale`: the box half-width {half} leaves a margin {margin:.3} around R = {radius}, less than the interface layer ({layer:.3}); enlarge the box")]
+    BoxTooSmall {
+        half: f64,
+        margin: f64,
+        radius: f64,
+        layer: f64,
+    },
+    #[error("initial state: {found} particles detected in 3-D, and they could not be triangulated (need ≥ 4 with Σ(6 − n) = 12); check the artifact and `band_cut`")]
+    Particles { found: usize },
+    #[error("field `stabilization`: must be ≥ epsilon = {epsilon} of the artifact so that the density matrix is SPD (got {got})")]
+    Stabilization { epsilon: f64, got: f64 },
+    #[error("field `h`: the grid would have {cells} cells, more than the limit {limit}")]
+    GridTooLarge { cells: usize, limit: usize },
+    #[error(
+        "{path}: field `particles`: the scene is for {want} particles, the artifact has {got}"
+    )]
+    ParticleCount {
+        path: String,
+        want: usize,
+        got: usize,
+    },
+    #[error("initial state: {0}")]
+    Init(#[from] crate::diffuse::init::InitError),
+    #[error("grid: {0}")]
+    Grid(#[from] crate::diffuse::grid::GridError),
+    #[error("bending stiffness: {0}")]
+    Stiffness(#[from] crate::stiffness::StiffnessError),
+    #[error("{err}; the last good state is in {checkpoint}")]
+    Evolution { err: MorphError, checkpoint: String },
+    #[error("isosurface: {0}")]
+    Iso(#[from] crate::diffuse::isosurface::IsoError),
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
+    #[error("{path}: checkpoint: {msg}")]
+    Checkpoint { path: String, msg: String },
+    #[error("unreadable checkpoint: {0}; remove it or run without --resume")]
+    CheckpointRead(IoError),
+    #[error("{err}; the results in {out} are as they were; {checkpoint}")]
+    Write {
+        err: IoError,
+        out: String,
+        /// Where the final state went ("the final state is in …"), or why nowhere.
+        checkpoint: String,
+    },
+    #[error("option `checkpoint_seconds`: must be a finite number ≥ 0 (got {0})")]
+    CheckpointSeconds(f64),
+    #[error("energy rose from {before} to {after} (relative {rel:.3e}) at t = {time} with the density frozen; the last good state is in {checkpoint}")]
+    EnergyRise {
+        before: f64,
+        after: f64,
+        rel: f64,
+        time: f64,
+        checkpoint: String,
+    },
+}
+
+pub struct Stage2Options {
+    pub resume: bool,
+    pub checkpoint_seconds: f64,
+    pub progress: bool,
+    /// Stop after this many steps of this invocation, at the point where a periodic checkpoint is
+    /// written (after the step, before that step's time-series entry and surface): what a run
+    /// killed right after a checkpoint leaves. For tests of resume.
+    pub stop_after: Option<usize>,
+}
+
+impl Default for Stage2Options {
+    fn default() -> Self {
+        Stage2Options {
+            resume: false,
+            checkpoint_seconds: 120.0,
+            progress: std::io::stderr().is_terminal() && std::env::var_os("CI").is_none(),
+            stop_after: None,
+        }
+    }
+}
+
+/// Outcome of a run: finished, or stopped early by `stop_after` (checkpoint written).
+pub enum Outcome {
+    Finished(Box<MorphSummary>),
+    Stopped { step: usize },
+}
+
+/// What a run derives from its scene and artifact before the first step.
+struct Setup {
+    art: DefectsArtifact,
+    from_sha256: String,
+    scene_json: serde_json::Value,
+    /// Stage-one radius and lattice spacing.
+    radius: f64,
+    lattice_spacing: f64,
+    /// Box half-width, a whole number of cells.
+    half: f64,
+    rebuild_every: usize,
+    /// The stage-one density, to be extended into the box.
+    extension: DensityExtension,
+}
+
+/// The largest grid a run may allocate.
+const MAX_CELLS: usize = 50_000_000;
+
+impl Setup {
+    /// Read and check the artifact, size the box and grid, and build the evolution with φ the
+    /// sphere of radius R (ρ is set by the fresh start or the checkpoint).
+    fn new(scene: &MorphScene, from: &Path) -> Result<(Setup, Morph), Stage2Error> {
+        let (art, mesh) = DefectsArtifact::load_checked(from)?;
+        if let Some(want) = scene.particles {
+            if want != art.summary.n_particles {
+                return Err(Stage2Error::ParticleCount {
+                    path: from.display().to_string(),
+                    want,
+                    got: art.summary.n_particles,
+                });
+            }
+        }
+        let from_sha256 = sha256_file(from)?;
+        let scene_json = serde_json::to_value(scene).expect("scene serialises");
+        let r = art.resolved.radius;
+        let l = scene.box_half_width.unwrap_or(scene.box_scale * r);
+        if l - r < layer_width(scene.kappa) {
+            return Err(Stage2Error::BoxTooSmall {
+                half: l,
+                margin: l - r,
+                radius: r,
+                layer: layer_width(scene.kappa),
+            });
+        }
+        // Whole cells: round the half-width up to a multiple of h.
+        let ncell = (2.0 * l / scene.h).ceil();
+        let half = 0.5 * ncell * scene.h;
+        let cells = (ncell as usize).pow(3);
+        if cells > MAX_CELLS {
+            return Err(Stage2Error::GridTooLarge {
+                cells,
+                limit: MAX_CELLS,
+            });
+        }
+        let crate::potential::PfcParams { epsilon, rho_mean } =
+            crate::potential::PfcParams::from_scene(&art.scene)?;
+        if scene.couple_density && scene.stabilization < epsilon {
+            return Err(Stage2Error::Stabilization {
+                epsilon,
+                got: scene.stabilization,
+            });
+        }
+        let rebuild_every = scene.rebuild_every.unwrap_or(match scene.stiffness {
+            StiffnessModel::Ddl { .. } => 50,
+            StiffnessModel::Vbs { .. } => 0,
+        });
+        let grid = Grid::from_box([-half; 3], [half; 3], scene.h)?;
+        let k = scene.kappa;
+        let phi = grid.sample(|x| profile(r - norm(x), k));
+        let params = MorphParams {
+            kappa: k,
+            gamma: scene.gamma,
+            m_a: scene.m_a,
+            m_v: scene.m_v,
+            tau: scene.tau,
+            epsilon,
+            xi: scene.xi,
+            band_cut: scene.band_cut,
+            stabilization: scene.stabilization,
+            couple_density: scene.couple_density,
+            solver_tol: scene.solver_tol,
+            max_iters: scene.max_iters,
+            restart: scene.gmres_restart,
+            tension: scene.tension,
+            phi_solver: scene.phi_solver,
+            phi_band_tol: scene.phi_band_tol,
+            preconditioner: scene.phi_preconditioner,
+            density_preconditioner: scene.density_preconditioner,
+            printed_signs: false,
+        };
+        let extension = DensityExtension::new(&mesh, 1.0)?.with_fill(rho_mean)?;
+        let n = grid.len();
+        let morph =
+            Morph::new(grid, params, vec![1.0; n], phi, vec![rho_mean; n]).map_err(|err| {
+                Stage2Error::Evolution {
+                    err,
+                    checkpoint: "(none)".into(),
+                }
+            })?;
+        let setup = Setup {
+            lattice_spacing: art.resolved.lattice_spacing,
+            art,
+            from_sha256,
+            scene_json,
+            radius: r,
+            half,
+            rebuild_every,
+            extension,
+        };
+        Ok((setup, morph))
+    }
+}
+
+/// A fresh start: ρ extended from stage one into the layer, the optional diffuse-PFC relaxation,
+/// the 3-D particles and κ_N from them.
+fn fresh_start(
+    scene: &MorphScene,
+    s: &Setup,
+    m: &mut Morph,
+    evo: impl Fn(MorphError) -> Stage2Error,
+) -> Result<Record, Stage2Error> {
+    let none = |err| Stage2Error::Evolution {
+        err,
+        checkpoint: "(none)".into(),
+    };
+    let e0 = m.e_kappa(&m.state.phi).map_err(none)?;
+    let band0 = m.band(&e0);
+    m.state.rho = s.extension.extend(&m.grid, Some((&band0, 0.0)))?;
+    if scene.couple_density {
+        m.refresh_mu().map_err(&evo)?;
+    }
+    if scene.relax_time > 0.0 {
+        m.relax_density(
+            scene.relax_tau,
+            (scene.relax_time / scene.relax_tau).ceil() as usize,
+        )
+        .map_err(&evo)?;
+    }
+    let parts = particles_3d(m).map_err(&evo)?;
+    if parts.len() < 4 || parts.iter().any(|p| p.coordination == 0) {
+        return Err(Stage2Error::Particles { found: parts.len() });
+    }
+    let record = Record {
+        particles_initial: parts.len(),
+        defects_initial: parts.iter().filter(|p| p.coordination != 6).count(),
+        ..Record::default()
+    };
+    m.kappa_n = kappa::build_kappa(scene, m, &parts, s.lattice_spacing)?;
+    Ok(record)
+}
+
+/// The state after the last step that passed: restored into the checkpoint on a failure.
+#[derive(Clone)]
+struct Good {
+    state: MorphState,
+    kappa_n: Vec<f64>,
+    record: Record,
+}
+
+impl Good {
+    fn of(m: &Morph, record: &Record) -> Good {
+        Good {
+            state: m.state.clone(),
+            kappa_n: m.kappa_n.clone(),
+            record: record.clone(),
+        }
+    }
+
+    /// Restore into `m` and write it as the checkpoint; the checkpoint's name for the error.
+    fn save(&self, m: &mut Morph, ck: &Checkpointer, wall_s: f64) -> String {
+        m.state = self.state.clone();
+        m.kappa_n = self.kappa_n.clone();
+        ck.name(ck.save(m, &self.record, wall_s))
+    }
+}
+
+/// A recorded row that ends the run with an error (the caller writes the good checkpoint).
+enum RowFailure {
+    NonFiniteEnergy {
+        step: usize,
+        time: f64,
+    },
+    EnergyRise {
+        before: f64,
+        after: f64,
+        rel: f64,
+        time: f64,
+    },
+}
+
+impl RowFailure {
+    fn into_error(self, checkpoint: String) -> Stage2Error {
+        match self {
+            RowFailure::NonFiniteEnergy { step, time } => Stage2Error::Evolution {
+                err: MorphError::BlowUp {
+                    step,
+                    time,
+                    what: "non-finite energy".into(),
+                },
+                checkpoint,
+            },
+            RowFailure::EnergyRise {
+                before,
+                after,
+                rel,
+                time,
+            } => Stage2Error::EnergyRise {
+                before,
+                after,
+                rel,
+                time,
+                checkpoint,
+            },
+        }
+    }
+}
+
+/// A surface for the result set: its VTU text and reference (written when the run ends).
+fn push_surface(record: &mut Record, surf: &crate::diffuse::isosurface::SurfaceMesh, time: f64) {
+    let file = format!("surface_{:04}.vtu", record.next_output);
+    let data = TriMeshData {
+        points: surf.vertices.clone(),
+        triangles: surf.triangles.clone(),
+        point_data: surf.point_data.clone(),
+    };
+    record.surface_vtu.push(vtu_string(&data));
+    record.surfaces.push(SurfaceRef { file, time });
+}
+
+/// Whether the steady criterion holds at the last row of the series.
+fn is_steady(scene: &MorphScene, series: &TimeSeries) -> bool {
+    scene.steady.as_ref().is_some_and(|st| {
+        steady_rates(series, st, scene.couple_density)
+            .is_some_and(|(ra, re)| ra < st.asphericity_rate && re < st.energy_rate)
+    })
+}
+
+/// One time-series row at the current state: energies, isosurface, particles, the last step's
+/// solver statistics; the surface where the row is an output time (or the steady stop); the
+/// energy checks.
+fn record_row(
+    scene: &MorphScene,
+    m: &Morph,
+    rec: &mut Record,
+    outputs: &[f64],
+    is_output: bool,
+    wall_s: f64,
+    evo: impl Fn(MorphError) -> Stage2Error,
+) -> Result<Option<RowFailure>, Stage2Error> {
+    let t = m.state.time;
+    let en = m.energies().map_err(&evo)?;
+    let surf = surface_of(m)?;
+    let parts = if scene.couple_density {
+        particles_3d(m).map_err(&evo)?.len()
+    } else {
+        0
+    };
+    let s = &mut rec.series;
+    s.time.push(t);
+    s.f_pfc.push(en.pfc);
+    s.f_helfrich.push(en.helfrich);
+    s.penalty_area.push(en.penalty_area);
+    s.penalty_volume.push(en.penalty_volume);
+    s.a_kappa.push(en.a_kappa);
+    s.v_kappa.push(en.v_kappa);
+    s.rho_mass.push(en.rho_mass);
+    s.area.push(surf.area());
+    s.volume.push(surf.volume());
+    s.asphericity.push(asphericity(&surf));
+    s.particles.push(parts);
+    s.phi_iterations.push(rec.last_stats.phi_iterations);
+    s.rho_iterations.push(rec.last_stats.rho_iterations);
+    s.profile_margin
+        .push(rec.last_stats.profile_margin.filter(|v| *v > 0.0));
+    s.wall_s.push(wall_s);
+    let total = en.helfrich + en.penalty_area + en.penalty_volume;
+    if !total.is_finite() {
+        return Ok(Some(RowFailure::NonFiniteEnergy {
+            step: m.state.step,
+            time: t,
+        }));
+    }
+    // With ρ frozen the scheme is a discrete gradient flow of F_H + P_A + P_V.
+    if !scene.couple_density {
+        if let Some(prev) = rec.last_total {
+            let rel = (total - prev) / prev.abs().max(1e-300);
+            if rel > 1e-9 {
+                return Ok(Some(RowFailure::EnergyRise {
+                    before: prev,
+                    after: total,
+                    rel,
+                    time: t,
+                }));
+            }
+        }
+        rec.last_total = Some(total);
+    }
+    // A steady stop writes its surface as the last one, output time or not.
+    if is_output || is_steady(scene, &rec.series) {
+        push_surface(rec, &surf, t);
+    }
+    if is_output {
+        rec.next_output += 1;
+        while rec.next_output < outputs.len() && outputs[rec.next_output] <= t + 0.5 * scene.tau {
+            rec.next_output += 1;
+        }
+    }
+    Ok(None)
+}
+
+/// Run a stage-two scene from a defects artifact.
+pub fn run(
+    scene: &MorphScene,
+    from: &Path,
+    out_dir: &Path,
+    opts: &Stage2Options,
+) -> Result<Outcome, Stage2Error> {
+    if !(opts.checkpoint_seconds.is_finite() && opts.checkpoint_seconds >= 0.0) {
+        return Err(Stage2Error::CheckpointSeconds(opts.checkpoint_seconds));
+    }
+    let start = Instant::now();
+    let (setup, mut m) = Setup::new(scene, from)?;
+    let mut outputs: Vec<f64> = scene.output_times.clone();
+    outputs.sort_by(f64::total_cmp);
+    // One run at a time in `out_dir`; what a killed run left there (staging, temporaries) goes.
+    let _lock = DirLock::acquire(out_dir)?;
+    crate::io::remove_leftovers(out_dir);
+    // An earlier run's results are kept whole until this run's replace them.
+    let earlier = out_dir.join("summary.json").exists();
+    let ck = Checkpointer::new(
+        out_dir,
+        setup.scene_json.clone(),
+        setup.from_sha256.clone(),
+        earlier,
+    );
+    let evo = |err: MorphError| Stage2Error::Evolution {
+        err,
+        checkpoint: ck.path.display().to_string(),
+    };
+    let (mut rec, wall_before) = if opts.resume && ck.path.exists() {
+        let r = ck.load(m.grid.len(), outputs.len())?;
+        m.state = r.state;
+        m.kappa_n = r.kappa_n;
+        m.a0 = r.a0;
+        m.v0 = r.v0;
+        (r.record, r.wall_s)
+    } else if opts.resume && out_dir.join(OLD_CHECKPOINT_FILE).exists() {
+        return Err(Stage2Error::Checkpoint {
+            path: out_dir.join(OLD_CHECKPOINT_FILE).display().to_string(),
+            msg: "a checkpoint of an older capsid (JSON, before the binary checkpoint.bin): this build cannot resume it; remove it or run without --resume".into(),
+        });
+    } else {
+        (fresh_start(scene, &setup, &mut m, evo)?, 0.0)
+    };
+    let wall = |start: &Instant| wall_before + start.elapsed().as_secs_f64();
+    let steps_total = (scene.t_end / scene.tau).round() as usize;
+    let mut last_ckpt = Instant::now();
+    let mut steps_here = 0usize;
+    let mut steady_stop = false;
+    let mut good = Good::of(&m, &rec);
+    loop {
+        let t = m.state.time;
+        let is_output =
+            rec.next_output < outputs.len() && t >= outputs[rec.next_output] - 0.5 * scene.tau;
+        let due =
+            m.state.step % scene.record_every == 0 || is_output || m.state.step == steps_total;
+        let already = rec
+            .series
+            .time
+            .last()
+            .is_some_and(|&lt| (lt - t).abs() < 1e-12);
+        if due && !already {
+            if let Some(f) =
+                record_row(scene, &m, &mut rec, &outputs, is_output, wall(&start), evo)?
+            {
+                let checkpoint = good.save(&mut m, &ck, wall(&start));
+                return Err(f.into_error(checkpoint));
+            }
+        }
+        // From the series alone (so a run resumed from the final state stops here too).
+        let recorded = rec
+            .series
+            .time
+            .last()
+            .is_some_and(|&lt| (lt - t).abs() < 1e-12);
+        if recorded && is_steady(scene, &rec.series) {
+            steady_stop = true;
+            break;
+        }
+        if m.state.step >= steps_total {
+            break;
+        }
+        good = Good::of(&m, &rec);
+        match m.step() {
+            Ok(st) => {
+                rec.last_stats = st.into();
+                rec.iter_sums.0 += st.phi_iterations;
+                rec.iter_sums.1 += st.rho_iterations;
+            }
+            Err(err) => {
+                let checkpoint = good.save(&mut m, &ck, wall(&start));
+                return Err(Stage2Error::Evolution { err, checkpoint });
+            }
+        }
+        steps_here += 1;
+        if setup.rebuild_every > 0 && m.state.step % setup.rebuild_every == 0 {
+            let parts = particles_3d(&m).map_err(evo)?;
+            // Keep the previous κ_N when the particles cannot be triangulated (coordination 0).
+            if parts.len() >= 4 && parts.iter().all(|p| p.coordination > 0) {
+                m.kappa_n = kappa::build_kappa(scene, &m, &parts, setup.lattice_spacing)?;
+                // κ_N changed without a gradient step: the energy reference starts anew.
+                rec.last_total = None;
+            }
+        }
+        if opts.progress {
+            eprint!(
+                "\r{}: step {}/{} t = {:.4}  iterations phi {} rho {}   ",
+                scene.name,
+                m.state.step,
+                steps_total,
+                m.state.time,
+                rec.last_stats.phi_iterations,
+                rec.last_stats.rho_iterations
+            );
+        }
+        let stop = opts.stop_after.is_some_and(|s| steps_here >= s);
+        if stop || last_ckpt.elapsed().as_secs_f64() >= opts.checkpoint_seconds {
+            ck.save(&m, &rec, wall(&start))?;
+            last_ckpt = Instant::now();
+        }
+        if stop {
+            return Ok(Outcome::Stopped { step: m.state.step });
+        }
+    }
+    if opts.progress {
+        eprintln!();
+    }
+    let summary = summarise(
+        scene,
+        from,
+        &setup,
+        &m,
+        &rec,
+        steady_stop,
+        wall(&start),
+        evo,
+    )?;
+    finish(out_dir, &ck, &m, &rec, summary, wall(&start))
+}
+
+/// The summary of a finished run.
+#[allow(clippy::too_many_arguments)]
+fn summarise(
+    scene: &MorphScene,
+    from: &Path,
+    setup: &Setup,
+    m: &Morph,
+    rec: &Record,
+    steady_stop: bool,
+    wall: f64,
+    evo: impl Fn(MorphError) -> Stage2Error,
+) -> Result<MorphSummary, Stage2Error> {
+    let parts = particles_3d(m).map_err(&evo)?;
+    let cen = centroid(parts.iter().map(|p| p.position));
+    let defect_directions: Vec<[f64; 3]> = parts
+        .iter()
+        .filter(|p| p.coordination != 6)
+        .map(|p| normalize(sub(p.position, cen)))
+        .collect();
+    let steps = m.state.step.max(1) as f64;
+    let rates = scene
+        .steady
+        .as_ref()
+        .and_then(|st| steady_rates(&rec.series, st, scene.couple_density));
+    Ok(MorphSummary {
+        schema: "capsid-morph".into(),
+        schema_version: 1,
+        scene_name: scene.name.clone(),
+        scene: setup.scene_json.clone(),
+        from: from.display().to_string(),
+        from_sha256: setup.from_sha256.clone(),
+        radius: setup.radius,
+        grid_spacing: scene.h,
+        grid_cells: m.grid.n,
+        box_half_width: setup.half,
+        area_penalty: scene.m_a > 0.0,
+        particles_stage1: setup.art.summary.n_particles,
+        particles_initial: rec.particles_initial,
+        particles_final: parts.len(),
+        defects_initial: rec.defects_initial,
+        defects_final: defect_directions.len(),
+        defect_directions,
+        asphericity: *rec.series.asphericity.last().unwrap_or(&0.0),
+        surfaces: rec.surfaces.clone(),
+        steps: m.state.step,
+        simulated_time: m.state.time,
+        wall_time_s: wall,
+        mean_phi_iterations: rec.iter_sums.0 as f64 / steps,
+        mean_rho_iterations: rec.iter_sums.1 as f64 / steps,
+        seconds_per_step: wall / steps,
+        peak_memory_mb: peak_memory_mb(),
+        final_energies: m.energies().map_err(&evo)?,
+        final_particles: parts,
+        stop: Some(StopInfo {
+            reason: if steady_stop { "steady" } else { "t_end" }.into(),
+            time: m.state.time,
+            asphericity_rate: rates.map(|r| r.0),
+            energy_rate: rates.map(|r| r.1),
+        }),
+    })
+}
+
+/// Write the result set (staged, then swapped in as a whole) and remove the checkpoint; on a
+/// failed write the final state goes into the checkpoint, so that `--resume` writes the results.
+fn finish(
+    out_dir: &Path,
+    ck: &Checkpointer,
+    m: &Morph,
+    rec: &Record,
+    summary: MorphSummary,
+    wall: f64,
+) -> Result<Outcome, Stage2Error> {
+    let written = (|| {
+        let mut staging = Staging::new(out_dir)?;
+        for (r, vtu) in rec.surfaces.iter().zip(&rec.surface_vtu) {
+            staging.write(&r.file, vtu.as_bytes())?;
+        }
+        staging.write("surfaces.pvd", pvd_string(&rec.surfaces).as_bytes())?;
+        let series_json = serde_json::to_string_pretty(&rec.series).expect("serialises") + "\n";
+        staging.write("timeseries.json", series_json.as_bytes())?;
+        let summary_json = serde_json::to_string_pretty(&summary).expect("serialises") + "\n";
+        staging.write("summary.json", summary_json.as_bytes())?;
+        staging.commit("summary.json", is_result_file)
+    })();
+    if let Err(err) = written {
+        let saved: Result<(), IoError> = ck.save(m, rec, wall);
+        return Err(Stage2Error::Write {
+            err,
+            out: out_dir.display().to_string(),
+            checkpoint: match saved {
+                Ok(()) => format!(
+                    "the final state is in {}: --resume writes the results",
+                    ck.path.display()
+                ),
+                Err(e) => format!("no checkpoint either ({e})"),
+            },
+        });
+    }
+    if ck.path.exists() {
+        let _ = std::fs::remove_file(&ck.path);
+    }
+    Ok(Outcome::Finished(Box::new(summary)))
+}

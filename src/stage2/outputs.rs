@@ -1,0 +1,161 @@
+//! What a stage-two run writes: the time series, the surfaces, the summary; the asphericity.
+
+use super::particles::Particle3;
+use super::steady::StopInfo;
+use super::Stage2Error;
+use crate::diffuse::evolution::{Energies, Morph};
+use crate::diffuse::isosurface::{extract_isosurface, SurfaceMesh};
+use crate::mesh::{norm, sub};
+use serde::{Deserialize, Serialize};
+
+/// Mean-square asphericity ⟨ΔR²⟩/R̄² of a closed surface, area-weighted over triangle centroids.
+pub fn asphericity(s: &SurfaceMesh) -> f64 {
+    let mut area = 0.0;
+    let mut rc = [0.0; 3];
+    let cents: Vec<([f64; 3], f64)> = s
+        .triangles
+        .iter()
+        .map(|t| {
+            let (a, b, c) = (s.vertices[t[0]], s.vertices[t[1]], s.vertices[t[2]]);
+            let ar = crate::mesh::triangle_area(a, b, c);
+            (
+                [
+                    (a[0] + b[0] + c[0]) / 3.0,
+                    (a[1] + b[1] + c[1]) / 3.0,
+                    (a[2] + b[2] + c[2]) / 3.0,
+                ],
+                ar,
+            )
+        })
+        .collect();
+    for (c, a) in &cents {
+        area += a;
+        for k in 0..3 {
+            rc[k] += a * c[k];
+        }
+    }
+    if area == 0.0 {
+        return 0.0;
+    }
+    rc = rc.map(|v| v / area);
+    let rbar = cents
+        .iter()
+        .map(|(c, a)| a * norm(sub(*c, rc)))
+        .sum::<f64>()
+        / area;
+    cents
+        .iter()
+        .map(|(c, a)| a * (norm(sub(*c, rc)) - rbar).powi(2))
+        .sum::<f64>()
+        / (area * rbar * rbar)
+}
+
+/// One row of the time series.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct TimeSeries {
+    pub time: Vec<f64>,
+    pub f_pfc: Vec<f64>,
+    pub f_helfrich: Vec<f64>,
+    pub penalty_area: Vec<f64>,
+    pub penalty_volume: Vec<f64>,
+    pub a_kappa: Vec<f64>,
+    pub v_kappa: Vec<f64>,
+    pub rho_mass: Vec<f64>,
+    /// Area and volume of the isosurface φ = ½.
+    pub area: Vec<f64>,
+    pub volume: Vec<f64>,
+    pub asphericity: Vec<f64>,
+    pub particles: Vec<usize>,
+    pub phi_iterations: Vec<usize>,
+    pub rho_iterations: Vec<usize>,
+    /// Profile stability margin of the last step ([`crate::diffuse::evolution::profile_margin`];
+    /// null: no negative tension in the layer, or no step yet).
+    #[serde(default)]
+    pub profile_margin: Vec<Option<f64>>,
+    pub wall_s: Vec<f64>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct SurfaceRef {
+    pub file: String,
+    pub time: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct MorphSummary {
+    pub schema: String,
+    pub schema_version: u32,
+    pub scene_name: String,
+    pub scene: serde_json::Value,
+    pub from: String,
+    pub from_sha256: String,
+    pub radius: f64,
+    pub grid_spacing: f64,
+    pub grid_cells: [usize; 3],
+    pub box_half_width: f64,
+    pub area_penalty: bool,
+    pub particles_stage1: usize,
+    pub particles_initial: usize,
+    pub particles_final: usize,
+    pub defects_initial: usize,
+    pub defects_final: usize,
+    /// Unit vectors from the centroid to the final defects.
+    pub defect_directions: Vec<[f64; 3]>,
+    pub asphericity: f64,
+    pub surfaces: Vec<SurfaceRef>,
+    pub steps: usize,
+    pub simulated_time: f64,
+    pub wall_time_s: f64,
+    pub mean_phi_iterations: f64,
+    pub mean_rho_iterations: f64,
+    pub seconds_per_step: f64,
+    pub peak_memory_mb: f64,
+    pub final_energies: Energies,
+    pub final_particles: Vec<Particle3>,
+    /// Steady state or t_end, and when (absent in summaries of older builds).
+    #[serde(default)]
+    pub stop: Option<StopInfo>,
+}
+
+/// Files of a stage-two result set in an output directory.
+pub(super) fn is_result_file(name: &str) -> bool {
+    matches!(name, "summary.json" | "timeseries.json" | "surfaces.pvd")
+        || (name.starts_with("surface_") && name.ends_with(".vtu"))
+}
+
+/// Peak resident memory (VmHWM) in MiB, where /proc is available.
+pub fn peak_memory_mb() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// The isosurface φ = ½ with κ_N and ρ on its vertices.
+pub(super) fn surface_of(m: &Morph) -> Result<SurfaceMesh, Stage2Error> {
+    Ok(extract_isosurface(
+        &m.grid,
+        &m.state.phi,
+        0.5,
+        &[("kappa_n", &m.kappa_n), ("rho", &m.state.rho)],
+    )?)
+}
+
+/// The ParaView collection of the surfaces (one time step each).
+pub(super) fn pvd_string(surfaces: &[SurfaceRef]) -> String {
+    let mut s = String::from(
+        "<?xml version=\"1.0\"?>\n<VTKFile type=\"Collection\" version=\"0.1\">\n<Collection>\n",
+    );
+    for r in surfaces {
+        s.push_str(&format!(
+            "<DataSet timestep=\"{:?}\" part=\"0\" file=\"{}\"/>\n",
+            r.time, r.file
+        ));
+    }
+    s.push_str("</Collection>\n</VTKFile>\n");
+    s
+}

@@ -1,0 +1,269 @@
+//! The stage-two scene: its fields, their defaults, and their validation.
+
+use super::steady::Steady;
+use crate::diffuse::evolution::{
+    layer_width, DensityPreconditioner, PhiPreconditioner, PhiSolver, TensionScheme,
+};
+use crate::scene::{positive as pos, SceneError, Validate};
+use serde::{Deserialize, Serialize};
+
+/// Bending-stiffness model.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum StiffnessModel {
+    /// κ_N = M_N min{min over defects |x − p_i|, a} + δκ_N.
+    Ddl {
+        m_n: f64,
+        #[serde(default = "default_delta")]
+        delta: f64,
+    },
+    /// κ_N = M_N (g̃ − min g̃) + δκ_N, g̃ the Gaussian RBF interpolant of g at the particles.
+    Vbs {
+        m_n: f64,
+        beta: f64,
+        #[serde(default = "default_delta")]
+        delta: f64,
+    },
+}
+
+fn default_delta() -> f64 {
+    crate::stiffness::DEFAULT_DELTA
+}
+fn d_kappa() -> f64 {
+    0.6
+}
+fn d_one() -> f64 {
+    1.0
+}
+fn d_box() -> f64 {
+    15.0 / 11.5
+}
+fn d_band() -> f64 {
+    1e-3
+}
+fn d_xi() -> f64 {
+    1e-6
+}
+fn d_tol() -> f64 {
+    1e-8
+}
+fn d_iters() -> usize {
+    1000
+}
+fn d_restart() -> usize {
+    100
+}
+fn d_record() -> usize {
+    10
+}
+fn d_true() -> bool {
+    true
+}
+fn d_phi_band_tol() -> f64 {
+    crate::diffuse::evolution::DEFAULT_PHI_BAND_TOL
+}
+fn d_relax_tau() -> f64 {
+    1.0
+}
+
+/// Stage two scene.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MorphScene {
+    pub name: String,
+    pub stiffness: StiffnessModel,
+    /// Interface width parameter κ.
+    #[serde(default = "d_kappa")]
+    pub kappa: f64,
+    #[serde(default = "d_one")]
+    pub gamma: f64,
+    pub m_a: f64,
+    #[serde(default)]
+    pub m_v: f64,
+    pub tau: f64,
+    pub t_end: f64,
+    /// Grid spacing; the layer 0.05 < φ < 0.95 (4.16κ wide) must span ≥ 4 cells.
+    pub h: f64,
+    /// Box half-width over R (used when `box_half_width` is absent).
+    #[serde(default = "d_box")]
+    pub box_scale: f64,
+    /// Box half-width L (overrides `box_scale`). The margin L − R must hold the layer.
+    #[serde(default)]
+    pub box_half_width: Option<f64>,
+    /// Times at which isosurfaces are written (0 ≤ t ≤ t_end).
+    pub output_times: Vec<f64>,
+    #[serde(default = "d_record")]
+    pub record_every: usize,
+    /// Steps between κ_N rebuilds from re-detected particles (0: never). Default: 50 for DDL,
+    /// 0 for VBS (rebuilt VBS κ_N made F_Helfrich jump 5–12×; README).
+    #[serde(default)]
+    pub rebuild_every: Option<usize>,
+    #[serde(default = "d_true")]
+    pub couple_density: bool,
+    #[serde(default = "d_band")]
+    pub band_cut: f64,
+    #[serde(default = "d_xi")]
+    pub xi: f64,
+    #[serde(default = "d_one")]
+    pub stabilization: f64,
+    #[serde(default = "d_tol")]
+    pub solver_tol: f64,
+    #[serde(default = "d_iters")]
+    pub max_iters: usize,
+    /// GMRES restart length (Krylov vectors kept) of the φ solve.
+    #[serde(default = "d_restart")]
+    pub gmres_restart: usize,
+    /// Time discretisation of the tension term: "split" (default, σ⁻ explicit) or "implicit".
+    #[serde(default)]
+    pub tension: TensionScheme,
+    /// Where the φ step solves: "band" (default: the cells of the interface) or "full" (the
+    /// whole grid, the reference).
+    #[serde(default)]
+    pub phi_solver: PhiSolver,
+    /// The band holds the cells with tol < φ < 1 − tol (plus a pad); the others are held.
+    #[serde(default = "d_phi_band_tol")]
+    pub phi_band_tol: f64,
+    /// Preconditioner of the full-grid φ solve: "scaled" (default) or "mean".
+    #[serde(default)]
+    pub phi_preconditioner: PhiPreconditioner,
+    /// Preconditioner of the density CG: "auto" (default: Jacobi, spectral if Jacobi stalls),
+    /// "jacobi" or "spectral".
+    #[serde(default)]
+    pub density_preconditioner: DensityPreconditioner,
+    /// Diffuse PFC alone (φ fixed) for this long before the coupled run.
+    #[serde(default)]
+    pub relax_time: f64,
+    #[serde(default = "d_relax_tau")]
+    pub relax_tau: f64,
+    /// Particle count the scene is meant for (checked against the artifact when given).
+    #[serde(default)]
+    pub particles: Option<usize>,
+    /// Stop at a steady state ([`Steady`]); absent: run to `t_end`. With it `t_end` is a limit.
+    #[serde(default)]
+    pub steady: Option<Steady>,
+}
+
+impl Validate for MorphScene {
+    fn validate(&self, file: &str) -> Result<(), SceneError> {
+        if self.name.is_empty() {
+            return Err(SceneError::field(file, "name", "must not be empty"));
+        }
+        pos(file, "kappa", self.kappa)?;
+        pos(file, "gamma", self.gamma)?;
+        pos(file, "tau", self.tau)?;
+        pos(file, "t_end", self.t_end)?;
+        if self.tau >= self.t_end {
+            return Err(SceneError::field(
+                file,
+                "tau",
+                format!("must be < t_end = {} (got {})", self.t_end, self.tau),
+            ));
+        }
+        pos(file, "h", self.h)?;
+        pos(file, "band_cut", self.band_cut)?;
+        pos(file, "xi", self.xi)?;
+        pos(file, "solver_tol", self.solver_tol)?;
+        if !(self.phi_band_tol > 0.0 && self.phi_band_tol < 0.5) {
+            return Err(SceneError::field(
+                file,
+                "phi_band_tol",
+                format!("must lie in (0, 0.5) (got {})", self.phi_band_tol),
+            ));
+        }
+        if let Some(l) = self.box_half_width {
+            pos(file, "box_half_width", l)?;
+        }
+        if self.box_scale <= 1.0 || !self.box_scale.is_finite() {
+            return Err(SceneError::field(
+                file,
+                "box_scale",
+                format!("must be > 1 (got {})", self.box_scale),
+            ));
+        }
+        if !(self.m_a >= 0.0 && self.m_v >= 0.0) {
+            return Err(SceneError::field(file, "m_a", "m_a and m_v must be ≥ 0"));
+        }
+        let cells = layer_width(self.kappa) / self.h;
+        if cells < 4.0 {
+            return Err(SceneError::field(
+                file,
+                "h",
+                format!(
+                    "grid too coarse for kappa = {}: the layer (width {:.3}) spans {cells:.2} cells, at least 4 are needed (h ≤ {:.4})",
+                    self.kappa,
+                    layer_width(self.kappa),
+                    layer_width(self.kappa) / 4.0
+                ),
+            ));
+        }
+        if self.stabilization <= 0.0 {
+            return Err(SceneError::field(file, "stabilization", "must be > 0"));
+        }
+        if self.gmres_restart == 0 || self.max_iters == 0 {
+            return Err(SceneError::field(
+                file,
+                "gmres_restart",
+                "gmres_restart and max_iters must be ≥ 1",
+            ));
+        }
+        if self.record_every == 0 {
+            return Err(SceneError::field(file, "record_every", "must be ≥ 1"));
+        }
+        if self
+            .output_times
+            .iter()
+            .any(|t| !(0.0..=self.t_end * (1.0 + 1e-12)).contains(t))
+        {
+            return Err(SceneError::field(
+                file,
+                "output_times",
+                format!("must lie in [0, t_end = {}]", self.t_end),
+            ));
+        }
+        if let Some(st) = &self.steady {
+            pos(file, "steady.window", st.window)?;
+            pos(file, "steady.asphericity_rate", st.asphericity_rate)?;
+            pos(file, "steady.energy_rate", st.energy_rate)?;
+            pos(file, "steady.asphericity_floor", st.asphericity_floor)?;
+            let row = self.record_every as f64 * self.tau;
+            if st.window < row || st.window >= self.t_end {
+                return Err(SceneError::field(
+                    file,
+                    "steady.window",
+                    format!(
+                        "must lie in [record_every · tau = {row}, t_end = {}) so that it holds two rows of the time series and can end before t_end (got {})",
+                        self.t_end, st.window
+                    ),
+                ));
+            }
+        }
+        if self.relax_time < 0.0 {
+            return Err(SceneError::field(file, "relax_time", "must be ≥ 0"));
+        }
+        if self.relax_time > 0.0 {
+            pos(file, "relax_tau", self.relax_tau)?;
+        }
+        match self.stiffness {
+            StiffnessModel::Ddl { m_n, delta } => {
+                if !(m_n >= 0.0 && delta > 0.0) {
+                    return Err(SceneError::field(
+                        file,
+                        "stiffness.m_n",
+                        "m_n ≥ 0 and delta > 0 required",
+                    ));
+                }
+            }
+            StiffnessModel::Vbs { m_n, beta, delta } => {
+                if !(m_n >= 0.0 && delta > 0.0) {
+                    return Err(SceneError::field(
+                        file,
+                        "stiffness.m_n",
+                        "m_n ≥ 0 and delta > 0 required",
+                    ));
+                }
+                pos(file, "stiffness.beta", beta)?;
+            }
+        }
+        Ok(())
+    }
+}
