@@ -1338,3 +1338,39 @@ fn band_phi_iterations_stay_bounded_in_h_tau_and_m_n() {
         );
     }
 }
+
+/// Where κ_N is large, √(c₀/κ_N) falls towards and below the lowest eigenvalues of the discrete L
+/// of the sampled profile: without the floor on its mass term Q comes close to indefinite (on
+/// Fig 7.3 it is, and the inner CG breaks down) and the FGMRES count rises. With the floor every
+/// step at κ_N = 10⁴ stays on the band (`phi_cells` is the core, not the grid) within 2× the
+/// FGMRES count of κ_N = 10² (counts with and without the floor: docs/performance.md).
+#[test]
+fn band_phi_solve_stays_on_the_band_where_kappa_n_is_large() {
+    use capsid::diffuse::evolution::PhiSolver;
+    let mut p = params(15.0, 0.0, 0.01, false);
+    p.phi_solver = PhiSolver::Band;
+    let mut counts = Vec::new();
+    for kn in [1e2, 1e4] {
+        let mut m = sphere(8.0, 0.6, p.clone(), |_| kn);
+        let n = m.grid.len();
+        let mut its = Vec::new();
+        for step in 0..3 {
+            let s = m.step().unwrap();
+            println!(
+                "κ_N = {kn:e}, step {step}: {} FGMRES, {} inner CG iterations, {} of {n} cells",
+                s.phi_iterations, s.phi_inner_iterations, s.phi_cells
+            );
+            assert!(s.phi_cells < n, "κ_N = {kn}: step {step} left the band");
+            its.push(s.phi_iterations);
+        }
+        counts.push(its);
+    }
+    for step in 0..3 {
+        assert!(
+            counts[1][step] <= 2 * counts[0][step],
+            "step {step}: {} at κ_N = 1e4 vs {} at 1e2",
+            counts[1][step],
+            counts[0][step]
+        );
+    }
+}

@@ -131,6 +131,14 @@ pub const DEFAULT_PHI_BAND_TOL: f64 = 1e-6;
 /// tried (docs/performance.md).
 const PHI_INNER_TOL: f64 = 1e-2;
 const PHI_INNER_MAX: usize = 2;
+/// Floor of the mass term of Q (the band preconditioner's square root of A), as a shift θ/κ of
+/// L = −κΔ + κ⁻¹G'': Q = κ^{-½}L + max(√c₀K^{-½}, θκ^{-3/2}). Without it Q is indefinite where κ_N
+/// is large (Fig 7.3: κ_N up to 8.7·10³, √(c₀/κ_N) = 0.08), since the discrete L of the sampled
+/// profile has eigenvalues below 0, and the inner CG breaks down. Chosen by measurement
+/// (docs/performance.md); a step whose inner CG proves Q indefinite and whose FGMRES fails retries
+/// with the floor doubled, up to [`PHI_Q_FLOOR_TRIES`] times.
+const PHI_Q_FLOOR: f64 = 0.12;
+const PHI_Q_FLOOR_TRIES: usize = 3;
 /// FGMRES iterations after which the band solve gives way to the whole-grid solve of that step.
 const PHI_BAND_MAX_ITERS: usize = 300;
 /// Coarse blocks of the inner two-level cycle (grid cells per side) and its Jacobi weight.
@@ -696,64 +704,13 @@ impl Morph {
                         y[l] += c0 * x[l] - b_e[l] * w[l] + vol + area * wm_c[l];
                     }
                 });
-                // Q = κ^{-½}(−κΔ + κ⁻¹G'') + √c₀ K^{-½} on the core (zero outside).
-                let (sk, sc0) = (k.sqrt(), c0.sqrt());
-                let q_mass: Vec<f64> = (0..nc)
-                    .map(|l| ddg_e[l] / (k * sk) + sc0 / kn_e[l].sqrt())
-                    .collect();
-                let inv_h2 = 1.0 / (grid.h * grid.h);
-                let q_diag: Vec<f64> = (0..nc)
-                    .map(|l| sk * band.faces(l) * inv_h2 + q_mass[l])
-                    .collect();
-                let q_apply = |x: &[f64], y: &mut [f64]| {
-                    let mut xe = Vec::new();
-                    band.extend_core(x, &mut xe);
-                    band.laplacian(&xe, y);
-                    for l in 0..nc {
-                        y[l] = -sk * y[l] + q_mass[l] * x[l];
-                    }
-                };
-                let q_inv_diag: Vec<f64> = q_diag.iter().map(|d| 1.0 / d).collect();
+                // Two levels for A: the shape modes exactly in the coarse space (PᵀAP factorised),
+                // then QKQ on the remaining residual.
                 let near_null: Vec<f64> = band
                     .gather_core(&phi_m)
                     .iter()
                     .map(|f| f * (1.0 - f))
                     .collect();
-                let coarse = PhiCoarse::new(
-                    &band,
-                    grid,
-                    PHI_COARSE_BLOCK,
-                    &near_null,
-                    &q_mass,
-                    sk * inv_h2,
-                );
-                // CG preconditioner for Q: the two-level cycle, Jacobi where no coarse space exists.
-                let q_precond = |r: &[f64], z: &mut [f64]| match &coarse {
-                    Some(cs) => cs.cycle(&q_apply, &q_inv_diag, PHI_SMOOTHER_WEIGHT, r, z),
-                    None => {
-                        for l in 0..nc {
-                            z[l] = r[l] * q_inv_diag[l];
-                        }
-                    }
-                };
-                let inner = Cell::new(0usize);
-                // Q⁻¹r by CG from 0, stopped at PHI_INNER_TOL; its last iterate on a stall or a
-                // breakdown (FGMRES takes any preconditioner; only the true residual decides).
-                let q_solve = |r: &[f64], z: &mut [f64]| {
-                    z.iter_mut().for_each(|v| *v = 0.0);
-                    let its = conjugate_gradient(
-                        &q_apply,
-                        &q_precond,
-                        r,
-                        z,
-                        PHI_INNER_TOL,
-                        PHI_INNER_MAX,
-                    )
-                    .unwrap_or_else(|e| e.iterations());
-                    inner.set(inner.get() + its);
-                };
-                // Two levels for A: the shape modes exactly in the coarse space (PᵀAP factorised),
-                // then QKQ on the remaining residual.
                 let coarse_a = PhiCoarse::fourth_order(
                     &band,
                     grid,
@@ -766,45 +723,112 @@ impl Morph {
                         kn: &kn_e,
                     },
                 );
-                let pre_band = FnPrecond(|r: &[f64], z: &mut [f64]| {
-                    z.iter_mut().for_each(|v| *v = 0.0);
-                    let mut r1 = r.to_vec();
-                    if let Some(ca) = &coarse_a {
-                        ca.correct(r, z);
-                        let mut az = vec![0.0; nc];
-                        op_band.apply(z, &mut az);
-                        r1.iter_mut().zip(&az).for_each(|(a, b)| *a -= b);
-                    }
-                    let mut t = vec![0.0; nc];
-                    q_solve(&r1, &mut t);
-                    for l in 0..nc {
-                        t[l] /= kn_e[l];
-                    }
-                    let mut z2 = vec![0.0; nc];
-                    q_solve(&t, &mut z2);
-                    z.iter_mut().zip(&z2).for_each(|(a, b)| *a += b);
-                });
                 let band_params = KrylovParams {
                     rel_tol: 0.0,
                     abs_tol: p.solver_tol * rhs_core,
                     max_iters: params.max_iters.min(PHI_BAND_MAX_ITERS),
                     ..params
                 };
-                let mut delta = vec![0.0; nc];
-                match fgmres(&op_band, &pre_band, &res, &mut delta, &band_params) {
-                    Ok(info) => {
-                        band.add_core(&delta, &mut phi);
-                        stats.phi_iterations = info.iterations;
-                        stats.phi_cells = nc;
+                let (sk, sc0) = (k.sqrt(), c0.sqrt());
+                let inv_h2 = 1.0 / (grid.h * grid.h);
+                let inner = Cell::new(0usize);
+                let mut outer = 0usize;
+                let mut floor = PHI_Q_FLOOR / (k * sk);
+                let mut solved = false;
+                for _ in 0..PHI_Q_FLOOR_TRIES {
+                    // Q = κ^{-½}(−κΔ + κ⁻¹G'') + max(√c₀ K^{-½}, μ) on the core (zero outside).
+                    let q_mass: Vec<f64> = (0..nc)
+                        .map(|l| ddg_e[l] / (k * sk) + (sc0 / kn_e[l].sqrt()).max(floor))
+                        .collect();
+                    let q_inv_diag: Vec<f64> = (0..nc)
+                        .map(|l| 1.0 / (sk * band.faces(l) * inv_h2 + q_mass[l]))
+                        .collect();
+                    let q_apply = |x: &[f64], y: &mut [f64]| band.second_order(-sk, &q_mass, x, y);
+                    let coarse = PhiCoarse::new(
+                        &band,
+                        grid,
+                        PHI_COARSE_BLOCK,
+                        &near_null,
+                        &q_mass,
+                        sk * inv_h2,
+                    );
+                    // CG preconditioner for Q: the two-level cycle, Jacobi without a coarse space.
+                    let q_precond = |r: &[f64], z: &mut [f64]| match &coarse {
+                        Some(cs) => cs.cycle(&q_apply, &q_inv_diag, PHI_SMOOTHER_WEIGHT, r, z),
+                        None => {
+                            for l in 0..nc {
+                                z[l] = r[l] * q_inv_diag[l];
+                            }
+                        }
+                    };
+                    // A direction with pᵀQp ≤ 0 proves Q indefinite.
+                    let indefinite = Cell::new(false);
+                    // Q⁻¹r by CG from 0, stopped at PHI_INNER_TOL; its last iterate on a stall or
+                    // a breakdown (FGMRES takes any preconditioner; only the true residual decides).
+                    let q_solve = |r: &[f64], z: &mut [f64]| {
+                        z.iter_mut().for_each(|v| *v = 0.0);
+                        let its = conjugate_gradient(
+                            &q_apply,
+                            &q_precond,
+                            r,
+                            z,
+                            PHI_INNER_TOL,
+                            PHI_INNER_MAX,
+                        )
+                        .unwrap_or_else(|e| {
+                            if matches!(e, KrylovError::Breakdown { .. }) {
+                                indefinite.set(true);
+                            }
+                            e.iterations()
+                        });
+                        inner.set(inner.get() + its);
+                    };
+                    let pre_band = FnPrecond(|r: &[f64], z: &mut [f64]| {
+                        z.iter_mut().for_each(|v| *v = 0.0);
+                        let mut r1 = r.to_vec();
+                        if let Some(ca) = &coarse_a {
+                            ca.correct(r, z);
+                            let mut az = vec![0.0; nc];
+                            op_band.apply(z, &mut az);
+                            r1.iter_mut().zip(&az).for_each(|(a, b)| *a -= b);
+                        }
+                        let mut t = vec![0.0; nc];
+                        q_solve(&r1, &mut t);
+                        for l in 0..nc {
+                            t[l] /= kn_e[l];
+                        }
+                        let mut z2 = vec![0.0; nc];
+                        q_solve(&t, &mut z2);
+                        z.iter_mut().zip(&z2).for_each(|(a, b)| *a += b);
+                    });
+                    let mut delta = vec![0.0; nc];
+                    match fgmres(&op_band, &pre_band, &res, &mut delta, &band_params) {
+                        Ok(info) => {
+                            band.add_core(&delta, &mut phi);
+                            outer += info.iterations;
+                            solved = true;
+                            break;
+                        }
+                        Err(e) => {
+                            outer += e.iterations();
+                            // Q proved indefinite: the floor was too low for this L, raise it.
+                            if !indefinite.get() {
+                                break;
+                            }
+                            floor *= 2.0;
+                        }
                     }
-                    // Q can be indefinite (large τ, small R: √(c₀κ/κ_N) below the lowest
-                    // eigenvalue of L), then the band preconditioner fails: this step is
-                    // solved on the whole grid instead (`phi_cells` = all cells says so).
-                    Err(e) => {
-                        let info = solve_full(&mut phi).map_err(solver_err)?;
-                        stats.phi_iterations = e.iterations() + info.iterations;
-                        stats.phi_cells = n;
-                    }
+                }
+                if solved {
+                    stats.phi_iterations = outer;
+                    stats.phi_cells = nc;
+                } else {
+                    // The band preconditioner failed (FGMRES did not converge in
+                    // PHI_BAND_MAX_ITERS): this step is solved on the whole grid instead
+                    // (`phi_cells` = all cells says so).
+                    let info = solve_full(&mut phi).map_err(solver_err)?;
+                    stats.phi_iterations = outer + info.iterations;
+                    stats.phi_cells = n;
                 }
                 stats.phi_inner_iterations = inner.get();
             }

@@ -144,6 +144,30 @@ impl PhiBand {
         }
     }
 
+    /// y = a Δx + m x on the core, x a core vector (zero outside the core).
+    pub fn second_order(&self, a: f64, m: &[f64], x: &[f64], y: &mut [f64]) {
+        let nc = self.n_core;
+        assert!(x.len() == nc && y.len() == nc && m.len() == nc);
+        let body = |(c, o): (usize, &mut [f64])| {
+            let off = c * CHUNK;
+            for (t, v) in o.iter_mut().enumerate() {
+                let l = off + t;
+                let up = x[l];
+                let mut s = 0.0;
+                for &q in &self.nbr[l] {
+                    let q = q as usize;
+                    s += if q < nc { x[q] } else { 0.0 } - up;
+                }
+                *v = a * (s * self.inv_h2) + m[l] * up;
+            }
+        };
+        if nc >= PAR_MIN {
+            y.par_chunks_mut(CHUNK).enumerate().for_each(body);
+        } else {
+            y.chunks_mut(CHUNK).enumerate().for_each(body);
+        }
+    }
+
     /// The listed cells' values of a grid vector.
     pub fn gather(&self, full: &[f64]) -> Vec<f64> {
         assert_eq!(full.len(), self.grid_len);
@@ -468,6 +492,27 @@ mod tests {
                     assert_eq!(*v, 0.0);
                 }
             }
+        }
+    }
+
+    /// `second_order` on a core vector equals a Δ of its zero extension plus m x, bitwise.
+    #[test]
+    fn second_order_matches_the_extended_laplacian() {
+        let (g, phi) = sphere(20, 0.6, 5.5);
+        let b = PhiBand::new(&g, &phi, 1e-3, 1);
+        let nc = b.n_core;
+        let x: Vec<f64> = (0..nc)
+            .map(|l| ((l * 7919) % 1000) as f64 / 1000.0 - 0.5)
+            .collect();
+        let m: Vec<f64> = (0..nc).map(|l| 0.1 + (l % 13) as f64).collect();
+        let mut ext = Vec::new();
+        b.extend_core(&x, &mut ext);
+        let mut lap = vec![0.0; nc];
+        b.laplacian(&ext, &mut lap);
+        let mut y = vec![0.0; nc];
+        b.second_order(-0.7, &m, &x, &mut y);
+        for l in 0..nc {
+            assert_eq!(y[l], -0.7 * lap[l] + m[l] * x[l], "cell {l}");
         }
     }
 
