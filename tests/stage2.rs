@@ -1365,12 +1365,10 @@ fn band_phi_solve_stays_on_the_band_where_kappa_n_is_large() {
         }
         counts.push(its);
     }
-    for step in 0..3 {
+    for (step, (lo, hi)) in counts[0].iter().zip(&counts[1]).enumerate() {
         assert!(
-            counts[1][step] <= 2 * counts[0][step],
-            "step {step}: {} at κ_N = 1e4 vs {} at 1e2",
-            counts[1][step],
-            counts[0][step]
+            *hi <= 2 * *lo,
+            "step {step}: {hi} at κ_N = 1e4 vs {lo} at 1e2"
         );
     }
 }
