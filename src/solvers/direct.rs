@@ -1,8 +1,13 @@
-//! Sparse direct solvers (faer): a Cholesky factor of a fixed SPD matrix, and an LU factorisation
+//! Sparse direct solvers: a Cholesky factor of a fixed SPD matrix (faer), an LU factorisation
 //! whose symbolic phase (ordering, elimination tree, fill pattern) is computed once for a fixed
-//! sparsity pattern and reused for every new set of values.
+//! sparsity pattern and reused for every new set of values (faer), and [`ShiftedPairLdl`], the
+//! LDLᵀ factors of K − σM for one real and one complex shift on one elimination structure, solved
+//! together in one pass (the stabilised stage-one step's resolvents).
 
 use faer::prelude::*;
+use faer::sparse::linalg::cholesky::{
+    factorize_symbolic_cholesky, CholeskySymbolicParams, SymmetricOrdering,
+};
 use faer::sparse::linalg::solvers::{Llt, Lu, SymbolicLlt, SymbolicLu};
 use faer::sparse::{Argsort, Pair, SparseColMat, SymbolicSparseColMat, Triplet};
 use faer::Side;
@@ -62,6 +67,237 @@ impl Cholesky {
             *bi = col[i];
         }
         check_finite(b)
+    }
+}
+
+/// LDLᵀ factors of K − σ₁M (σ₁ real) and K − σ₂M (σ₂ complex, the factor complex symmetric,
+/// not Hermitian) for a symmetric K and a diagonal M, on one elimination structure: both matrices
+/// have K's pattern, so one fill-reducing ordering (faer's AMD on that pattern), one elimination
+/// tree and one row-index array serve both, and a solve streams the two factors in one pass
+/// (per nonzero one index and three values: the real factor's entry and the complex one's).
+///
+/// The factorisation is Davis' up-looking LDL (no pivoting). It exists for the real factor when
+/// K − σ₁M is SPD, and for the complex one when Im σ₂ ≠ 0 and M is positive: then the imaginary
+/// part −Im σ₂ M is definite, which every Schur complement inherits, so no pivot vanishes.
+///
+/// [`ShiftedPairLdl::solve_combination`] returns w₁(K − σ₁M)⁻¹b + 2 Re[w₂(K − σ₂M)⁻¹b] for real b:
+/// with σ₂ and its conjugate both among the roots of a real polynomial, this is a partial-fraction
+/// solve with p(M⁻¹K)M, see [`crate::pfc`].
+pub struct ShiftedPairLdl {
+    n: usize,
+    /// New index → original index.
+    order: Vec<usize>,
+    /// Column pointers of the strictly lower factor L (unit diagonal not stored).
+    col_ptr: Vec<usize>,
+    row_idx: Vec<u32>,
+    /// Per nonzero: [real factor, complex factor re, complex factor im].
+    val: Vec<[f64; 3]>,
+    /// Per column: [1/d₁, Re 1/d₂, Im 1/d₂].
+    dinv: Vec<[f64; 3]>,
+    /// Solve workspace, in the new order.
+    work: Vec<[f64; 3]>,
+}
+
+/// (a + ib)(c + id).
+#[inline(always)]
+fn cmul(a: f64, b: f64, c: f64, d: f64) -> (f64, f64) {
+    (a * c - b * d, a * d + b * c)
+}
+
+impl ShiftedPairLdl {
+    /// Factor K − σ₁M and K − σ₂M, σ₂ = `sigma2[0]` + i `sigma2[1]`, with M = diag(`m`). K must
+    /// be symmetric with its diagonal in the pattern.
+    pub fn new(k: &Csr, m: &[f64], sigma1: f64, sigma2: [f64; 2]) -> Result<Self, DirectError> {
+        let n = k.n;
+        if n >= u32::MAX as usize || m.len() != n {
+            return Err(DirectError::Build(format!(
+                "{n} unknowns, {} mass entries",
+                m.len()
+            )));
+        }
+        // Fill-reducing ordering of K's pattern (faer's AMD, through its symbolic Cholesky).
+        let kf = to_faer(k)?;
+        let sym = factorize_symbolic_cholesky(
+            kf.symbolic(),
+            Side::Lower,
+            SymmetricOrdering::Amd,
+            CholeskySymbolicParams::default(),
+        )
+        .map_err(|e| DirectError::Cholesky(format!("{e:?}")))?;
+        let order: Vec<usize> = match sym.perm() {
+            Some(p) => p.arrays().0.to_vec(),
+            None => (0..n).collect(),
+        };
+        let mut inv = vec![0usize; n];
+        for (new, &old) in order.iter().enumerate() {
+            inv[old] = new;
+        }
+        // Upper triangle of P K Pᵀ by columns: rows i ≤ k of new column k, with K's values.
+        let mut cp = Vec::with_capacity(n + 1);
+        let mut ci = Vec::new();
+        let mut cx = Vec::new();
+        cp.push(0);
+        for &old in &order {
+            let new = inv[old];
+            for q in k.row_ptr[old]..k.row_ptr[old + 1] {
+                let i = inv[k.col_idx[q]];
+                if i <= new {
+                    ci.push(i);
+                    cx.push(k.val[q]);
+                }
+            }
+            cp.push(ci.len());
+        }
+        // Elimination tree and column counts of L.
+        const NONE: usize = usize::MAX;
+        let mut parent = vec![NONE; n];
+        let mut flag = vec![NONE; n];
+        let mut lnz = vec![0usize; n];
+        for kk in 0..n {
+            flag[kk] = kk;
+            for &i0 in &ci[cp[kk]..cp[kk + 1]] {
+                let mut i = i0;
+                while flag[i] != kk {
+                    if parent[i] == NONE {
+                        parent[i] = kk;
+                    }
+                    lnz[i] += 1;
+                    flag[i] = kk;
+                    i = parent[i];
+                }
+            }
+        }
+        let mut col_ptr = Vec::with_capacity(n + 1);
+        col_ptr.push(0);
+        for c in &lnz {
+            col_ptr.push(col_ptr.last().unwrap() + c);
+        }
+        let nnz = col_ptr[n];
+        let mut row_idx = vec![0u32; nnz];
+        let mut val = vec![[0.0; 3]; nnz];
+        let mut dinv = vec![[0.0; 3]; n];
+        // Numeric: row kk of L from column kk of the upper triangle (sparse triangular solve
+        // along the elimination tree), for both shifts at once.
+        let mut y = vec![[0.0f64; 3]; n];
+        let mut pattern = vec![0usize; n];
+        flag.fill(NONE);
+        lnz.fill(0);
+        for kk in 0..n {
+            let mut top = n;
+            flag[kk] = kk;
+            for q in cp[kk]..cp[kk + 1] {
+                let mut i = ci[q];
+                y[i][0] += cx[q];
+                y[i][1] += cx[q];
+                let mut len = 0;
+                while flag[i] != kk {
+                    pattern[len] = i;
+                    len += 1;
+                    flag[i] = kk;
+                    i = parent[i];
+                }
+                while len > 0 {
+                    top -= 1;
+                    len -= 1;
+                    pattern[top] = pattern[len];
+                }
+            }
+            let mk = m[order[kk]];
+            let mut d = y[kk];
+            d[0] -= sigma1 * mk;
+            d[1] -= sigma2[0] * mk;
+            d[2] -= sigma2[1] * mk;
+            y[kk] = [0.0; 3];
+            for &i in &pattern[top..n] {
+                let yi = y[i];
+                y[i] = [0.0; 3];
+                let (p0, p1) = (col_ptr[i], col_ptr[i] + lnz[i]);
+                for p in p0..p1 {
+                    let r = row_idx[p] as usize;
+                    let l = val[p];
+                    let (re, im) = cmul(l[1], l[2], yi[1], yi[2]);
+                    y[r][0] -= l[0] * yi[0];
+                    y[r][1] -= re;
+                    y[r][2] -= im;
+                }
+                let di = dinv[i];
+                let l0 = yi[0] * di[0];
+                let (l1, l2) = cmul(yi[1], yi[2], di[1], di[2]);
+                d[0] -= l0 * yi[0];
+                let (re, im) = cmul(l1, l2, yi[1], yi[2]);
+                d[1] -= re;
+                d[2] -= im;
+                row_idx[p1] = kk as u32;
+                val[p1] = [l0, l1, l2];
+                lnz[i] += 1;
+            }
+            let abs2 = d[1] * d[1] + d[2] * d[2];
+            if !(d[0] > 0.0 && d[0].is_finite() && abs2 > 0.0 && abs2.is_finite()) {
+                return Err(DirectError::Cholesky(format!(
+                    "shifted LDLᵀ: pivot {kk} is {d:?}"
+                )));
+            }
+            dinv[kk] = [1.0 / d[0], d[1] / abs2, -d[2] / abs2];
+        }
+        Ok(ShiftedPairLdl {
+            n,
+            order,
+            col_ptr,
+            row_idx,
+            val,
+            dinv,
+            work: vec![[0.0; 3]; n],
+        })
+    }
+
+    /// Nonzeros of the strictly lower factor (shared by both shifts).
+    pub fn nnz_l(&self) -> usize {
+        self.row_idx.len()
+    }
+
+    /// x = w₁ (K − σ₁M)⁻¹ b + 2 Re[w₂ (K − σ₂M)⁻¹ b], w₂ = `w2[0]` + i `w2[1]`.
+    pub fn solve_combination(
+        &mut self,
+        b: &[f64],
+        w1: f64,
+        w2: [f64; 2],
+        x: &mut [f64],
+    ) -> Result<(), DirectError> {
+        let n = self.n;
+        assert!(b.len() == n && x.len() == n);
+        let z = &mut self.work;
+        for (zk, &old) in z.iter_mut().zip(&self.order) {
+            *zk = [b[old], b[old], 0.0];
+        }
+        // L z = b, column by column.
+        for j in 0..n {
+            let zj = z[j];
+            let (p0, p1) = (self.col_ptr[j], self.col_ptr[j + 1]);
+            for (&r, l) in self.row_idx[p0..p1].iter().zip(&self.val[p0..p1]) {
+                let zr = &mut z[r as usize];
+                zr[0] -= l[0] * zj[0];
+                zr[1] -= l[1] * zj[1] - l[2] * zj[2];
+                zr[2] -= l[1] * zj[2] + l[2] * zj[1];
+            }
+        }
+        // D, then Lᵀ z = D⁻¹ z backwards.
+        for j in (0..n).rev() {
+            let di = self.dinv[j];
+            let (re, im) = cmul(z[j][1], z[j][2], di[1], di[2]);
+            let mut a = [z[j][0] * di[0], re, im];
+            let (p0, p1) = (self.col_ptr[j], self.col_ptr[j + 1]);
+            for (&r, l) in self.row_idx[p0..p1].iter().zip(&self.val[p0..p1]) {
+                let zr = z[r as usize];
+                a[0] -= l[0] * zr[0];
+                a[1] -= l[1] * zr[1] - l[2] * zr[2];
+                a[2] -= l[1] * zr[2] + l[2] * zr[1];
+            }
+            z[j] = a;
+        }
+        for (zk, &old) in z.iter().zip(&self.order) {
+            x[old] = w1 * zk[0] + 2.0 * (w2[0] * zk[1] - w2[1] * zk[2]);
+        }
+        check_finite(x)
     }
 }
 
@@ -150,6 +386,66 @@ mod tests {
         Cholesky::new(&a).unwrap().solve_in_place(&mut b).unwrap();
         for (u, v) in b.iter().zip(&x) {
             assert!((u - v).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn shifted_pair_solves_both_shifted_systems() {
+        // A 2-D Laplacian-like K (5-point stencil on a 12 × 9 grid) and a varying diagonal M.
+        let (nx, ny) = (12, 9);
+        let n = nx * ny;
+        let nb: Vec<Vec<usize>> = (0..n)
+            .map(|v| {
+                let (x, y) = (v % nx, v / nx);
+                let mut u = vec![];
+                if x > 0 {
+                    u.push(v - 1)
+                }
+                if x + 1 < nx {
+                    u.push(v + 1)
+                }
+                if y > 0 {
+                    u.push(v - nx)
+                }
+                if y + 1 < ny {
+                    u.push(v + nx)
+                }
+                u
+            })
+            .collect();
+        let mut k = Csr::from_adjacency(&nb);
+        for i in 0..n {
+            for q in k.row_ptr[i]..k.row_ptr[i + 1] {
+                k.val[q] = if k.col_idx[q] == i {
+                    nb[i].len() as f64
+                } else {
+                    -1.0
+                };
+            }
+        }
+        let m: Vec<f64> = (0..n).map(|i| 0.5 + 0.3 * ((i * 7) % 5) as f64).collect();
+        let (s1, s2) = (-0.7, [1.3, 0.4]);
+        let mut ldl = ShiftedPairLdl::new(&k, &m, s1, s2).unwrap();
+        assert!(ldl.nnz_l() >= k.nnz() / 2 - n);
+        let b: Vec<f64> = (0..n).map(|i| (i as f64 * 0.61).cos()).collect();
+        // w₁ = 1, w₂ = 0: the real system.
+        let mut x = vec![0.0; n];
+        ldl.solve_combination(&b, 1.0, [0.0, 0.0], &mut x).unwrap();
+        let kx = k.apply(&x);
+        for i in 0..n {
+            assert!((kx[i] - s1 * m[i] * x[i] - b[i]).abs() < 1e-12);
+        }
+        // w₂ = 1/2 gives Re z, w₂ = −i/2 gives Im z of (K − σ₂M) z = b.
+        let (mut re, mut im) = (vec![0.0; n], vec![0.0; n]);
+        ldl.solve_combination(&b, 0.0, [0.5, 0.0], &mut re).unwrap();
+        ldl.solve_combination(&b, 0.0, [0.0, -0.5], &mut im)
+            .unwrap();
+        let (kre, kim) = (k.apply(&re), k.apply(&im));
+        for i in 0..n {
+            // (K − aM − ibM)(u + iv) = (Ku − aMu + bMv) + i(Kv − aMv − bMu)
+            let r = kre[i] - s2[0] * m[i] * re[i] + s2[1] * m[i] * im[i] - b[i];
+            let j = kim[i] - s2[0] * m[i] * im[i] - s2[1] * m[i] * re[i];
+            assert!(r.abs() < 1e-12 && j.abs() < 1e-12, "row {i}: {r:e} {j:e}");
         }
     }
 
