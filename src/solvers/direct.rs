@@ -87,15 +87,60 @@ pub struct ShiftedPairLdl {
     n: usize,
     /// New index → original index.
     order: Vec<usize>,
-    /// Column pointers of the strictly lower factor L (unit diagonal not stored).
-    col_ptr: Vec<usize>,
-    row_idx: Vec<u32>,
-    /// Per nonzero: [real factor, complex factor re, complex factor im].
-    val: Vec<[f64; 3]>,
+    /// Fundamental supernodes (columns with nested patterns), for the solves: supernode t holds
+    /// columns `sn_begin[t]..sn_begin[t + 1]`.
+    sn_begin: Vec<usize>,
+    /// Rows below supernode t (shared by its columns): `below_rows[below_rows_ptr[t]..]`.
+    below_rows_ptr: Vec<usize>,
+    below_rows: Vec<u32>,
+    /// Below-diagonal block of supernode t (width w), starting at `below_val_ptr[t]`: one block
+    /// row per entry of `below_rows`, each the real factor's w values, then the complex factor's
+    /// w real parts, then its w imaginary parts (contiguous runs for the dot products).
+    below_val_ptr: Vec<usize>,
+    below_val: Vec<f64>,
+    /// Strictly lower triangle of each supernode's diagonal block, column by column, starting at
+    /// `tri_ptr[t]`; per nonzero [real factor, complex factor re, complex factor im].
+    tri_ptr: Vec<usize>,
+    tri_val: Vec<[f64; 3]>,
     /// Per column: [1/d₁, Re 1/d₂, Im 1/d₂].
     dinv: Vec<[f64; 3]>,
-    /// Solve workspace, in the new order.
+    /// Solve workspace, in the new order, and three runs (the parts) of the widest supernode's
+    /// width for the block's values.
     work: Vec<[f64; 3]>,
+    block: Vec<f64>,
+}
+
+/// Σ a_i b_i in four interleaved partial sums (independent chains the compiler can vectorise).
+#[inline(always)]
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let mut s = [0.0f64; 4];
+    let (ac, bc) = (a.chunks_exact(4), b.chunks_exact(4));
+    let (ar, br) = (ac.remainder(), bc.remainder());
+    for (x, y) in ac.zip(bc) {
+        for k in 0..4 {
+            s[k] += x[k] * y[k];
+        }
+    }
+    let mut tail = 0.0;
+    for (x, y) in ar.iter().zip(br) {
+        tail += x * y;
+    }
+    (s[0] + s[1]) + (s[2] + s[3]) + tail
+}
+
+/// s += l z: the real parts as reals, the other two as a complex product.
+#[inline(always)]
+fn fma3(s: &mut [f64; 3], l: &[f64; 3], z: &[f64; 3]) {
+    s[0] += l[0] * z[0];
+    s[1] += l[1] * z[1] - l[2] * z[2];
+    s[2] += l[1] * z[2] + l[2] * z[1];
+}
+
+#[inline(always)]
+fn sub3(z: &mut [f64; 3], s: &[f64; 3]) {
+    z[0] -= s[0];
+    z[1] -= s[1];
+    z[2] -= s[2];
 }
 
 /// (a + ib)(c + id).
@@ -239,20 +284,62 @@ impl ShiftedPairLdl {
             }
             dinv[kk] = [1.0 / d[0], d[1] / abs2, -d[2] / abs2];
         }
+        // Supernodal layout for the solves: column j joins j − 1's supernode when its pattern is
+        // j − 1's without j (then the supernode's columns share the rows below it).
+        let len = |j: usize| col_ptr[j + 1] - col_ptr[j];
+        let mut sn_begin = vec![0];
+        for j in 1..n {
+            let nested = len(j - 1) == len(j) + 1 && row_idx[col_ptr[j - 1]] as usize == j;
+            if !nested {
+                sn_begin.push(j);
+            }
+        }
+        sn_begin.push(n);
+        let n_sn = sn_begin.len() - 1;
+        let (mut below_rows_ptr, mut below_val_ptr, mut tri_ptr) = (vec![0], vec![0], vec![0]);
+        let (mut below_rows, mut below_val, mut tri_val) = (vec![], vec![], vec![]);
+        let mut max_w = 0;
+        for t in 0..n_sn {
+            let (c0, c1) = (sn_begin[t], sn_begin[t + 1]);
+            let w = c1 - c0;
+            max_w = max_w.max(w);
+            // The last column's rows are the shared pattern below the block.
+            let rows = &row_idx[col_ptr[c1 - 1]..col_ptr[c1]];
+            below_rows.extend_from_slice(rows);
+            for q in 0..rows.len() {
+                for part in 0..3 {
+                    for j in c0..c1 {
+                        below_val.push(val[col_ptr[j] + (c1 - 1 - j) + q][part]);
+                    }
+                }
+            }
+            for j in c0..c1 {
+                tri_val.extend_from_slice(&val[col_ptr[j]..col_ptr[j] + (c1 - 1 - j)]);
+            }
+            below_rows_ptr.push(below_rows.len());
+            below_val_ptr.push(below_val.len());
+            tri_ptr.push(tri_val.len());
+        }
+        debug_assert_eq!(below_val.len() / 3 + tri_val.len(), nnz);
         Ok(ShiftedPairLdl {
             n,
             order,
-            col_ptr,
-            row_idx,
-            val,
+            sn_begin,
+            below_rows_ptr,
+            below_rows,
+            below_val_ptr,
+            below_val,
+            tri_ptr,
+            tri_val,
             dinv,
             work: vec![[0.0; 3]; n],
+            block: vec![0.0; 3 * max_w],
         })
     }
 
     /// Nonzeros of the strictly lower factor (shared by both shifts).
     pub fn nnz_l(&self) -> usize {
-        self.row_idx.len()
+        self.below_val.len() / 3 + self.tri_val.len()
     }
 
     /// x = w₁ (K − σ₁M)⁻¹ b + 2 Re[w₂ (K − σ₂M)⁻¹ b], w₂ = `w2[0]` + i `w2[1]`.
@@ -269,30 +356,89 @@ impl ShiftedPairLdl {
         for (zk, &old) in z.iter_mut().zip(&self.order) {
             *zk = [b[old], b[old], 0.0];
         }
-        // L z = b, column by column.
-        for j in 0..n {
-            let zj = z[j];
-            let (p0, p1) = (self.col_ptr[j], self.col_ptr[j + 1]);
-            for (&r, l) in self.row_idx[p0..p1].iter().zip(&self.val[p0..p1]) {
-                let zr = &mut z[r as usize];
-                zr[0] -= l[0] * zj[0];
-                zr[1] -= l[1] * zj[1] - l[2] * zj[2];
-                zr[2] -= l[1] * zj[2] + l[2] * zj[1];
+        // L z = b, supernode by supernode: the block's triangle, then each row below it takes
+        // the dot product of its block row with the block's solution.
+        for t in 0..self.sn_begin.len() - 1 {
+            let (c0, c1) = (self.sn_begin[t], self.sn_begin[t + 1]);
+            let mut tri = self.tri_val[self.tri_ptr[t]..self.tri_ptr[t + 1]].iter();
+            for j in c0..c1 {
+                let zj = z[j];
+                for zi in &mut z[j + 1..c1] {
+                    let mut s = [0.0; 3];
+                    fma3(&mut s, tri.next().expect("triangle entry"), &zj);
+                    sub3(zi, &s);
+                }
+            }
+            let w = c1 - c0;
+            let (top, rest) = z.split_at_mut(c1);
+            let (t0, t12) = self.block[..3 * w].split_at_mut(w);
+            let (t1, t2) = t12.split_at_mut(w);
+            for (j, zj) in top[c0..c1].iter().enumerate() {
+                (t0[j], t1[j], t2[j]) = (zj[0], zj[1], zj[2]);
+            }
+            let rows = &self.below_rows[self.below_rows_ptr[t]..self.below_rows_ptr[t + 1]];
+            let vals = &self.below_val[self.below_val_ptr[t]..self.below_val_ptr[t + 1]];
+            for (&r, lrow) in rows.iter().zip(vals.chunks_exact(3 * w)) {
+                let (lr, lc) = lrow.split_at(w);
+                let (cr, ci) = lc.split_at(w);
+                let zr = &mut rest[r as usize - c1];
+                if w >= 8 {
+                    zr[0] -= dot(lr, t0);
+                    zr[1] -= dot(cr, t1) - dot(ci, t2);
+                    zr[2] -= dot(cr, t2) + dot(ci, t1);
+                } else {
+                    let mut s = [0.0; 3];
+                    for j in 0..w {
+                        s[0] += lr[j] * t0[j];
+                        s[1] += cr[j] * t1[j] - ci[j] * t2[j];
+                        s[2] += cr[j] * t2[j] + ci[j] * t1[j];
+                    }
+                    sub3(zr, &s);
+                }
             }
         }
-        // D, then Lᵀ z = D⁻¹ z backwards.
-        for j in (0..n).rev() {
-            let di = self.dinv[j];
-            let (re, im) = cmul(z[j][1], z[j][2], di[1], di[2]);
-            let mut a = [z[j][0] * di[0], re, im];
-            let (p0, p1) = (self.col_ptr[j], self.col_ptr[j + 1]);
-            for (&r, l) in self.row_idx[p0..p1].iter().zip(&self.val[p0..p1]) {
+        // D.
+        for (zj, di) in z.iter_mut().zip(&self.dinv) {
+            let (re, im) = cmul(zj[1], zj[2], di[1], di[2]);
+            *zj = [zj[0] * di[0], re, im];
+        }
+        // Lᵀ z = D⁻¹(L⁻¹b), supernodes in reverse: the rows below accumulate into one sum per
+        // column, then the block's triangle.
+        for t in (0..self.sn_begin.len() - 1).rev() {
+            let (c0, c1) = (self.sn_begin[t], self.sn_begin[t + 1]);
+            let w = c1 - c0;
+            let (a0, a12) = self.block[..3 * w].split_at_mut(w);
+            let (a1, a2) = a12.split_at_mut(w);
+            a0.fill(0.0);
+            a1.fill(0.0);
+            a2.fill(0.0);
+            let rows = &self.below_rows[self.below_rows_ptr[t]..self.below_rows_ptr[t + 1]];
+            let vals = &self.below_val[self.below_val_ptr[t]..self.below_val_ptr[t + 1]];
+            for (&r, lrow) in rows.iter().zip(vals.chunks_exact(3 * w)) {
                 let zr = z[r as usize];
-                a[0] -= l[0] * zr[0];
-                a[1] -= l[1] * zr[1] - l[2] * zr[2];
-                a[2] -= l[1] * zr[2] + l[2] * zr[1];
+                let (lr, lc) = lrow.split_at(w);
+                let (cr, ci) = lc.split_at(w);
+                for j in 0..w {
+                    a0[j] += lr[j] * zr[0];
+                    a1[j] += cr[j] * zr[1] - ci[j] * zr[2];
+                    a2[j] += cr[j] * zr[2] + ci[j] * zr[1];
+                }
             }
-            z[j] = a;
+            for (j, zj) in z[c0..c1].iter_mut().enumerate() {
+                sub3(zj, &[a0[j], a1[j], a2[j]]);
+            }
+            let tri = &self.tri_val[self.tri_ptr[t]..self.tri_ptr[t + 1]];
+            let mut end = tri.len();
+            for j in (c0..c1).rev() {
+                let cnt = c1 - 1 - j;
+                let col = &tri[end - cnt..end];
+                end -= cnt;
+                let mut s = [0.0; 3];
+                for (l, zi) in col.iter().zip(&z[j + 1..c1]) {
+                    fma3(&mut s, l, zi);
+                }
+                sub3(&mut z[j], &s);
+            }
         }
         for (zk, &old) in z.iter().zip(&self.order) {
             x[old] = w1 * zk[0] + 2.0 * (w2[0] * zk[1] - w2[1] * zk[2]);
