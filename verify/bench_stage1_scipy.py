@@ -9,8 +9,11 @@ matrix A = M + tau (s K - 2 K M^-1 K + K M^-1 K M^-1 K), s = 1 - eps + S, factor
     nu = -M^-1 K rho*,  mu = (1 - eps) rho* + S (rho* - rho) + rho^3 + 2 nu - M^-1 K nu
     rho <- rho - tau M^-1 K mu
 
-It prints one Markdown row per run with capsid's time per step (from the JSON the Rust bench
-writes) beside SciPy's and the ratio. Parameters are read from the run's `defects.json`.
+capsid solves with A by partial fractions of its cubic (A^-1 = sum_i w_i (K - r_i M)^-1, one real
+and one complex root, see src/pfc.rs). The same algorithm is timed in SciPy too: `splu` once of
+K - r1 M (real) and of K - r2 M (complex), same ordering options. It prints one Markdown row per
+run with capsid's time per step (from the JSON the Rust bench writes) beside both SciPy steps and
+the ratios. Parameters are read from the run's `defects.json`.
 
 usage: bench_stage1_scipy.py CAPSID_TIMES.json RUN_DIR [RUN_DIR ...]
 """
@@ -72,19 +75,41 @@ def bench(run_dir, steps):
     )
     setup = time.perf_counter() - t0
 
-    def step(rho):
+    # Partial fractions: p(x) = tau x^3 - 2 tau x^2 + s tau x + 1 = tau prod (x - r_i),
+    # A^-1 = sum_i (K - r_i M)^-1 / p'(r_i); one real root, one complex pair (s >= 1).
+    roots = np.roots([tau, -2.0 * tau, s * tau, 1.0])
+    r1 = roots[np.argmin(np.abs(roots.imag))].real
+    r2 = roots[np.argmax(roots.imag)]
+    dp = lambda z: tau * (3 * z * z - 4 * z + s)
+    w1, w2 = 1.0 / dp(r1), 1.0 / dp(r2)
+    opts = dict(permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+    lu1 = spla.splu((K - r1 * sp.diags(m)).tocsc(), **opts)
+    lu2 = spla.splu((K.astype(complex) - r2 * sp.diags(m)).tocsc(), **opts)
+
+    def solve_a(rhs):
+        return lu.solve(rhs)
+
+    def solve_pf(rhs):
+        return w1 * lu1.solve(rhs) + 2.0 * (w2 * lu2.solve(rhs.astype(complex))).real
+
+    def step(rho, solve):
         rhs = m * rho - tau * (K @ (rho**3 - S * rho))
-        new = lu.solve(rhs)
+        new = solve(rhs)
         nu = -(K @ new) / m
         mu = (1 - eps) * new + S * (new - rho) + rho**3 + 2 * nu - (K @ nu) / m
         return rho - tau * (K @ mu) / m
 
-    rho = step(rho)  # warm-up
-    t1 = time.perf_counter()
-    for _ in range(steps):
-        rho = step(rho)
-    per_step = (time.perf_counter() - t1) / steps
-    return len(m), setup, per_step, lu.L.nnz
+    rhs = m * rho - tau * (K @ (rho**3 - S * rho))
+    a, b = solve_a(rhs), solve_pf(rhs)
+    pf_diff = np.abs(a - b).max() / np.abs(a).max()
+    times = {}
+    for name, solve in (("A", solve_a), ("pf", solve_pf)):
+        r = step(rho, solve)  # warm-up
+        t1 = time.perf_counter()
+        for _ in range(steps):
+            r = step(r, solve)
+        times[name] = (time.perf_counter() - t1) / steps
+    return len(m), setup, times, lu.L.nnz, lu1.L.nnz + lu2.L.nnz, pf_diff
 
 
 def main(argv):
@@ -92,17 +117,23 @@ def main(argv):
         print(__doc__)
         return 2
     capsid = json.loads(Path(argv[1]).read_text())
-    print("| run | vertices | capsid per step [ms] | SciPy splu once, per step [ms] | SciPy setup [s] | nnz(L) | capsid speed-up |")
-    print("|---|---|---|---|---|---|---|")
+    print(
+        "| run | vertices | capsid per step [ms] | SciPy splu(A) once, per step [ms] | SciPy setup [s] "
+        "| nnz(L) of A | capsid speed-up | SciPy partial fractions, per step [ms] | nnz(L) of both "
+        "| capsid speed-up | pf vs A (rel.) |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for d in argv[2:]:
         run = Path(d)
         c = capsid[run.name]
-        n, setup, dt, nnz_l = bench(run, 50 if c["vertices"] > 10000 else 200)
+        n, setup, dt, nnz_l, nnz_pf, pf_diff = bench(run, 50 if c["vertices"] > 10000 else 200)
         if n != c["vertices"]:
             raise SystemExit(f"{run}: {n} vertices in mesh.vtu, capsid timed {c['vertices']}")
+        cs = c["per_step_s"]
         print(
-            f"| {c['label']} | {n} | {c['per_step_s'] * 1e3:.2f} | {dt * 1e3:.2f} | {setup:.2f} | "
-            f"{nnz_l / 1e6:.1f} M | {dt / c['per_step_s']:.1f}x |"
+            f"| {c['label']} | {n} | {cs * 1e3:.2f} | {dt['A'] * 1e3:.2f} | {setup:.2f} | "
+            f"{nnz_l / 1e6:.1f} M | {dt['A'] / cs:.1f}x | {dt['pf'] * 1e3:.2f} | {nnz_pf / 1e6:.2f} M | "
+            f"{dt['pf'] / cs:.1f}x | {pf_diff:.0e} |"
         )
     return 0
 
