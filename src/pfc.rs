@@ -64,7 +64,7 @@ enum Stepper {
 enum StabilizedSolve {
     /// Σ w_i (K − r_i M)⁻¹: the real root's weight and the complex root's.
     PartialFractions {
-        ldl: ShiftedPairLdl,
+        ldl: Box<ShiftedPairLdl>,
         w1: f64,
         w2: [f64; 2],
     },
@@ -122,7 +122,7 @@ fn cubic_partial_fractions(tau: f64, s: f64) -> Option<(f64, f64, [f64; 2], [f64
     let gamma = c1 + r1 * beta;
     let a = -0.5 * beta;
     let b2 = gamma - a * a;
-    if !(b2 > 0.0) {
+    if b2.is_nan() || b2 <= 0.0 {
         return None;
     }
     let b = b2.sqrt();
@@ -258,7 +258,7 @@ impl Simulation {
                 });
                 let solve = match pf {
                     Some((r1, w1, r2, w2)) => StabilizedSolve::PartialFractions {
-                        ldl: ShiftedPairLdl::new(k, m, r1, r2)?,
+                        ldl: Box::new(ShiftedPairLdl::new(k, m, r1, r2)?),
                         w1,
                         w2,
                     },

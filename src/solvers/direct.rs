@@ -307,7 +307,7 @@ impl ShiftedPairLdl {
             let rows = &row_idx[col_ptr[c1 - 1]..col_ptr[c1]];
             below_rows.extend_from_slice(rows);
             for q in 0..rows.len() {
-                for part in 0..3 {
+                for part in [0, 1, 2] {
                     for j in c0..c1 {
                         below_val.push(val[col_ptr[j] + (c1 - 1 - j) + q][part]);
                     }
@@ -560,10 +560,10 @@ mod tests {
             })
             .collect();
         let mut k = Csr::from_adjacency(&nb);
-        for i in 0..n {
+        for (i, nbi) in nb.iter().enumerate() {
             for q in k.row_ptr[i]..k.row_ptr[i + 1] {
                 k.val[q] = if k.col_idx[q] == i {
-                    nb[i].len() as f64
+                    nbi.len() as f64
                 } else {
                     -1.0
                 };
