@@ -21,3 +21,4 @@ pub mod solvers;
 pub mod stage1;
 pub mod stage2;
 pub mod stiffness;
+pub mod study;

@@ -102,6 +102,12 @@ enum Command {
         #[arg(long, default_value = "data/fig5")]
         data: PathBuf,
     },
+    /// Size study: Δe, Δg and R*/R(N) against N with fits, from the rstar.json under a directory
+    /// (default data/study); writes study_*.svg/png and study.json there.
+    Study {
+        #[arg(long, default_value = "data/study")]
+        data: PathBuf,
+    },
 }
 
 /// `--checkpoint-seconds`: a finite number ≥ 0.
@@ -277,6 +283,31 @@ fn run() -> Result<()> {
         Command::Fig5 { data } => {
             let written = capsid::figures::fig5(&data)?;
             for w in written {
+                println!("wrote {}", w.display());
+            }
+        }
+        Command::Study { data } => {
+            let r = capsid::study::study(&data)
+                .with_context(|| format!("capsid study --data {}", data.display()))?;
+            for row in &r.rows {
+                let rule = row.at_rule.as_ref();
+                let f = |v: Option<f64>| v.map_or("missing".to_string(), |v| format!("{v:.4}"));
+                println!(
+                    "N = {}: R*/R(N) = {:.4}{}, Δe at R* {:.4}, at R(N) {}, Δg at R* {:.4}, at R(N) {}",
+                    row.n,
+                    row.r_star_over_r_rule,
+                    match (row.excluded_lower, row.excluded_upper) {
+                        (true, _) => " (lower edge)",
+                        (_, true) => " (upper edge)",
+                        _ => "",
+                    },
+                    row.at_r_star.delta_e,
+                    f(rule.map(|d| d.delta_e)),
+                    row.at_r_star.delta_g,
+                    f(rule.map(|d| d.delta_g)),
+                );
+            }
+            for w in &r.files {
                 println!("wrote {}", w.display());
             }
         }
