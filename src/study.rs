@@ -133,6 +133,8 @@ pub struct StudyRow {
     pub n: usize,
     /// The rstar.json it comes from.
     pub file: String,
+    /// The scene's start (`init.kind`): "icosahedral" (geodesic, N = 10f² + 2), "t3", ….
+    pub start: String,
     pub r_rule: f64,
     pub r_star: f64,
     pub r_star_over_r_rule: f64,
@@ -214,9 +216,14 @@ pub fn load_row(path: &Path) -> Result<StudyRow> {
             )),
         ),
     };
+    let start = r.scene["init"]["kind"]
+        .as_str()
+        .unwrap_or("unknown")
+        .to_string();
     Ok(StudyRow {
         n: r.particles,
         file: shown,
+        start,
         r_rule,
         r_star: r.r_star,
         r_star_over_r_rule: r.r_star / r_rule,
@@ -299,7 +306,8 @@ fn fit_pair(pts: &[(usize, f64)]) -> FitPair {
 #[derive(Clone, Debug)]
 pub struct StudyReport {
     pub rows: Vec<StudyRow>,
-    /// "delta_e"/"delta_g" → "r_star"/"rule" → fits over every N with a value.
+    /// "drawn" (the geodesic rows, the lines of the figures), "all_rows", "interior_r_star" →
+    /// "delta_e"/"delta_g" → "r_star"/"rule" → [`FitPair`].
     pub fits: Value,
     pub files: Vec<PathBuf>,
 }
@@ -335,50 +343,79 @@ fn fit_text(f: &LinearFit, ln: bool) -> String {
     )
 }
 
+/// The start whose rows the drawn fits use: the geodesic icosahedral starts (N = 10f² + 2, the
+/// (h, 0) Caspar–Klug class of Figs 5.1–5.4); other starts (T = 3) are drawn but not fitted.
+pub const FITTED_START: &str = "icosahedral";
+
 /// Plot of one difference (Δe or Δg) against N at R* and at R(N), with the four fits.
 fn delta_plot(rows: &[StudyRow], which: &str, symbol: &str, fits: &(FitPair, FitPair)) -> LinePlot {
     let get = |d: &Differences| if which == "e" { d.delta_e } else { d.delta_g };
-    let star: Vec<(f64, f64)> = rows
+    let pick = |star: bool, fitted: bool| -> Vec<(f64, f64)> {
+        rows.iter()
+            .filter(|r| (r.start == FITTED_START) == fitted)
+            .filter_map(|r| {
+                let d = if star {
+                    Some(&r.at_r_star)
+                } else {
+                    r.at_rule.as_ref()
+                }?;
+                Some((r.n as f64, get(d)))
+            })
+            .collect()
+    };
+    let others: Vec<String> = rows
         .iter()
-        .map(|r| (r.n as f64, get(&r.at_r_star)))
+        .filter(|r| r.start != FITTED_START)
+        .map(|r| format!("{} ({})", r.n, r.start))
         .collect();
-    let rule: Vec<(f64, f64)> = rows
-        .iter()
-        .filter_map(|r| r.at_rule.as_ref().map(|d| (r.n as f64, get(d))))
-        .collect();
+    let others = others.join(", ");
     let mut series = vec![
         coloured(
-            Series::new(format!("{symbol} at R*"), star.clone(), Style::Markers),
+            Series::new(format!("{symbol} at R*"), pick(true, true), Style::Markers),
             C_STAR,
         ),
         coloured(
             Series::new(
                 format!("{symbol} at today's R(N)"),
-                rule.clone(),
+                pick(false, true),
+                Style::Markers,
+            ),
+            C_RULE,
+        ),
+        coloured(
+            Series::new(
+                format!("{symbol} at R*, N = {others}: not fitted"),
+                pick(true, false),
+                Style::Markers,
+            ),
+            C_STAR,
+        ),
+        coloured(
+            Series::new(
+                format!("{symbol} at R(N), N = {others}: not fitted"),
+                pick(false, false),
                 Style::Markers,
             ),
             C_RULE,
         ),
     ];
     let shades = [
-        ("#1f77b4", "#aec7e8"), // R*: ln N, N
+        ("#1f77b4", "#9ecae1"), // R*: ln N, N
         ("#d95f02", "#fdbf6f"), // R(N): ln N, N
     ];
-    for (k, (fp, tag, pts)) in [(&fits.0, "R*", &star), (&fits.1, "R(N)", &rule)]
-        .into_iter()
-        .enumerate()
-    {
-        if pts.len() < 3 {
+    for (k, (fp, tag)) in [(&fits.0, "R*"), (&fits.1, "R(N)")].into_iter().enumerate() {
+        if fp.ns.len() < 3 {
             continue; // two points fit any line exactly
         }
-        let (lo, hi) = (pts[0].0, pts[pts.len() - 1].0);
+        let (lo, hi) = (fp.ns[0] as f64, fp.ns[fp.ns.len() - 1] as f64);
+        let range = format!("N = {lo}–{hi}");
         if let Some(f) = &fp.ln_n {
             series.push(fit_line(
                 f,
                 true,
                 lo,
                 hi,
-                format!("fit at {tag}: {}", fit_text(f, true)),
+                format!("fit at {tag}, {range}: {}", fit_text(f, true)),
                 shades[k].0,
             ));
         }
@@ -388,13 +425,17 @@ fn delta_plot(rows: &[StudyRow], which: &str, symbol: &str, fits: &(FitPair, Fit
                 false,
                 lo,
                 hi,
-                format!("fit at {tag}: {}", fit_text(f, false)),
+                format!("fit at {tag}, {range}: {}", fit_text(f, false)),
                 shades[k].1,
             ));
         }
     }
     // N without a value at R(N): a grey vertical line over the data range, not a value.
-    let ys: Vec<f64> = star.iter().chain(&rule).map(|p| p.1).collect();
+    let ys: Vec<f64> = rows
+        .iter()
+        .flat_map(|r| std::iter::once(&r.at_r_star).chain(r.at_rule.as_ref()))
+        .map(get)
+        .collect();
     let (ylo, yhi) = (
         ys.iter().cloned().fold(f64::INFINITY, f64::min),
         ys.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
@@ -402,13 +443,14 @@ fn delta_plot(rows: &[StudyRow], which: &str, symbol: &str, fits: &(FitPair, Fit
     for r in rows.iter().filter(|r| r.at_rule.is_none()) {
         series.push(coloured(
             Series::new(
-                format!("N = {}: no state at R(N), see study.json", r.n),
+                format!("N = {}: no value at R(N) (study.json says why)", r.n),
                 vec![(r.n as f64, ylo), (r.n as f64, yhi)],
                 Style::Line,
             ),
             "#999999",
         ));
     }
+    series.retain(|s| !s.points.is_empty());
     LinePlot {
         title: format!(
             "Stage one: {symbol} = mean {which}(pentamers) − mean {which}(hexamers) against N"
@@ -416,7 +458,7 @@ fn delta_plot(rows: &[StudyRow], which: &str, symbol: &str, fits: &(FitPair, Fit
         x_label: "number of particles N".into(),
         y_label: format!("{symbol} (dimensionless)"),
         series,
-        width: 1060.0,
+        width: 1120.0,
         height: 480.0,
         legend: LegendPos::Outside,
         ..LinePlot::default()
@@ -442,7 +484,7 @@ fn ratio_plot(rows: &[StudyRow]) -> LinePlot {
         ),
         coloured(
             Series::new(
-                "R* at the lower end (smaller R loses the state)",
+                "R* at the lower end (a smaller R lost the state or was unsteady)",
                 lower,
                 Style::Markers,
             ),
@@ -450,7 +492,7 @@ fn ratio_plot(rows: &[StudyRow]) -> LinePlot {
         ),
         coloured(
             Series::new(
-                "R* at the upper end (larger R loses the state)",
+                "R* at the upper end (a larger R lost the state or was unsteady)",
                 upper,
                 Style::Markers,
             ),
@@ -496,8 +538,11 @@ fn plot_json(name: &str, p: &LinePlot) -> Value {
 /// Reads the searches under `data`, writes `study_{de,dg,rstar}.{svg,png}` and `study.json` there.
 pub fn study(data: &Path) -> Result<StudyReport> {
     let rows = load_rows(data)?;
-    let pts = |star: bool, e: bool| -> Vec<(usize, f64)> {
-        rows.iter()
+    // Fits over a subset of rows, at R* or at R(N), of Δe or Δg.
+    let fits_of = |keep: &dyn Fn(&StudyRow) -> bool, star: bool, e: bool| -> FitPair {
+        let pts: Vec<(usize, f64)> = rows
+            .iter()
+            .filter(|r| keep(r))
             .filter_map(|r| {
                 let d = if star {
                     Some(&r.at_r_star)
@@ -506,10 +551,21 @@ pub fn study(data: &Path) -> Result<StudyReport> {
                 }?;
                 Some((r.n, if e { d.delta_e } else { d.delta_g }))
             })
-            .collect()
+            .collect();
+        fit_pair(&pts)
     };
-    let fe = (fit_pair(&pts(true, true)), fit_pair(&pts(false, true)));
-    let fg = (fit_pair(&pts(true, false)), fit_pair(&pts(false, false)));
+    let drawn = |r: &StudyRow| r.start == FITTED_START;
+    let fe = (fits_of(&drawn, true, true), fits_of(&drawn, false, true));
+    let fg = (fits_of(&drawn, true, false), fits_of(&drawn, false, false));
+    // Sensitivity: every row; and only the N whose R* is an interior minimum (not at an edge).
+    let all = |_: &StudyRow| true;
+    let interior = |r: &StudyRow| drawn(r) && !r.excluded_lower && !r.excluded_upper;
+    let subset = |keep: &dyn Fn(&StudyRow) -> bool| {
+        json!({
+            "delta_e": {"r_star": fits_of(keep, true, true), "rule": fits_of(keep, false, true)},
+            "delta_g": {"r_star": fits_of(keep, true, false), "rule": fits_of(keep, false, false)},
+        })
+    };
     let plots = [
         ("study_de", delta_plot(&rows, "e", "Δe", &fe)),
         ("study_dg", delta_plot(&rows, "g", "Δg", &fg)),
@@ -528,8 +584,13 @@ pub fn study(data: &Path) -> Result<StudyReport> {
         figures.push(plot_json(name, p));
     }
     let fits = json!({
-        "delta_e": {"r_star": fe.0, "rule": fe.1},
-        "delta_g": {"r_star": fg.0, "rule": fg.1},
+        "drawn": {
+            "rows": format!("scene start `{FITTED_START}` (geodesic, N = 10f² + 2)"),
+            "delta_e": {"r_star": fe.0, "rule": fe.1},
+            "delta_g": {"r_star": fg.0, "rule": fg.1},
+        },
+        "all_rows": subset(&all),
+        "interior_r_star": subset(&interior),
     });
     let f = data.join("study.json");
     write_json(
@@ -566,7 +627,10 @@ mod tests {
     #[test]
     fn least_squares_matches_a_hand_computed_fit() {
         let f = least_squares(&[0.0, 1.0, 2.0], &[0.0, 2.0, 1.0]).unwrap();
-        assert!((f.b - 0.5).abs() < 1e-15 && (f.a - 0.5).abs() < 1e-15, "{f:?}");
+        assert!(
+            (f.b - 0.5).abs() < 1e-15 && (f.a - 0.5).abs() < 1e-15,
+            "{f:?}"
+        );
         assert!((f.r2 - 0.25).abs() < 1e-15, "{f:?}");
         assert!((f.rms - 0.5f64.sqrt()).abs() < 1e-15, "{f:?}");
         assert!(least_squares(&[1.0], &[2.0]).is_none());
@@ -582,7 +646,10 @@ mod tests {
             .collect();
         let fp = fit_pair(&pts);
         let ln = fp.ln_n.unwrap();
-        assert!((ln.a - 0.6).abs() < 1e-12 && (ln.b + 0.1).abs() < 1e-12, "{ln:?}");
+        assert!(
+            (ln.a - 0.6).abs() < 1e-12 && (ln.b + 0.1).abs() < 1e-12,
+            "{ln:?}"
+        );
         assert!(fp.n.unwrap().r2 < 0.95);
     }
 

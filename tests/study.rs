@@ -42,18 +42,28 @@ fn point(n: usize, radius: f64, de: f64, dg: f64, keeps: bool) -> RstarPoint {
 
 /// A search result at R* = ratio·R(N). `rule` = Some((Δe, Δg)) puts a point at R(N); None makes
 /// the scene start elsewhere (given radius), so there is no value at R(N).
-fn result(n: usize, ratio: f64, star: (f64, f64), rule: Option<(f64, f64)>, lower: bool) -> RstarResult {
+fn result(
+    n: usize,
+    ratio: f64,
+    star: (f64, f64),
+    rule: Option<(f64, f64)>,
+    lower: bool,
+) -> RstarResult {
     let rr = rule_radius(n);
     let p_star = point(n, ratio * rr, star.0, star.1, true);
     let (r0, text, p0) = match rule {
         Some((de, dg)) => (rr, "R = sqrt(...)".to_string(), point(n, rr, de, dg, true)),
-        None => (1.03 * rr, "given".to_string(), point(n, 1.03 * rr, 0.5, 0.5, true)),
+        None => (
+            1.03 * rr,
+            "given".to_string(),
+            point(n, 1.03 * rr, 0.5, 0.5, true),
+        ),
     };
     RstarResult {
         schema: RSTAR_SCHEMA.into(),
         schema_version: RSTAR_SCHEMA_VERSION,
         scene_name: format!("n{n}"),
-        scene: serde_json::json!({}),
+        scene: serde_json::json!({"init": {"kind": if n == 32 { "t3" } else { "icosahedral" }}}),
         particles: n,
         seed: 1,
         radius_rule: r0,
@@ -88,14 +98,30 @@ fn study_writes_images_and_every_point_with_the_fits() {
     for (i, &n) in ns.iter().enumerate() {
         let x = n as f64;
         let rule = (n != 812).then_some((0.2 - 1e-4 * x, -0.1 - 0.01 * x.ln()));
-        let r = result(n, 0.98 + 0.01 * i as f64, (0.5 - 0.05 * x.ln(), -0.2 + 1e-4 * x), rule, n == 812);
+        let r = result(
+            n,
+            0.98 + 0.004 * i as f64,
+            (0.5 - 0.05 * x.ln(), -0.2 + 1e-4 * x),
+            rule,
+            n == 812,
+        );
         write(&dir, &format!("rstar_n{n}"), &r);
     }
+    // N = 32 (T = 3 start), off both models: drawn, left out of the drawn fits.
+    write(
+        &dir,
+        "rstar_n32",
+        &result(32, 0.97, (0.9, 0.9), Some((0.9, 0.9)), false),
+    );
     let rep = study::study(&dir).unwrap();
     for f in ["study_de", "study_dg", "study_rstar"] {
         for ext in ["svg", "png"] {
             let p = dir.join(format!("{f}.{ext}"));
-            assert!(std::fs::metadata(&p).unwrap().len() > 500, "{}", p.display());
+            assert!(
+                std::fs::metadata(&p).unwrap().len() > 500,
+                "{}",
+                p.display()
+            );
         }
         let svg = std::fs::read_to_string(dir.join(format!("{f}.svg"))).unwrap();
         assert!(svg.contains("number of particles N") && svg.contains("dimensionless"));
@@ -104,7 +130,10 @@ fn study_writes_images_and_every_point_with_the_fits() {
     let js: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("study.json")).unwrap()).unwrap();
     let rows = js["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 3);
+    assert_eq!(rows.len(), 4);
+    assert_eq!(rows[0]["n"], 32);
+    assert_eq!(rows[0]["start"], "t3");
+    let rows = &rows[1..];
     for (row, &n) in rows.iter().zip(&ns) {
         assert_eq!(row["n"], n);
         let de = row["at_r_star"]["delta_e"].as_f64().unwrap();
@@ -112,26 +141,45 @@ fn study_writes_images_and_every_point_with_the_fits() {
     }
     // N = 812: no value at R(N), and the reason names it; the lost point at 0.9 R(N) is unused.
     assert!(rows[2]["at_rule"].is_null());
-    assert!(rows[2]["at_rule_missing"].as_str().unwrap().contains("not sampled"));
+    assert!(rows[2]["at_rule_missing"]
+        .as_str()
+        .unwrap()
+        .contains("not sampled"));
     assert_eq!(rows[2]["excluded_lower"], true);
     assert!((rows[0]["r_star_over_r_rule"].as_f64().unwrap() - 0.98).abs() < 1e-12);
     // Fits: the exact model is recovered with R² = 1.
-    let f = &js["fits"]["delta_e"]["r_star"]["ln_n"];
+    let f = &js["fits"]["drawn"]["delta_e"]["r_star"]["ln_n"];
     assert!((f["a"].as_f64().unwrap() - 0.5).abs() < 1e-9, "{f}");
     assert!((f["b"].as_f64().unwrap() + 0.05).abs() < 1e-9, "{f}");
     assert!((f["r2"].as_f64().unwrap() - 1.0).abs() < 1e-9, "{f}");
-    assert!(js["fits"]["delta_e"]["r_star"]["n"]["r2"].as_f64().unwrap() < 0.999);
-    let f = &js["fits"]["delta_g"]["r_star"]["n"];
+    assert!(
+        js["fits"]["drawn"]["delta_e"]["r_star"]["n"]["r2"]
+            .as_f64()
+            .unwrap()
+            < 0.999
+    );
+    let f = &js["fits"]["drawn"]["delta_g"]["r_star"]["n"];
     assert!((f["b"].as_f64().unwrap() - 1e-4).abs() < 1e-12, "{f}");
-    let f = &js["fits"]["delta_e"]["rule"]["n"];
-    assert_eq!(js["fits"]["delta_e"]["rule"]["ns"], serde_json::json!([42, 162]));
+    let f = &js["fits"]["drawn"]["delta_e"]["rule"]["n"];
+    assert_eq!(
+        js["fits"]["drawn"]["delta_e"]["rule"]["ns"],
+        serde_json::json!([42, 162])
+    );
     assert!((f["b"].as_f64().unwrap() + 1e-4).abs() < 1e-12, "{f}");
-    // Every plotted point is in the JSON: the Δe figure holds the three R* values and two R(N).
+    let all = &js["fits"]["all_rows"]["delta_e"]["r_star"];
+    assert_eq!(all["ns"], serde_json::json!([32, 42, 162, 812]));
+    assert!(all["ln_n"]["r2"].as_f64().unwrap() < 0.9, "{all}");
+    // Every plotted point is in the JSON: the Δe figure holds the three fitted R* values, two at
+    // R(N), and N = 32 at both apart.
     let fig = &js["figures"][0];
     assert_eq!(fig["image"], "study_de.svg");
-    assert_eq!(fig["series"][0]["points"].as_array().unwrap().len(), 3);
-    assert_eq!(fig["series"][1]["points"].as_array().unwrap().len(), 2);
-    assert!(js["command"].as_str().unwrap().starts_with("capsid study --data"));
+    let len = |i: usize| fig["series"][i]["points"].as_array().unwrap().len();
+    assert_eq!((len(0), len(1), len(2), len(3)), (3, 2, 1, 1));
+    assert!((fig["series"][2]["points"][0][1].as_f64().unwrap() - 0.9).abs() < 1e-12);
+    assert!(js["command"]
+        .as_str()
+        .unwrap()
+        .starts_with("capsid study --data"));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -139,18 +187,35 @@ fn study_writes_images_and_every_point_with_the_fits() {
 fn malformed_or_missing_rstar_json_is_named() {
     let dir = tmpdir("bad");
     let e = study::study(&dir).unwrap_err().to_string();
-    assert!(e.contains("no rstar.json") && e.contains(&dir.display().to_string()), "{e}");
-    write(&dir, "good", &result(42, 0.99, (0.1, -0.1), Some((0.2, -0.1)), false));
+    assert!(
+        e.contains("no rstar.json") && e.contains(&dir.display().to_string()),
+        "{e}"
+    );
+    write(
+        &dir,
+        "good",
+        &result(42, 0.99, (0.1, -0.1), Some((0.2, -0.1)), false),
+    );
     std::fs::create_dir_all(dir.join("broken")).unwrap();
-    std::fs::write(dir.join("broken/rstar.json"), "{\"schema\": \"capsid-rstar\"").unwrap();
+    std::fs::write(
+        dir.join("broken/rstar.json"),
+        "{\"schema\": \"capsid-rstar\"",
+    )
+    .unwrap();
     let e = study::study(&dir).unwrap_err().to_string();
-    assert!(e.contains("broken/rstar.json") && e.contains("not a valid rstar.json"), "{e}");
+    assert!(
+        e.contains("broken/rstar.json") && e.contains("not a valid rstar.json"),
+        "{e}"
+    );
     // A wrong schema, and a second search for the same N, are named too.
     let mut r = result(92, 0.99, (0.1, -0.1), None, false);
     r.schema = "capsid-defects".into();
     write(&dir, "broken", &r);
     let e = study::study(&dir).unwrap_err().to_string();
-    assert!(e.contains("broken/rstar.json") && e.contains("schema capsid-defects"), "{e}");
+    assert!(
+        e.contains("broken/rstar.json") && e.contains("schema capsid-defects"),
+        "{e}"
+    );
     write(&dir, "broken", &result(42, 0.98, (0.1, -0.1), None, false));
     let e = study::study(&dir).unwrap_err().to_string();
     assert!(e.contains("N = 42") && e.contains("good/rstar.json"), "{e}");
