@@ -16,7 +16,7 @@ DOCS_FIG7 := fig7_1.png fig7_2.png fig7_4.png fig7_5.svg fig7_6.png
 # stage-two run : stage-one artifact it starts from (stages/fig7_s1_<n>.json)
 FIG7_RUNS := fig7_1:n32 fig7_2_n6:n6 fig7_2_n9:n9 fig7_2_n12:n12 fig7_4:n9 fig7_6_n9:n9 fig7_6_n12:n12 fig7_6_n32:n32 fig7_6_n93:n93
 
-.PHONY: all build fig5 fig7 fig7-large chart test test-rust test-verify verify bench lint clean-data
+.PHONY: all build fig5 fig7 fig7-large chart study test test-rust test-verify verify bench lint clean-data
 
 all: build
 
@@ -72,6 +72,24 @@ chart: build
 	@mkdir -p docs/chart
 	cp data/chart/*.svg docs/chart/
 	cp data/chart/README.md docs/chart.md
+
+# Size study, stage one (docs/study.md states the cost, about 15 min on 2 cores, N = 812 alone
+# about 8): the R* search of each scene, then the figures. A search whose rstar.json is newer than
+# its scene is kept, so an interrupted `make study` continues where it stopped.
+STUDY_SCENES := stages/study/rstar_n32.json $(foreach n,42 92 162 252 362,stages/fig5_n$(n).json) stages/study/rstar_n812.json
+DOCS_STUDY := study_de.svg study_dg.svg study_rstar.svg
+study: build
+	@mkdir -p data/study
+	@for s in $(STUDY_SCENES); do \
+	  n=$$(basename $$s .json); o=data/study/rstar_$${n#rstar_}; \
+	  if [ ! -f $$o/rstar.json ] || [ $$s -nt $$o/rstar.json ]; then \
+	    echo "R* search: $$s"; \
+	    $(BIN) rstar --scene $$s --out $$o > $$o.log 2>&1 || { cat $$o.log; exit 1; }; \
+	    head -n 1 $$o.log; \
+	  fi; \
+	done
+	$(BIN) study --data data/study
+	cp $(addprefix data/study/,$(DOCS_STUDY)) docs/
 
 $(VENV)/.installed: verify/requirements.txt
 	python3 -m venv $(VENV)
