@@ -73,8 +73,8 @@ chart: build
 	cp data/chart/*.svg docs/chart/
 	cp data/chart/README.md docs/chart.md
 
-# Size study, stage one (docs/study.md states the cost, about 15 min on 2 cores, N = 812 alone
-# about 8): the R* search of each scene, then the figures. A search whose rstar.json is newer than
+# Size study, stage one (docs/study.md states the cost: 14.4 min on 2 cores, N = 812 alone
+# 7.8 min): the R* search of each scene, then the figures. A search whose rstar.json is newer than
 # its scene is kept, so an interrupted `make study` continues where it stopped.
 STUDY_SCENES := stages/study/rstar_n32.json $(foreach n,42 92 162 252 362,stages/fig5_n$(n).json) stages/study/rstar_n812.json
 DOCS_STUDY := study_de.svg study_dg.svg study_rstar.svg
