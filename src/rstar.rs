@@ -60,7 +60,7 @@ pub struct Minimum {
     pub bracket: (f64, f64),
     /// The bracket became narrower than the tolerance (else `max_evals` ended it).
     pub converged: bool,
-    /// Which bracket ends were set by excluded points.
+    /// Which ends of the final bracket are excluded points (R* then sits at that edge).
     pub excluded_ends: (bool, bool),
 }
 
@@ -128,6 +128,7 @@ pub fn golden_section<E>(
         };
         if fc <= fd {
             b = d;
+            excluded.1 = false;
             let c2 = b - R * (b - a);
             inner = None;
             if evals >= max_evals || b - a < tol {
@@ -139,6 +140,7 @@ pub fn golden_section<E>(
             }
         } else {
             a = c;
+            excluded.0 = false;
             let d2 = a + R * (b - a);
             inner = None;
             if evals >= max_evals || b - a < tol {
@@ -159,13 +161,16 @@ pub fn golden_section<E>(
     }))
 }
 
-/// An excluded point x cuts the bracket on its side of the best valid point.
+/// An excluded point x cuts the bracket on its side of the best valid point; the flag of that
+/// side says the end is now an excluded point (a later valid end clears it).
 fn cut(x: f64, best: f64, a: &mut f64, b: &mut f64, excluded: &mut (bool, bool)) {
     if x < best {
-        *a = a.max(x);
-        excluded.0 = true;
-    } else {
-        *b = b.min(x);
+        if x > *a {
+            *a = x;
+            excluded.0 = true;
+        }
+    } else if x < *b {
+        *b = x;
         excluded.1 = true;
     }
 }
@@ -444,7 +449,7 @@ mod tests {
         assert!(m.x >= 1.0 && m.x - 1.0 < 2e-4, "{m:?}");
         assert!(m.excluded_ends.0 && !m.excluded_ends.1, "{m:?}");
         assert!(m.converged);
-        // An interior minimum with excluded points on both sides near the ends; no point is
+        // An interior minimum inside a valid range narrower than the bracket; no point is
         // evaluated twice across the restarts.
         let mut xs = Vec::new();
         let m = golden_section(0.0, 4.0, 2.0, 1e-5, 200, |x| {
@@ -454,11 +459,26 @@ mod tests {
         .unwrap()
         .unwrap();
         assert!((m.x - 2.6).abs() < 1e-5, "{m:?}");
+        assert_eq!(m.excluded_ends, (false, false), "{m:?}");
         xs.sort_by(f64::total_cmp);
         assert!(xs.windows(2).all(|w| w[1] - w[0] > 1e-12), "{xs:?}");
         // Excluded start: no minimum.
         let none = golden_section(0.0, 1.0, 0.5, 1e-3, 10, |_| Ok::<_, ()>(None)).unwrap();
         assert!(none.is_none());
+    }
+
+    /// A point excluded early cuts the lower end, but the minimum (1.02) lies well inside the
+    /// valid range: the final bracket is interior and no end is flagged.
+    #[test]
+    fn an_early_exclusion_does_not_flag_an_interior_minimum() {
+        let m = golden_section(0.94, 1.06, 1.0, 1e-4, 200, |x| {
+            Ok::<_, ()>((x >= 0.99).then_some((x - 1.02f64).powi(2)))
+        })
+        .unwrap()
+        .unwrap();
+        assert!((m.x - 1.02).abs() < 1e-4, "{m:?}");
+        assert!(m.bracket.0 > 1.0, "{m:?}");
+        assert_eq!(m.excluded_ends, (false, false), "{m:?}");
     }
 
     /// The evaluation budget ends the search, flagged as not converged.
