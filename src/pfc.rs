@@ -256,9 +256,15 @@ impl Simulation {
                 let pf = cubic_partial_fractions(tau, s).filter(|&roots| {
                     partial_fraction_gain(tau, s, lambda_max, roots) <= PARTIAL_FRACTION_MAX_GAIN
                 });
-                let solve = match pf {
-                    Some((r1, w1, r2, w2)) => StabilizedSolve::PartialFractions {
-                        ldl: Box::new(ShiftedPairLdl::new(k, m, r1, r2)?),
+                // A shifted factorisation that fails (a zero pivot) also falls back to A itself.
+                let ldl = pf.and_then(|(r1, w1, r2, w2)| {
+                    ShiftedPairLdl::new(k, m, r1, r2)
+                        .ok()
+                        .map(|ldl| (ldl, w1, w2))
+                });
+                let solve = match ldl {
+                    Some((ldl, w1, w2)) => StabilizedSolve::PartialFractions {
+                        ldl: Box::new(ldl),
                         w1,
                         w2,
                     },

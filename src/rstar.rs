@@ -35,6 +35,8 @@ pub enum RstarError {
     Option { field: String, msg: String },
     #[error("{file}: field `particles`/`init`: the target N is not known (give `particles`, or an icosahedral or t3 start)")]
     NoTarget { file: String },
+    #[error("{file}: field `particles`: an icosahedral state needs N ≥ 12 (got {n})")]
+    TooFew { file: String, n: usize },
     #[error("the start radius R0 = {radius} does not keep the {n}-particle icosahedral state (found {found} particles, coordination {counts:?}, converged {converged}); no bracket to search")]
     StartLosesState {
         radius: f64,
@@ -357,6 +359,13 @@ pub fn search(
         ));
     }
     let n = target_particles(scene).ok_or_else(|| RstarError::NoTarget { file: file.into() })?;
+    // An icosahedral state has 12 five-fold particles and N − 12 six-fold ones.
+    if n < 12 {
+        return Err(RstarError::TooFew {
+            file: file.into(),
+            n,
+        });
+    }
     // One search at a time per directory (each point's run locks its own subdirectory).
     let _lock = crate::io::DirLock::acquire(out)?;
     let start = std::time::Instant::now();

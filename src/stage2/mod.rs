@@ -191,7 +191,7 @@ impl Setup {
         // Whole cells: round the half-width up to a multiple of h.
         let ncell = (2.0 * l / scene.h).ceil();
         let half = 0.5 * ncell * scene.h;
-        let cells = (ncell as usize).pow(3);
+        let cells = (ncell as usize).checked_pow(3).unwrap_or(usize::MAX);
         if cells > MAX_CELLS {
             return Err(Stage2Error::GridTooLarge {
                 cells,
@@ -479,9 +479,24 @@ pub fn run(
         setup.from_sha256.clone(),
         earlier,
     );
-    let evo = |err: MorphError| Stage2Error::Evolution {
+    // An evolution error outside a step: before the first step there is nothing to keep; later
+    // the last good state is written as the checkpoint the message names (`saved`).
+    let none = |err: MorphError| Stage2Error::Evolution {
         err,
-        checkpoint: ck.path.display().to_string(),
+        checkpoint: "(none)".into(),
+    };
+    let unsaved = |err: MorphError| Stage2Error::Evolution {
+        err,
+        checkpoint: String::new(),
+    };
+    let saved = |e: Stage2Error, m: &mut Morph, good: &Good, wall_s: f64| match e {
+        Stage2Error::Evolution { err, checkpoint } if checkpoint.is_empty() => {
+            Stage2Error::Evolution {
+                err,
+                checkpoint: good.save(m, &ck, wall_s),
+            }
+        }
+        other => other,
     };
     let (mut rec, wall_before) = if opts.resume && ck.path.exists() {
         let r = ck.load(m.grid.len(), outputs.len())?;
@@ -496,7 +511,7 @@ pub fn run(
             msg: "a checkpoint of an older capsid (JSON, before the binary checkpoint.bin): this build cannot resume it; remove it or run without --resume".into(),
         });
     } else {
-        (fresh_start(scene, &setup, &mut m, evo)?, 0.0)
+        (fresh_start(scene, &setup, &mut m, none)?, 0.0)
     };
     let wall = |start: &Instant| wall_before + start.elapsed().as_secs_f64();
     let steps_total = (scene.t_end / scene.tau).round() as usize;
@@ -516,11 +531,21 @@ pub fn run(
             .last()
             .is_some_and(|&lt| (lt - t).abs() < 1e-12);
         if due && !already {
-            if let Some(f) =
-                record_row(scene, &m, &mut rec, &outputs, is_output, wall(&start), evo)?
-            {
-                let checkpoint = good.save(&mut m, &ck, wall(&start));
-                return Err(f.into_error(checkpoint));
+            match record_row(
+                scene,
+                &m,
+                &mut rec,
+                &outputs,
+                is_output,
+                wall(&start),
+                unsaved,
+            ) {
+                Ok(None) => {}
+                Ok(Some(f)) => {
+                    let checkpoint = good.save(&mut m, &ck, wall(&start));
+                    return Err(f.into_error(checkpoint));
+                }
+                Err(e) => return Err(saved(e, &mut m, &good, wall(&start))),
             }
         }
         // From the series alone (so a run resumed from the final state stops here too).
@@ -550,7 +575,10 @@ pub fn run(
         }
         steps_here += 1;
         if setup.rebuild_every > 0 && m.state.step % setup.rebuild_every == 0 {
-            let parts = particles_3d(&m).map_err(evo)?;
+            let parts = match particles_3d(&m) {
+                Ok(p) => p,
+                Err(err) => return Err(saved(unsaved(err), &mut m, &good, wall(&start))),
+            };
             // Keep the previous κ_N when the particles cannot be triangulated (coordination 0).
             if parts.len() >= 4 && parts.iter().all(|p| p.coordination > 0) {
                 m.kappa_n = kappa::build_kappa(scene, &m, &parts, setup.lattice_spacing)?;
@@ -581,7 +609,7 @@ pub fn run(
     if opts.progress {
         eprintln!();
     }
-    let summary = summarise(
+    let summary = match summarise(
         scene,
         from,
         &setup,
@@ -589,8 +617,14 @@ pub fn run(
         &rec,
         steady_stop,
         wall(&start),
-        evo,
-    )?;
+        unsaved,
+    ) {
+        Ok(s) => s,
+        Err(e) => {
+            let end = Good::of(&m, &rec);
+            return Err(saved(e, &mut m, &end, wall(&start)));
+        }
+    };
     finish(out_dir, &ck, &m, &rec, summary, wall(&start))
 }
 
@@ -692,8 +726,10 @@ fn finish(
             },
         });
     }
-    if ck.path.exists() {
-        let _ = std::fs::remove_file(&ck.path);
+    for stale in [ck.path.clone(), out_dir.join(OLD_CHECKPOINT_FILE)] {
+        if stale.exists() {
+            let _ = std::fs::remove_file(stale);
+        }
     }
     Ok(Outcome::Finished(Box::new(summary)))
 }
