@@ -88,6 +88,45 @@ pub fn write_checked_json<T: serde::Serialize>(
     write_atomic(path, text.as_bytes())
 }
 
+/// The fields both checked formats lead with.
+#[derive(serde::Deserialize)]
+struct CheckedHeader {
+    schema: Option<String>,
+    schema_version: Option<u64>,
+    sha256: Option<String>,
+}
+
+impl CheckedHeader {
+    /// Refuse another schema name or version.
+    fn check_schema(&self, schema: &str, version: u32) -> Result<(), String> {
+        if self.schema.as_deref() != Some(schema) {
+            return Err(format!(
+                "field `schema`: not a {schema} file (found {}; a checkpoint of an older capsid has none)",
+                self.schema.as_ref().map_or("none".into(), |s| format!("{s:?}"))
+            ));
+        }
+        if self.schema_version != Some(version as u64) {
+            return Err(format!(
+                "field `schema_version`: version {} is not supported (this build reads {version})",
+                self.schema_version
+                    .map_or("(none)".into(), |v| v.to_string())
+            ));
+        }
+        Ok(())
+    }
+
+    /// Refuse content whose checksum (`found`) is not the recorded one.
+    fn check_sha256(&self, found: &str) -> Result<(), String> {
+        if self.sha256.as_deref() == Some(found) {
+            return Ok(());
+        }
+        Err(format!(
+            "field `sha256`: the content does not match its checksum (expected {:?}, found {found}): edited or damaged",
+            self.sha256.clone().unwrap_or_default()
+        ))
+    }
+}
+
 /// Read a file written by [`write_checked_json`]: refused (with a message saying which) when the
 /// schema name or version differs, when the checksum does not match the content (edited or
 /// damaged), or when the content does not parse as `T`.
@@ -101,38 +140,16 @@ pub fn read_checked_json<T: serde::de::DeserializeOwned>(
         msg,
     };
     let text = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
-    #[derive(serde::Deserialize)]
-    struct Header {
-        schema: Option<String>,
-        schema_version: Option<u64>,
-        sha256: Option<String>,
-    }
-    let h: Header = serde_json::from_str(&text).map_err(|e| err(format!("not JSON: {e}")))?;
-    if h.schema.as_deref() != Some(schema) {
-        return Err(err(format!(
-            "field `schema`: not a {schema} file (found {}; a checkpoint of an older capsid has none)",
-            h.schema.map_or("none".into(), |s| format!("{s:?}"))
-        )));
-    }
-    if h.schema_version != Some(version as u64) {
-        return Err(err(format!(
-            "field `schema_version`: version {} is not supported (this build reads {version})",
-            h.schema_version.map_or("(none)".into(), |v| v.to_string())
-        )));
-    }
+    let h: CheckedHeader =
+        serde_json::from_str(&text).map_err(|e| err(format!("not JSON: {e}")))?;
+    h.check_schema(schema, version).map_err(err)?;
     let key = "\"content\":";
     let body = text
         .find(key)
         .map(|i| &text[i + key.len()..])
         .and_then(|b| b.trim_end().strip_suffix('}'))
         .ok_or_else(|| err("field `content` missing".into()))?;
-    let found = sha256_hex(body.as_bytes());
-    if h.sha256.as_deref() != Some(found.as_str()) {
-        return Err(err(format!(
-            "field `sha256`: the content does not match its checksum (expected {:?}, found {found}): edited or damaged",
-            h.sha256.unwrap_or_default()
-        )));
-    }
+    h.check_sha256(&sha256_hex(body.as_bytes())).map_err(err)?;
     serde_json::from_str(body).map_err(|e| err(format!("field `content`: {e}")))
 }
 
@@ -216,39 +233,23 @@ pub fn read_checked_binary<T: serde::de::DeserializeOwned>(
         .ok_or_else(|| err("truncated header".into()))?;
     #[derive(serde::Deserialize)]
     struct Header {
-        schema: Option<String>,
-        schema_version: Option<u64>,
-        sha256: Option<String>,
+        #[serde(flatten)]
+        checked: CheckedHeader,
         meta_bytes: usize,
         arrays: Vec<(String, usize)>,
     }
     let h: Header =
         serde_json::from_slice(header).map_err(|e| err(format!("header: not JSON: {e}")))?;
-    if h.schema.as_deref() != Some(schema) {
-        return Err(err(format!(
-            "field `schema`: not a {schema} file (found {})",
-            h.schema.map_or("none".into(), |s| format!("{s:?}"))
-        )));
-    }
-    if h.schema_version != Some(version as u64) {
-        return Err(err(format!(
-            "field `schema_version`: version {} is not supported (this build reads {version})",
-            h.schema_version.map_or("(none)".into(), |v| v.to_string())
-        )));
-    }
+    h.checked.check_schema(schema, version).map_err(err)?;
     let body = &bytes[16 + hlen..];
     // The checksum first: an edit anywhere in the meta or the arrays reads as one.
     let list_json = serde_json::to_vec(&h.arrays).map_err(|e| err(e.to_string()))?;
     let mut hash = Sha256::new();
     hash.update(&list_json);
     hash.update(body);
-    let found = format!("{:x}", hash.finalize());
-    if h.sha256.as_deref() != Some(found.as_str()) {
-        return Err(err(format!(
-            "field `sha256`: the content does not match its checksum (expected {:?}, found {found}): edited or damaged",
-            h.sha256.unwrap_or_default()
-        )));
-    }
+    h.checked
+        .check_sha256(&format!("{:x}", hash.finalize()))
+        .map_err(err)?;
     let n_values = h
         .arrays
         .iter()
