@@ -72,9 +72,10 @@ struct StateMeta {
     density_spectral_tau: Option<f64>,
 }
 
-/// The JSON header of a checkpoint.
+/// The JSON header of a checkpoint; written with `R = &Record` (no copy of the record), read
+/// with `R = Record`.
 #[derive(Serialize, Deserialize)]
-struct Meta {
+struct Meta<R> {
     scene: serde_json::Value,
     from_sha256: String,
     state: StateMeta,
@@ -82,7 +83,7 @@ struct Meta {
     v0: f64,
     wall_s: f64,
     #[serde(flatten)]
-    record: Record,
+    record: R,
 }
 
 /// What a checkpoint restores.
@@ -132,7 +133,7 @@ impl Checkpointer {
             a0: m.a0,
             v0: m.v0,
             wall_s,
-            record: record.clone(),
+            record,
         };
         write_checked_binary(
             &self.path,
@@ -168,7 +169,7 @@ impl Checkpointer {
             path: self.path.display().to_string(),
             msg,
         };
-        let (meta, arrays): (Meta, _) =
+        let (meta, arrays): (Meta<Record>, _) =
             read_checked_binary(&self.path, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION)
                 .map_err(Stage2Error::CheckpointRead)?;
         if meta.scene != self.scene || meta.from_sha256 != self.from_sha256 {
@@ -177,20 +178,22 @@ impl Checkpointer {
             ));
         }
         let names = ["state.phi", "state.rho", "state.mu", "kappa_n"];
+        let mut arrays = arrays;
         let mut fields: Vec<Vec<f64>> = Vec::new();
         for want in names {
-            let Some((_, a)) = arrays.iter().find(|(n, _)| n == want) else {
+            let Some(i) = arrays.iter().position(|(n, _)| n == want) else {
                 return Err(refuse(format!(
                     "array `{want}` is missing; remove it or run without --resume"
                 )));
             };
+            let (_, a) = arrays.swap_remove(i);
             if a.len() != cells {
                 return Err(refuse(format!(
                     "array `{want}` has {} entries, {cells} expected (the grid has {cells} cells); remove it or run without --resume",
                     a.len()
                 )));
             }
-            fields.push(a.clone());
+            fields.push(a);
         }
         let rec = &meta.record;
         let rows = rec.series.time.len();

@@ -149,9 +149,6 @@ struct Setup {
     art: DefectsArtifact,
     from_sha256: String,
     scene_json: serde_json::Value,
-    /// Stage-one radius and lattice spacing.
-    radius: f64,
-    lattice_spacing: f64,
     /// Box half-width, a whole number of cells.
     half: f64,
     rebuild_every: usize,
@@ -244,11 +241,9 @@ impl Setup {
                 }
             })?;
         let setup = Setup {
-            lattice_spacing: art.resolved.lattice_spacing,
             art,
             from_sha256,
             scene_json,
-            radius: r,
             half,
             rebuild_every,
             extension,
@@ -291,7 +286,7 @@ fn fresh_start(
         defects_initial: parts.iter().filter(|p| p.coordination != 6).count(),
         ..Record::default()
     };
-    m.kappa_n = kappa::build_kappa(scene, m, &parts, s.lattice_spacing)?;
+    m.kappa_n = kappa::build_kappa(scene, m, &parts, s.art.resolved.lattice_spacing)?;
     Ok(record)
 }
 
@@ -581,7 +576,8 @@ pub fn run(
             };
             // Keep the previous κ_N when the particles cannot be triangulated (coordination 0).
             if parts.len() >= 4 && parts.iter().all(|p| p.coordination > 0) {
-                m.kappa_n = kappa::build_kappa(scene, &m, &parts, setup.lattice_spacing)?;
+                m.kappa_n =
+                    kappa::build_kappa(scene, &m, &parts, setup.art.resolved.lattice_spacing)?;
                 // κ_N changed without a gradient step: the energy reference starts anew.
                 rec.last_total = None;
             }
@@ -659,7 +655,7 @@ fn summarise(
         scene: setup.scene_json.clone(),
         from: from.display().to_string(),
         from_sha256: setup.from_sha256.clone(),
-        radius: setup.radius,
+        radius: setup.art.resolved.radius,
         grid_spacing: scene.h,
         grid_cells: m.grid.n,
         box_half_width: setup.half,
