@@ -16,8 +16,20 @@ use capsid::diffuse::evolution::{
 use capsid::diffuse::grid::Grid;
 use capsid::scene::{self, PfcScene};
 use capsid::stage1::{self, RunOptions};
-use capsid::stage2::{self, MorphScene, Outcome, Stage2Options};
+use capsid::stage2::{self, MorphScene, MorphSummary, Outcome, Stage2Options};
 use std::path::Path;
+
+/// The columns every table shares: cells, steps, s/step, φ and ρ iterations per step.
+fn run_columns(s: &MorphSummary) -> String {
+    format!(
+        "{} | {} | {:.3} | {:.1} | {:.1}",
+        s.grid_cells.iter().product::<usize>(),
+        s.steps,
+        s.seconds_per_step,
+        s.mean_phi_iterations,
+        s.mean_rho_iterations
+    )
+}
 
 /// Stage one of `stage1_scene` into `dir`, and the stage-two `stage2_scene` cut to `steps` steps.
 fn prepare(stage1_scene: &str, dir: &Path, stage2_scene: &str, steps: usize) -> MorphScene {
@@ -99,12 +111,8 @@ fn fig7_1(tmp: &Path, opts: &Stage2Options) {
         let wall = t0.elapsed().as_secs_f64();
         if let Outcome::Finished(s) = out {
             println!(
-                "| fig7_1 (first {steps} steps) | {label} | {} | {} | {:.3} | {:.1} | {:.1} | {:.0} | {:.1} |",
-                s.grid_cells.iter().product::<usize>(),
-                s.steps,
-                s.seconds_per_step,
-                s.mean_phi_iterations,
-                s.mean_rho_iterations,
+                "| fig7_1 (first {steps} steps) | {label} | {} | {:.0} | {:.1} |",
+                run_columns(&s),
                 s.peak_memory_mb,
                 s.seconds_per_step * 1000.0 / 60.0
             );
@@ -135,12 +143,8 @@ fn fig7_3(tmp: &Path, opts: &Stage2Options) {
     .expect("stage two");
     if let Outcome::Finished(s) = out {
         println!(
-            "| fig7_3 (first {steps} steps) | band | {} | {} | {:.3} | {:.1} | {:.1} | {:.0} | {:.1} |",
-            s.grid_cells.iter().product::<usize>(),
-            s.steps,
-            s.seconds_per_step,
-            s.mean_phi_iterations,
-            s.mean_rho_iterations,
+            "| fig7_3 (first {steps} steps) | band | {} | {:.0} | {:.1} |",
+            run_columns(&s),
             s.peak_memory_mb,
             s.seconds_per_step * 100.0 / 60.0
         );
@@ -236,12 +240,8 @@ fn density_preconditioners(tmp: &Path, opts: &Stage2Options) {
         .expect("stage two");
         if let Outcome::Finished(s) = out {
             println!(
-                "| fig7_4 (first {steps} steps) | {pc:?} | {} | {} | {:.3} | {:.1} | {:.1} |",
-                s.grid_cells.iter().product::<usize>(),
-                s.steps,
-                s.seconds_per_step,
-                s.mean_phi_iterations,
-                s.mean_rho_iterations,
+                "| fig7_4 (first {steps} steps) | {pc:?} | {} |",
+                run_columns(&s)
             );
         }
     }
@@ -270,13 +270,9 @@ fn n93(tmp: &Path, opts: &Stage2Options) {
         .expect("stage two");
         if let Outcome::Finished(s) = out {
             println!(
-                "| fig7_6_n93 (first {steps} steps) | {solver:?} | {} | {} | {:.3} | {:.1} | {:.1} | {:.0} |",
-                s.grid_cells.iter().product::<usize>(),
-                s.steps,
-                s.seconds_per_step,
-                s.mean_phi_iterations,
-                s.mean_rho_iterations,
-                s.peak_memory_mb,
+                "| fig7_6_n93 (first {steps} steps) | {solver:?} | {} | {:.0} |",
+                run_columns(&s),
+                s.peak_memory_mb
             );
         }
     }

@@ -409,25 +409,17 @@ fn delta_plot(rows: &[StudyRow], which: &str, symbol: &str, fits: &(FitPair, Fit
         }
         let (lo, hi) = (fp.ns[0] as f64, fp.ns[fp.ns.len() - 1] as f64);
         let range = format!("N = {lo}–{hi}");
-        if let Some(f) = &fp.ln_n {
-            series.push(fit_line(
-                f,
-                true,
-                lo,
-                hi,
-                format!("fit at {tag}, {range}: {}", fit_text(f, true)),
-                shades[k].0,
-            ));
-        }
-        if let Some(f) = &fp.n {
-            series.push(fit_line(
-                f,
-                false,
-                lo,
-                hi,
-                format!("fit at {tag}, {range}: {}", fit_text(f, false)),
-                shades[k].1,
-            ));
+        for (fit, log, shade) in [(&fp.ln_n, true, shades[k].0), (&fp.n, false, shades[k].1)] {
+            if let Some(f) = fit {
+                series.push(fit_line(
+                    f,
+                    log,
+                    lo,
+                    hi,
+                    format!("fit at {tag}, {range}: {}", fit_text(f, log)),
+                    shade,
+                ));
+            }
         }
     }
     // N without a value at R(N): a grey vertical line over the data range, not a value.
