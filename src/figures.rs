@@ -25,6 +25,11 @@ pub enum FigureError {
         path: PathBuf,
         err: serde_json::Error,
     },
+    #[error("scars of {path}: {err}")]
+    Scars {
+        path: PathBuf,
+        err: crate::stage2::particles::ScarError,
+    },
     #[error("rasterising {figure}: {msg}")]
     Raster { figure: String, msg: String },
 }
@@ -114,9 +119,9 @@ fn fonts() -> std::sync::Arc<resvg::usvg::fontdb::Database> {
     .clone()
 }
 
-/// Rasterises an SVG of this crate's plotting to PNG at its own size, on white. Text is drawn
-/// with the system fonts; without any font the text is left out and the rest is drawn.
-pub fn svg_to_png(svg: &str) -> Result<Vec<u8>> {
+/// Rasterises an SVG of this crate's plotting at its own size, on white. Text is drawn with the
+/// system fonts; without any font the text is left out and the rest is drawn.
+fn svg_to_pixmap(svg: &str) -> Result<resvg::tiny_skia::Pixmap> {
     use resvg::{tiny_skia, usvg};
     let raster = |msg: String| FigureError::Raster {
         figure: "SVG".into(),
@@ -132,9 +137,43 @@ pub fn svg_to_png(svg: &str) -> Result<Vec<u8>> {
         .ok_or_else(|| raster(format!("empty raster size {size:?}")))?;
     pixmap.fill(tiny_skia::Color::WHITE);
     resvg::render(&tree, tiny_skia::Transform::default(), &mut pixmap.as_mut());
-    pixmap
-        .encode_png()
-        .map_err(|e| raster(format!("encoding the PNG: {e}")))
+    Ok(pixmap)
+}
+
+fn encode_png(pixmap: &resvg::tiny_skia::Pixmap) -> Result<Vec<u8>> {
+    pixmap.encode_png().map_err(|e| FigureError::Raster {
+        figure: "SVG".into(),
+        msg: format!("encoding the PNG: {e}"),
+    })
+}
+
+/// Rasterises an SVG of this crate's plotting to PNG at its own size, on white. Text is drawn
+/// with the system fonts; without any font the text is left out and the rest is drawn.
+pub fn svg_to_png(svg: &str) -> Result<Vec<u8>> {
+    encode_png(&svg_to_pixmap(svg)?)
+}
+
+/// The PNG of `grid_svg(panels, cols, w, h, title)` drawn one panel at a time, for grids whose
+/// SVG as a whole has more elements than the rasteriser accepts (a million). Each panel must be
+/// `w` × `h` itself.
+pub fn grid_png(panels: &[String], cols: usize, w: f64, h: f64, title: &str) -> Result<Vec<u8>> {
+    let blank =
+        format!("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\"></svg>");
+    let mut base = svg_to_pixmap(&grid_svg(&vec![blank; panels.len()], cols, w, h, title))?;
+    let top = base.height() as f64 - h * panels.len().div_ceil(cols.max(1)) as f64;
+    for (i, p) in panels.iter().enumerate() {
+        let pm = svg_to_pixmap(p)?;
+        let (x, y) = ((i % cols) as f64 * w, top + (i / cols) as f64 * h);
+        base.draw_pixmap(
+            x.round() as i32,
+            y.round() as i32,
+            pm.as_ref(),
+            &resvg::tiny_skia::PixmapPaint::default(),
+            resvg::tiny_skia::Transform::identity(),
+            None,
+        );
+    }
+    encode_png(&base)
 }
 
 /// A figure with 3-D panels: `<stem>.png` for viewing (the SVG of a shaded sphere is megabytes
@@ -383,9 +422,68 @@ enum Colour {
     Radius,
 }
 
+/// A particle to mark on a surface: position and coordination.
+type Mark = ([f64; 3], usize);
+
+fn defect_colour(coordination: usize) -> String {
+    match coordination {
+        5 => "#d62728".into(),
+        4 => "#ff7f0e".into(),
+        7 => "#1f77b4".into(),
+        _ => "#000000".into(),
+    }
+}
+
+const DEFAULT_VIEW: [f64; 3] = [0.35, 0.5, 0.8];
+/// Size of a Fig 7.3 panel in pixels.
+const PANEL_73: (f64, f64) = (600.0, 560.0);
+
 fn surface_view(run: &MorphRun, index: usize, colour: Colour, title: &str) -> Result<String> {
-    let sref = &run.summary.surfaces[index];
-    let mesh = crate::io::read_vtu(&run.dir.join(&sref.file))?;
+    let mesh = crate::io::read_vtu(&run.dir.join(&run.summary.surfaces[index].file))?;
+    let marks: Vec<Mark> = run
+        .summary
+        .final_particles
+        .iter()
+        .map(|p| (p.position, p.coordination))
+        .collect();
+    let title = format!("{title}, t = {:.3}", run.summary.surfaces[index].time);
+    Ok(mesh_panel(
+        &mesh,
+        colour,
+        &title,
+        &marks,
+        &[],
+        &Look {
+            view: normalize(DEFAULT_VIEW),
+            radius_px: 4.0,
+            size: (520.0, 480.0),
+        },
+    ))
+}
+
+/// How a surface panel is drawn: from where, marker radius and panel size in pixels.
+#[derive(Clone, Copy)]
+struct Look {
+    view: [f64; 3],
+    radius_px: f64,
+    size: (f64, f64),
+}
+
+/// A surface coloured by `colour` with the defects of `marks` (coordination ≠ 6) marked and the
+/// pairs `links` (indices into `marks`) joined.
+fn mesh_panel(
+    mesh: &TriMeshData,
+    colour: Colour,
+    title: &str,
+    marks: &[Mark],
+    links: &[[usize; 2]],
+    look: &Look,
+) -> String {
+    let Look {
+        view,
+        radius_px,
+        size,
+    } = *look;
     let cen = crate::stage2::centroid(mesh.points.iter().copied());
     let values: Vec<f64> = match colour {
         Colour::KappaN => mesh.field("kappa_n").unwrap_or(&[]).to_vec(),
@@ -414,42 +512,169 @@ fn surface_view(run: &MorphRun, index: usize, colour: Colour, title: &str) -> Re
             .fold((f64::MIN, 0.0), |a, b| if b.0 > a.0 { b } else { a })
             .1
     };
-    let markers: Vec<Marker> = run
-        .summary
-        .final_particles
-        .iter()
-        .filter(|p| p.coordination != 6)
-        .map(|p| Marker {
-            position: {
-                let u = normalize(sub(p.position, cen));
-                crate::mesh::add(cen, crate::mesh::scale(u, 1.01 * surface_radius(u)))
-            },
-            color: match p.coordination {
-                5 => "#d62728".into(),
-                4 => "#ff7f0e".into(),
-                7 => "#1f77b4".into(),
-                _ => "#000000".into(),
-            },
-            radius_px: 4.0,
+    let mut marker_of = vec![None; marks.len()];
+    let mut markers = Vec::new();
+    for (i, (pos, c)) in marks.iter().enumerate() {
+        if *c == 6 {
+            continue;
+        }
+        let u = normalize(sub(*pos, cen));
+        marker_of[i] = Some(markers.len());
+        markers.push(Marker {
+            position: crate::mesh::add(cen, crate::mesh::scale(u, 1.01 * surface_radius(u))),
+            color: defect_colour(*c),
+            radius_px,
             label: None,
-        })
+        });
+    }
+    let links = links
+        .iter()
+        .filter_map(|&[a, b]| Some([(*marker_of.get(a)?)?, (*marker_of.get(b)?)?]))
         .collect();
-    let view = normalize([0.35, 0.5, 0.8]);
-    Ok(mesh_view_svg(&MeshView {
+    mesh_view_svg(&MeshView {
         vertices: &mesh.points,
         triangles: &mesh.triangles,
         values: &values,
         markers,
+        links,
         view_dir: view,
         up: up_for(view),
-        title: format!("{title}, t = {:.3}", sref.time),
+        title: title.into(),
         colorbar_label: match colour {
             Colour::KappaN => "kappa_N".into(),
             Colour::Rho => "rho".into(),
             Colour::Radius => "|x - c| - mean (length)".into(),
         },
+        width: size.0,
+        height: size.1,
         ..Default::default()
-    }))
+    })
+}
+
+/// Fig 7.3: initial density, final shape and final κ_N, seen from two opposite sides, with the
+/// 5- and 7-fold particles marked and the neighbours within a scar joined; the scar list goes to
+/// `fig7_3_scars.json`, the particles with their scar to `fig7_3_particles.csv`.
+fn fig7_3(data: &Path, r: &MorphRun, written: &mut Vec<PathBuf>) -> Result<()> {
+    use crate::stage2::particles::{Particle3, ScarReport};
+    let summary_path = r.dir.join("summary.json");
+    let scar_err = |path: &Path, err| FigureError::Scars {
+        path: path.to_path_buf(),
+        err,
+    };
+    let fin = ScarReport::new(
+        &r.summary.final_particles,
+        &summary_path.display().to_string(),
+    )
+    .map_err(|e| scar_err(&summary_path, e))?;
+    // The initial panels mark the stage-one particles the run started from, when that artifact
+    // is still there (its path as recorded, relative to where `capsid morph` ran).
+    let from = PathBuf::from(&r.summary.from);
+    let initial: Option<(Vec<Particle3>, ScarReport)> = match DefectsArtifact::load(&from) {
+        Ok((art, _)) => {
+            let p: Vec<Particle3> = art
+                .particles
+                .iter()
+                .map(|p| Particle3 {
+                    position: p.position,
+                    coordination: p.coordination,
+                    g: p.g,
+                })
+                .collect();
+            let rep = ScarReport::new(&p, &r.summary.from).map_err(|e| scar_err(&from, e))?;
+            Some((p, rep))
+        }
+        Err(e) => {
+            eprintln!("fig7: Fig 7.3 initial panels without stage-one defects: {e}");
+            None
+        }
+    };
+    let links = |rep: &ScarReport| -> Vec<[usize; 2]> {
+        rep.scars.iter().flat_map(|s| s.links.clone()).collect()
+    };
+    let marks =
+        |p: &[Particle3]| -> Vec<Mark> { p.iter().map(|p| (p.position, p.coordination)).collect() };
+    let last = r.summary.surfaces.len() - 1;
+    let first = crate::io::read_vtu(&r.dir.join(&r.summary.surfaces[0].file))?;
+    let fmesh = crate::io::read_vtu(&r.dir.join(&r.summary.surfaces[last].file))?;
+    let (t0, t1) = (r.summary.surfaces[0].time, r.summary.surfaces[last].time);
+    let (fin_marks, fin_links) = (marks(&r.summary.final_particles), links(&fin));
+    let (ini_marks, ini_links, ini_text) = match &initial {
+        Some((p, rep)) => (
+            marks(p),
+            links(rep),
+            format!("stage-one defects, {} scars", rep.scars.len()),
+        ),
+        None => (Vec::new(), Vec::new(), "stage-one defects not found".into()),
+    };
+    let front = normalize(DEFAULT_VIEW);
+    let mut panels = Vec::new();
+    for (side, view) in [("front", front), ("back", crate::mesh::scale(front, -1.0))] {
+        let look = Look {
+            view,
+            radius_px: 5.0,
+            size: PANEL_73,
+        };
+        panels.push(mesh_panel(
+            &first,
+            Colour::Rho,
+            &format!("initial rho ({ini_text}), t = {t0:.2}, {side}"),
+            &ini_marks,
+            &ini_links,
+            &look,
+        ));
+        panels.push(mesh_panel(
+            &fmesh,
+            Colour::Radius,
+            &format!("final shape (radius deviation), t = {t1:.2}, {side}"),
+            &fin_marks,
+            &fin_links,
+            &look,
+        ));
+        panels.push(mesh_panel(
+            &fmesh,
+            Colour::KappaN,
+            &format!("final kappa_N, t = {t1:.2}, {side}"),
+            &fin_marks,
+            &fin_links,
+            &look,
+        ));
+    }
+    let n = r.summary.particles_final;
+    let title = format!(
+        "Fig 7.3: {n} particles, DDL (5-fold red, 7-fold blue, neighbours in a scar joined); at t = {t1:.2}: {}",
+        fin.lengths_text()
+    );
+    let (w, h) = PANEL_73;
+    // The SVG of six 0.2-million-triangle views is over the rasteriser's element limit as a
+    // whole: the PNG is drawn panel by panel.
+    save(
+        data,
+        "fig7_3.svg",
+        &grid_svg(&panels, 3, w, h, &title),
+        written,
+    )?;
+    let png = data.join("fig7_3.png");
+    write_atomic(&png, &grid_png(&panels, 3, w, h, &title)?)?;
+    written.push(png);
+    save(data, "fig7_3.csv", &series_csv(r), written)?;
+    let mut scar_of = vec![-1i64; r.summary.final_particles.len()];
+    for (k, s) in fin.scars.iter().enumerate() {
+        for &i in &s.particles {
+            scar_of[i] = k as i64;
+        }
+    }
+    let mut csv = String::from("x,y,z,coordination,scar\n");
+    for (p, k) in r.summary.final_particles.iter().zip(&scar_of) {
+        let _ = writeln!(
+            csv,
+            "{},{},{},{},{}",
+            p.position[0], p.position[1], p.position[2], p.coordination, k
+        );
+    }
+    save(data, "fig7_3_particles.csv", &csv, written)?;
+    let json = serde_json::to_string_pretty(&fin).expect("a scar report serialises");
+    save(data, "fig7_3_scars.json", &format!("{json}\n"), written)?;
+    Ok(())
 }
 
 fn series_plot(
@@ -507,16 +732,16 @@ fn series_csv(run: &MorphRun) -> String {
 pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
     let mut written = Vec::new();
     let mut missing = Vec::new();
-    let mut get = |name: &str| -> Option<MorphRun> {
+    let mut get = |name: &str, figure: &str| -> Option<MorphRun> {
         match load_morph(&data.join(name)) {
             Ok(r) => Some(r),
             Err(e) => {
-                missing.push(format!("{name}: {e}"));
+                missing.push(format!("{figure} ({name}: {e})"));
                 None
             }
         }
     };
-    let f71 = get("fig7_1");
+    let f71 = get("fig7_1", "Fig 7.1");
     if let Some(r) = &f71 {
         let times = [0.0, 0.01, 0.02, 1.0];
         let mut panels = Vec::new();
@@ -555,7 +780,7 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
     }
     let mut panels72 = Vec::new();
     for name in ["fig7_2_n6", "fig7_2_n9", "fig7_2_n12"] {
-        if let Some(r) = get(name) {
+        if let Some(r) = get(name, "a Fig 7.2 panel") {
             let last = r.summary.surfaces.len() - 1;
             let n = r.summary.particles_final;
             panels72.push(surface_view(
@@ -609,7 +834,7 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
             &mut written,
         )?;
     }
-    if let Some(r) = get("fig7_4") {
+    if let Some(r) = get("fig7_4", "Figs 7.4 and 7.5") {
         let mut panels = Vec::new();
         for t in [0.0, 5.0, 30.0] {
             if let Some(i) = r
@@ -651,7 +876,7 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
     }
     let mut panels76 = Vec::new();
     for name in ["fig7_6_n9", "fig7_6_n12", "fig7_6_n32", "fig7_6_n93"] {
-        if let Some(r) = get(name) {
+        if let Some(r) = get(name, "a Fig 7.6 panel") {
             let last = r.summary.surfaces.len() - 1;
             let n = r.summary.particles_final;
             panels76.push(surface_view(
@@ -670,6 +895,9 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
             &grid_svg(&panels76, 2, 520.0, 480.0, "Fig 7.6: VBS final shapes"),
             &mut written,
         )?;
+    }
+    if let Some(r) = get("fig7_3", "Fig 7.3") {
+        fig7_3(data, &r, &mut written)?;
     }
     for m in &missing {
         eprintln!("fig7: skipped {m}");

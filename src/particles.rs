@@ -170,9 +170,9 @@ pub fn g_value(p: &Located, eps: f64) -> f64 {
     f_pot(p.rho, eps) - p.grad_sq - 0.5 * p.laplace_rho * p.laplace_rho
 }
 
-/// Delaunay coordination: vertex degrees of the convex hull of the points. Errors when the hull
-/// misses a point or Σ(6 − n) ≠ 12.
-pub fn coordination_delaunay(points: &[[f64; 3]]) -> Result<Vec<usize>, ParticleError> {
+/// Neighbours in the Delaunay triangulation of points on a sphere: the edges of their convex hull,
+/// one sorted set per point (empty for a point not on the hull).
+pub fn neighbours_delaunay(points: &[[f64; 3]]) -> Result<Vec<BTreeSet<usize>>, ParticleError> {
     let n = points.len();
     if n < 4 {
         return Err(ParticleError::TooFew(n));
@@ -208,7 +208,16 @@ pub fn coordination_delaunay(points: &[[f64; 3]]) -> Result<Vec<usize>, Particle
             }
         }
     }
-    let coord: Vec<usize> = nb.iter().map(|s| s.len()).collect();
+    Ok(nb)
+}
+
+/// Delaunay coordination: vertex degrees of the convex hull of the points. Errors when the hull
+/// misses a point or Σ(6 − n) ≠ 12.
+pub fn coordination_delaunay(points: &[[f64; 3]]) -> Result<Vec<usize>, ParticleError> {
+    let coord: Vec<usize> = neighbours_delaunay(points)?
+        .iter()
+        .map(|s| s.len())
+        .collect();
     let missing = coord.iter().filter(|&&c| c == 0).count();
     let charge: i64 = coord.iter().map(|&c| 6 - c as i64).sum();
     if missing > 0 || charge != 12 {

@@ -1354,6 +1354,9 @@ pub struct MeshView<'a> {
     /// more than 2% of the mesh diameter (the tolerance lets markers sit
     /// slightly inside a faceted surface).
     pub markers: Vec<Marker>,
+    /// Segments between two markers (indices into `markers`, e.g. neighbours in a defect
+    /// chain), drawn under the markers when both ends are drawn.
+    pub links: Vec<[usize; 2]>,
     pub view_dir: [f64; 3],
     pub up: [f64; 3],
     pub title: String,
@@ -1371,6 +1374,7 @@ impl Default for MeshView<'_> {
             triangles: &[],
             values: &[],
             markers: Vec::new(),
+            links: Vec::new(),
             view_dir: [0.0, 0.0, 1.0],
             up: [0.0, 1.0, 0.0],
             title: String::new(),
@@ -1644,12 +1648,38 @@ pub fn mesh_view_svg(mv: &MeshView) -> String {
     // Markers, far to near, skipping hidden ones.
     let diam = (du * du + dv * dv + (bd.1 - bd.0).powi(2)).sqrt();
     let tol = 0.02 * diam;
-    let mut marks: Vec<(V3, &Marker)> = mv
+    let shown: Vec<Option<V3>> = mv
         .markers
         .iter()
-        .filter(|m| m.position.iter().all(|c| c.is_finite()))
-        .map(|m| (cam.project(m.position), m))
-        .filter(|(q, _)| !occluded(&faces, *q, tol))
+        .map(|m| {
+            Some(m.position)
+                .filter(|p| p.iter().all(|c| c.is_finite()))
+                .map(|p| cam.project(p))
+                .filter(|q| !occluded(&faces, *q, tol))
+        })
+        .collect();
+    // Links: a white casing under a dark line, so they read on any colour.
+    let segs: Vec<(V3, V3)> = mv
+        .links
+        .iter()
+        .filter_map(|&[a, b]| Some((*shown.get(a)?.as_ref()?, *shown.get(b)?.as_ref()?)))
+        .collect();
+    for (width, colour) in [(4.0, "#fff"), (2.0, "#111")] {
+        for (a, b) in &segs {
+            put!(
+                out,
+                "<line x1=\"{}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"{colour}\" stroke-width=\"{width}\" stroke-linecap=\"round\"/>\n",
+                px(sx(a[0])),
+                px(sy(a[1])),
+                px(sx(b[0])),
+                px(sy(b[1]))
+            );
+        }
+    }
+    let mut marks: Vec<(V3, &Marker)> = shown
+        .iter()
+        .zip(&mv.markers)
+        .filter_map(|(q, m)| Some(((*q)?, m)))
         .collect();
     marks.sort_by(|a, b| a.0[2].total_cmp(&b.0[2]));
     for (q, m) in &marks {
@@ -2376,6 +2406,37 @@ mod tests {
             };
             assert_svg(&mesh_view_svg(&mv));
         }
+    }
+
+    #[test]
+    fn links_join_visible_markers_only() {
+        let m = crate::mesh::SphereMesh::geodesic(6, 1.0);
+        let vals: Vec<f64> = m.vertices.iter().map(|p| p[2]).collect();
+        let at = |p: [f64; 3]| Marker {
+            position: p,
+            ..Default::default()
+        };
+        let s = 0.5f64.sqrt();
+        let mv = MeshView {
+            vertices: &m.vertices,
+            triangles: &m.triangles,
+            values: &vals,
+            // Two on the near side, one on the far side (hidden), one index out of range.
+            markers: vec![
+                at([0.0, 0.0, 1.01]),
+                at([s, 0.0, s * 1.01]),
+                at([0.0, 0.0, -1.01]),
+            ],
+            links: vec![[0, 1], [0, 2], [1, 7]],
+            view_dir: [0.0, 0.0, 1.0],
+            ..Default::default()
+        };
+        let svg = mesh_view_svg(&mv);
+        assert_svg(&svg);
+        let dark = svg.matches("stroke=\"#111\" stroke-width=\"2\"").count();
+        let casing = svg.matches("stroke=\"#fff\" stroke-width=\"4\"").count();
+        assert_eq!((dark, casing), (1, 1), "one visible link");
+        assert_eq!(svg.matches("<circle").count(), 2);
     }
 
     #[test]
