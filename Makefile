@@ -11,10 +11,11 @@ TEST2_RUNS := ddl32:t32 conv_h06:t32 conv_h12:t32
 
 # The figures of each target that the README and docs/results.md show.
 DOCS_FIG5 := fig5_1.png fig5_2.svg fig5_3.png fig5_4.svg
-DOCS_FIG7 := fig7_1.png fig7_2.png fig7_4.png fig7_5.svg fig7_6.png
+DOCS_FIG7 := fig7_1.png fig7_2.png fig7_3.png fig7_4.png fig7_5.svg fig7_6.png
 
-# stage-two run : stage-one artifact it starts from (stages/fig7_s1_<n>.json)
-FIG7_RUNS := fig7_1:n32 fig7_2_n6:n6 fig7_2_n9:n9 fig7_2_n12:n12 fig7_4:n9 fig7_6_n9:n9 fig7_6_n12:n12 fig7_6_n32:n32 fig7_6_n93:n93
+# stage-two run : stage-one artifact it starts from (stages/fig7_s1_<n>.json). Fig 7.3 (342
+# particles, ~25 min) is last, so an interrupted run has the small figures done.
+FIG7_RUNS := fig7_1:n32 fig7_2_n6:n6 fig7_2_n9:n9 fig7_2_n12:n12 fig7_4:n9 fig7_6_n9:n9 fig7_6_n12:n12 fig7_6_n32:n32 fig7_6_n93:n93 fig7_3:n344
 
 .PHONY: all build fig5 fig7 fig7-large chart study test test-rust test-verify verify bench lint clean-data
 
@@ -56,13 +57,8 @@ fig7: build
 	$(BIN) fig7 --data data/fig7
 	cp $(addprefix data/fig7/,$(DOCS_FIG7)) docs/
 
-# Opt-in, long (README states the cost): Fig 7.3 (342 particles, R = 34.5, 173^3 cells). The
-# 93-particle panel of Fig 7.6 is part of `make fig7`.
-fig7-large: build
-	@mkdir -p data/fig7
-	$(BIN) pfc --scene stages/fig7_s1_n344.json --out data/fig7/s1_n344
-	$(BIN) morph --scene stages/fig7_3.json --from data/fig7/s1_n344/defects.json --out data/fig7/fig7_3
-	$(BIN) fig7 --data data/fig7
+# Fig 7.3 is part of `make fig7` now; the old name stays as an alias.
+fig7-large: fig7
 
 # Speed-versus-accuracy charts, stability map, failure modes: data/chart/*.svg + *.json
 # (stage one ~2 min, stage two ~12.5 min on 2 cores).
@@ -114,7 +110,7 @@ test-verify: build $(VENV)/.installed
 	  run=$${pair%%:*}; s1=$${pair##*:}; \
 	  $(BIN) morph --scene stages/test2/$$run.json --from data/test/stage1/$$s1/defects.json --out data/test/stage2/$$run > data/test/stage2/$$run.log 2>&1 || { cat data/test/stage2/$$run.log; exit 1; }; \
 	done
-	$(PY) -m pytest verify -q --stage1-dir data/test/stage1 --stage2-dir data/test/stage2
+	CAPSID_BIN=$(BIN) $(PY) -m pytest verify -q --stage1-dir data/test/stage1 --stage2-dir data/test/stage2
 
 verify: $(VENV)/.installed
 	$(PY) verify/report.py data/fig5 $(wildcard data/fig7)

@@ -413,6 +413,24 @@ fn load_morph(dir: &Path) -> Result<MorphRun> {
     })
 }
 
+/// The scars of a stage-two run's final particles, read from its `summary.json`.
+pub fn run_scars(summary: &Path) -> Result<crate::stage2::particles::ScarReport> {
+    let text = std::fs::read_to_string(summary).map_err(|err| FigureError::Read {
+        path: summary.to_path_buf(),
+        err,
+    })?;
+    let s: crate::stage2::MorphSummary =
+        serde_json::from_str(&text).map_err(|err| FigureError::Parse {
+            path: summary.to_path_buf(),
+            err,
+        })?;
+    crate::stage2::particles::ScarReport::new(&s.final_particles, &summary.display().to_string())
+        .map_err(|err| FigureError::Scars {
+            path: summary.to_path_buf(),
+            err,
+        })
+}
+
 /// Which colouring of a surface.
 #[derive(Clone, Copy)]
 enum Colour {

@@ -80,6 +80,12 @@ enum Command {
         /// defects.json of a stage-one run.
         defects: PathBuf,
     },
+    /// Grain-boundary scars of a stage-two run: its final defects grouped into chains along the
+    /// Delaunay neighbours, as JSON on stdout.
+    Scars {
+        /// summary.json of a stage-two run.
+        summary: PathBuf,
+    },
     /// Speed-versus-accuracy charts, stability map and failure modes of stage one (SVG + JSON).
     Chart {
         /// Output directory.
@@ -252,6 +258,10 @@ fn run() -> Result<()> {
         Command::Inspect { defects } => {
             let (art, _) = DefectsArtifact::load_checked(&defects)?;
             println!("{}", stage1::describe(&art));
+        }
+        Command::Scars { summary } => {
+            let r = capsid::figures::run_scars(&summary)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
         }
         Command::Chart {
             out,

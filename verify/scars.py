@@ -3,6 +3,7 @@
 Delaunay triangulation of their directions from the centroid (the convex hull of the unit
 vectors, as capsid counts coordination). Prints one line per scar: its particles, five- and
 seven-fold counts and charge sum(6 - n); an isolated five-fold particle is a scar of length 1.
+An independent check of `capsid scars` (verify/test_scars.py compares the two).
 
     python verify/scars.py data/fig7/fig7_3/summary.json
 """
@@ -14,7 +15,8 @@ import numpy as np
 from scipy.spatial import ConvexHull
 
 
-def scars(summary_path):
+def neighbours(summary_path):
+    """Recorded coordination and hull neighbour sets of the final particles."""
     s = json.load(open(summary_path))
     parts = s["final_particles"]
     x = np.array([p["position"] for p in parts], dtype=float)
@@ -25,14 +27,19 @@ def scars(summary_path):
     nbrs = [set() for _ in parts]
     for a, b, c in hull.simplices:
         for i, j in ((a, b), (b, c), (c, a)):
-            nbrs[i].add(j)
-            nbrs[j].add(i)
+            nbrs[i].add(int(j))
+            nbrs[j].add(int(i))
     # The hull's degrees are the coordination numbers capsid reports.
     deg = np.array([len(v) for v in nbrs])
     if not np.array_equal(deg, n):
         raise SystemExit(f"{summary_path}: hull degrees differ from the recorded coordination")
+    return n, nbrs
+
+
+def components(n, nbrs):
+    """Connected components of the defects (n != 6) along `nbrs`, each a sorted index list."""
     defect = n != 6
-    seen = np.zeros(len(parts), dtype=bool)
+    seen = np.zeros(len(n), dtype=bool)
     out = []
     for i in np.flatnonzero(defect):
         if seen[i]:
@@ -41,13 +48,18 @@ def scars(summary_path):
         seen[i] = True
         while stack:
             k = stack.pop()
-            comp.append(k)
+            comp.append(int(k))
             for j in nbrs[k]:
                 if defect[j] and not seen[j]:
                     seen[j] = True
                     stack.append(j)
         out.append(sorted(comp))
-    return n, out
+    return out
+
+
+def scars(summary_path):
+    n, nbrs = neighbours(summary_path)
+    return n, components(n, nbrs)
 
 
 def main():
