@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial import ConvexHull
 
 import scars as py
 
@@ -54,14 +55,10 @@ def test_python_scars_refuse_a_wrong_coordination(tmp_path):
         py.scars(_write_summary(tmp_path, _icosahedron(), [5] * 11 + [6]))
 
 
-def test_rust_and_python_scars_agree(stage2_run):
-    if not isinstance(stage2_run, Path):  # conftest's NoRuns: a DIR that held no run
-        pytest.fail(f"no run dir (holding {stage2_run.marker}) in {stage2_run.path}")
-    summary = stage2_run / "summary.json"
+def _compare(summary):
     n, nbrs = py.neighbours(summary)
     comps = py.components(n, nbrs)
     rust = _rust_scars(summary)
-    print(f"{stage2_run.name}: {len(comps)} scars, lengths {sorted(map(len, comps), reverse=True)}")
     assert rust["particles"] == len(n)
     assert rust["defects"] == int(np.sum(n != 6))
     assert rust["total_charge"] == int(np.sum(6 - n)) == 12
@@ -76,3 +73,34 @@ def test_rust_and_python_scars_agree(stage2_run):
         assert s["links"] == want
     lengths = [len(s["particles"]) for s in rust["scars"]]
     assert lengths == sorted(lengths, reverse=True)
+    return comps
+
+
+def test_rust_and_python_scars_agree(stage2_run):
+    if not isinstance(stage2_run, Path):  # conftest's NoRuns: a DIR that held no run
+        pytest.fail(f"no run dir (holding {stage2_run.marker}) in {stage2_run.path}")
+    comps = _compare(stage2_run / "summary.json")
+    print(f"{stage2_run.name}: {len(comps)} scars, lengths {sorted(map(len, comps), reverse=True)}")
+
+
+@pytest.mark.parametrize("n_points", [60, 300])
+def test_rust_and_python_scars_agree_on_random_spheres(stage2_run, tmp_path, n_points):
+    # The small test runs have isolated pentamers only; seeded random points on a sphere give
+    # 4- to 8-fold particles in long chains. The run's summary.json is the template.
+    if not isinstance(stage2_run, Path):
+        pytest.fail(f"no run dir (holding {stage2_run.marker}) in {stage2_run.path}")
+    s = json.load(open(stage2_run / "summary.json"))
+    x = np.random.default_rng(n_points).normal(size=(n_points, 3))
+    x = 20 * x / np.linalg.norm(x, axis=1)[:, None] + [1.0, -2.0, 0.5]
+    hull = ConvexHull(x - x.mean(axis=0))
+    deg = [set() for _ in x]
+    for a, b, c in hull.simplices:
+        for i, j in ((a, b), (b, c), (c, a)):
+            deg[i].add(j)
+            deg[j].add(i)
+    s["final_particles"] = [{"position": list(map(float, p)), "coordination": len(d), "g": 0.0}
+                            for p, d in zip(x, deg)]
+    summary = tmp_path / "summary.json"
+    summary.write_text(json.dumps(s))
+    comps = _compare(summary)
+    assert max(map(len, comps)) > 3, "random points should give chains"
