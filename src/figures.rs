@@ -587,7 +587,7 @@ fn fig7_3(data: &Path, r: &MorphRun, written: &mut Vec<PathBuf>) -> Result<()> {
     // The initial panels mark the stage-one particles the run started from, when that artifact
     // is still there (its path as recorded, relative to where `capsid morph` ran).
     let from = PathBuf::from(&r.summary.from);
-    let initial: Option<(Vec<Particle3>, ScarReport)> = match DefectsArtifact::load(&from) {
+    let initial: Option<(Vec<Particle3>, Option<ScarReport>)> = match DefectsArtifact::load(&from) {
         Ok((art, _)) => {
             let p: Vec<Particle3> = art
                 .particles
@@ -598,7 +598,11 @@ fn fig7_3(data: &Path, r: &MorphRun, written: &mut Vec<PathBuf>) -> Result<()> {
                     g: p.g,
                 })
                 .collect();
-            let rep = ScarReport::new(&p, &r.summary.from).map_err(|e| scar_err(&from, e))?;
+            // Stage one counts coordination on the sphere itself; should the directions from
+            // the centroid triangulate differently, mark the defects without links.
+            let rep = ScarReport::new(&p, &r.summary.from)
+                .map_err(|e| eprintln!("fig7: Fig 7.3 stage-one scars not joined: {e}"))
+                .ok();
             Some((p, rep))
         }
         Err(e) => {
@@ -617,11 +621,12 @@ fn fig7_3(data: &Path, r: &MorphRun, written: &mut Vec<PathBuf>) -> Result<()> {
     let (t0, t1) = (r.summary.surfaces[0].time, r.summary.surfaces[last].time);
     let (fin_marks, fin_links) = (marks(&r.summary.final_particles), links(&fin));
     let (ini_marks, ini_links, ini_text) = match &initial {
-        Some((p, rep)) => (
+        Some((p, Some(rep))) => (
             marks(p),
             links(rep),
             format!("stage-one defects, {} scars", rep.scars.len()),
         ),
+        Some((p, None)) => (marks(p), Vec::new(), "stage-one defects".into()),
         None => (Vec::new(), Vec::new(), "stage-one defects not found".into()),
     };
     let front = normalize(DEFAULT_VIEW);
