@@ -439,6 +439,51 @@ impl Stiffness for Vbs {
     }
 }
 
+// ---------------------------------------------------------------------------------------------
+// Grid floor
+// ---------------------------------------------------------------------------------------------
+
+/// Largest ratio between κ_N of a face neighbour and κ_N of a cell that [`limit_neighbour_ratio`]
+/// leaves. At cell s the double well enters the discrete F_H = Σ κ_N w²/(2κ) only through w_s,
+/// weighted by κ_N(s)ℓ_s², ℓ_s = 6κ/h² + G''/κ ≥ 5/h² for h ≤ κ (G'' ≥ −1), while the
+/// neighbours' w pull on φ_s with (κ/h²)² Σ_nb κ_N(nb) ≤ 6 max_nb κ_N/h⁴ (at h = κ). The cell's
+/// own weight is the larger when κ_N(s) ≥ (6/25) max_nb κ_N, i.e. a ratio ≤ 25/6; below it
+/// φ_s follows its neighbours instead of its profile and can leave [0, 1] even with σ ≡ 0
+/// (docs/model.md, profile stability and δκ_N).
+pub const NEIGHBOUR_RATIO: f64 = 4.0;
+
+/// Raises κ_N on the grid until no cell is below 1/`ratio` of a face neighbour: the smallest
+/// field ≥ `kn` with that property, κ_N(i) = max_j κ_N(j) ratio^(−d(i, j)), d the face-step
+/// distance. Returns the number of cells raised. Cells already within the ratio keep their value
+/// bitwise. `ratio` ≥ 1.
+pub fn limit_neighbour_ratio(
+    grid: &crate::diffuse::grid::Grid,
+    kn: &mut [f64],
+    ratio: f64,
+) -> usize {
+    assert!(ratio >= 1.0 && kn.len() == grid.len());
+    let mut raised = vec![false; kn.len()];
+    loop {
+        let mut changed = false;
+        for i in 0..kn.len() {
+            let mx = grid
+                .face_neighbours(i)
+                .iter()
+                .flatten()
+                .map(|&j| kn[j])
+                .fold(f64::NEG_INFINITY, f64::max);
+            if kn[i] * ratio < mx {
+                kn[i] = mx / ratio;
+                raised[i] = true;
+                changed = true;
+            }
+        }
+        if !changed {
+            return raised.iter().filter(|&&r| r).count();
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -637,6 +682,37 @@ mod tests {
             &[],
         );
         assert!(matches!(r, Err(StiffnessError::IllConditioned { .. })));
+    }
+
+    #[test]
+    fn neighbour_floor_hand_values() {
+        let line = |v: &[f64]| {
+            let g = crate::diffuse::grid::Grid::new([v.len(), 1, 1], 1.0, [0.0; 3]).unwrap();
+            let mut k = v.to_vec();
+            let n = limit_neighbour_ratio(&g, &mut k, 4.0);
+            (k, n)
+        };
+        // One soft cell: raised to 1/4 of its stiffest neighbour, the others bitwise as they were.
+        let (k, n) = line(&[1.0, 1e-4, 2.0, 1.0]);
+        assert_eq!((k, n), (vec![1.0, 0.5, 2.0, 1.0], 1));
+        // A soft run: the fixed point max_j κ_j 4^(−d), not one pass.
+        let (k, n) = line(&[16.0, 1e-9, 1e-9, 1e-9, 1e-9]);
+        assert_eq!((k, n), (vec![16.0, 4.0, 1.0, 0.25, 0.0625], 4));
+        // Within the ratio: nothing changes.
+        let (k, n) = line(&[1.0, 0.25, 1.0]);
+        assert_eq!((k, n), (vec![1.0, 0.25, 1.0], 0));
+        // 3-D: the neighbours along y and z count too.
+        let g = crate::diffuse::grid::Grid::new([3, 3, 3], 1.0, [0.0; 3]).unwrap();
+        let mut k = vec![1.0; 27];
+        let c = g.idx(1, 1, 1);
+        k[c] = 1e-4;
+        k[g.idx(1, 1, 2)] = 8.0;
+        // The soft centre and the four in-plane neighbours of the stiff cell (1 < 8/4) rise to 2.
+        assert_eq!(limit_neighbour_ratio(&g, &mut k, 4.0), 5);
+        assert_eq!(k[c], 2.0);
+        for (i, j) in [(0, 1), (2, 1), (1, 0), (1, 2)] {
+            assert_eq!(k[g.idx(i, j, 2)], 2.0);
+        }
     }
 
     #[test]

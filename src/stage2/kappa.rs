@@ -4,7 +4,7 @@ use super::particles::Particle3;
 use super::scene::{MorphScene, StiffnessModel};
 use super::Stage2Error;
 use crate::diffuse::evolution::Morph;
-use crate::stiffness::{Ddl, Vbs};
+use crate::stiffness::{limit_neighbour_ratio, Ddl, Vbs, NEIGHBOUR_RATIO};
 
 /// κ_N at every cell centre for the scene's stiffness model.
 pub(super) fn build_kappa(
@@ -51,7 +51,11 @@ pub(super) fn build_kappa(
                 delta,
                 &band_pts,
             )?;
-            vbs.kappa_many(&centres)
+            // The clamp point g̃ = g̃_min is one cell with κ_N = δκ_N among neighbours ~10⁴×
+            // stiffer at δκ_N = 1e-4; the floor keeps its profile (no-op at δκ_N = 1 on Fig 7.6).
+            let mut kn = vbs.kappa_many(&centres);
+            limit_neighbour_ratio(g, &mut kn, NEIGHBOUR_RATIO);
+            kn
         }
     })
 }

@@ -1,0 +1,530 @@
+//! VBS κ_N at small δκ_N: why the paper's δκ_N = 1e-4 fails (issue 11, part 3).
+//!
+//! The clamp point of κ_N = M_N max(g̃ − g̃_min, 0) + δκ_N is one grid cell with κ_N = δκ_N whose
+//! face neighbours are ~10⁴× stiffer. The double well enters F_H only through w at that cell,
+//! weighted by its κ_N, so φ there follows the neighbours' bending instead of its profile and
+//! leaves [0, 1], with or without tension. [`limit_neighbour_ratio`] removes it.
+//! The `#[ignore]` probes produced the numbers in docs/study.md.
+
+use capsid::artifact::DefectsArtifact;
+use capsid::diffuse::evolution::{
+    ddg_dw, profile, Morph, MorphParams, PhiSolver, TensionScheme, DEFAULT_PHI_BAND_TOL,
+};
+use capsid::diffuse::grid::Grid;
+use capsid::diffuse::init::DensityExtension;
+use capsid::scene::PfcScene;
+use capsid::stage1::{self, RunOptions};
+use capsid::stage2::particles_3d;
+use capsid::stiffness::{limit_neighbour_ratio, Vbs, NEIGHBOUR_RATIO};
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+/// Stage one of `stages/test/t9.json` (the Fig 7.6 9-particle scene, 0.6 s), once per process.
+fn stage_one_n9() -> &'static Path {
+    static ART: OnceLock<PathBuf> = OnceLock::new();
+    ART.get_or_init(|| {
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
+            .join(format!("capsid-vbs-{}-t9", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let text = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("stages/test/t9.json"),
+        )
+        .unwrap();
+        let sc: PfcScene = serde_json::from_str(&text).unwrap();
+        let opts = RunOptions {
+            progress: false,
+            ..RunOptions::default()
+        };
+        let art = stage1::run(&sc, &dir, &opts).unwrap();
+        assert_eq!(art.summary.n_particles, 9);
+        dir.join("defects.json")
+    })
+}
+
+fn norm(x: [f64; 3]) -> f64 {
+    (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt()
+}
+
+fn centres(g: &Grid) -> Vec<[f64; 3]> {
+    (0..g.len())
+        .map(|p| {
+            let [i, j, k] = g.ijk(p);
+            g.centre(i, j, k)
+        })
+        .collect()
+}
+
+struct Probe {
+    kappa: f64,
+    h: f64,
+    tau: f64,
+    delta: f64,
+    tension: TensionScheme,
+    solver: PhiSolver,
+    half_width: f64,
+}
+
+/// The driver's fresh start (stage2::run) for a VBS scene on an artifact: sphere φ, ρ extended,
+/// 3-D particles, VBS κ_N (M_N = 300, β = 0.03 as Fig 7.6). Returns the morph and the VBS.
+fn setup(json: &Path, pr: &Probe) -> (Morph, Vbs, Vec<[f64; 3]>) {
+    let (art, mesh) = DefectsArtifact::load_checked(json).unwrap();
+    let r = art.resolved.radius;
+    let ncell = (2.0 * pr.half_width / pr.h).ceil();
+    let half = 0.5 * ncell * pr.h;
+    let grid = Grid::from_box([-half; 3], [half; 3], pr.h).unwrap();
+    let pfc = capsid::potential::PfcParams::from_scene(&art.scene).unwrap();
+    let p = MorphParams {
+        kappa: pr.kappa,
+        gamma: 1.0,
+        m_a: env("VBS_MA", 1.0),
+        m_v: 0.0,
+        tau: pr.tau,
+        epsilon: pfc.epsilon,
+        xi: 1e-6,
+        band_cut: 1e-3,
+        stabilization: 1.0,
+        couple_density: env("VBS_COUPLE", 1.0) > 0.0,
+        solver_tol: 1e-8,
+        max_iters: 1000,
+        restart: 100,
+        tension: pr.tension,
+        phi_solver: pr.solver,
+        phi_band_tol: DEFAULT_PHI_BAND_TOL,
+        preconditioner: Default::default(),
+        density_preconditioner: Default::default(),
+        printed_signs: false,
+    };
+    let k = pr.kappa;
+    let phi = grid.sample(|x| profile(r - norm(x), k));
+    let n = grid.len();
+    let mut m = Morph::new(grid, p, vec![1.0; n], phi, vec![pfc.rho_mean; n]).unwrap();
+    let e0 = m.e_kappa(&m.state.phi).unwrap();
+    let band0 = m.band(&e0);
+    let ext = DensityExtension::new(&mesh, 1.0)
+        .unwrap()
+        .with_fill(pfc.rho_mean)
+        .unwrap();
+    m.state.rho = ext.extend(&m.grid, Some((&band0, 0.0))).unwrap();
+    if m.p.couple_density {
+        m.refresh_mu().unwrap();
+    }
+    let parts = particles_3d(&m).unwrap();
+    let cs = centres(&m.grid);
+    let band_pts: Vec<[f64; 3]> = cs
+        .iter()
+        .zip(&band0)
+        .filter(|(_, b)| **b > 0.0)
+        .map(|(c, _)| *c)
+        .collect();
+    let pos: Vec<[f64; 3]> = parts.iter().map(|p| p.position).collect();
+    let vbs = Vbs::new(
+        pos.clone(),
+        parts.iter().map(|p| p.g).collect(),
+        0.03,
+        300.0,
+        pr.delta,
+        &band_pts,
+    )
+    .unwrap();
+    m.kappa_n = vbs.kappa_many(&cs);
+    (m, vbs, pos)
+}
+
+/// Per-cell σ = M_A(A − A₀) − ρμ at the current state.
+fn sigma(m: &Morph) -> Vec<f64> {
+    let e = m.e_kappa(&m.state.phi).unwrap();
+    let a = m.grid.integrate(&e).unwrap();
+    (0..m.grid.len())
+        .map(|i| m.p.m_a * (a - m.a0) - m.state.rho[i] * m.state.mu[i])
+        .collect()
+}
+
+fn env(name: &str, default: f64) -> f64 {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+/// Measurements on the 9-particle Fig 7.6 scene (`make fig7` writes data/fig7/s1_n9). Parameters
+/// from the environment: VBS_H, VBS_KAPPA, VBS_TAU, VBS_DELTA, VBS_STEPS, VBS_TENSION (0 split,
+/// 1 implicit), VBS_FULL (1: whole-grid solve).
+#[test]
+#[ignore]
+fn probe_fig7_6_n9() {
+    let json = Path::new(env!("CARGO_MANIFEST_DIR")).join("data/fig7/s1_n9/defects.json");
+    let json = if let Ok(a) = std::env::var("VBS_ART") {
+        PathBuf::from(a)
+    } else if json.exists() {
+        json
+    } else {
+        stage_one_n9().to_path_buf()
+    };
+    let pr = Probe {
+        kappa: env("VBS_KAPPA", 0.6),
+        h: env("VBS_H", 0.6),
+        tau: env("VBS_TAU", 0.1),
+        delta: env("VBS_DELTA", 1e-4),
+        tension: if env("VBS_TENSION", 0.0) > 0.0 {
+            TensionScheme::Implicit
+        } else {
+            TensionScheme::Split
+        },
+        solver: if env("VBS_FULL", 0.0) > 0.0 {
+            PhiSolver::Full
+        } else {
+            PhiSolver::Band
+        },
+        half_width: 15.0,
+    };
+    let steps = env("VBS_STEPS", 10.0) as usize;
+    let (mut m, vbs, pos) = setup(&json, &pr);
+    let cs = centres(&m.grid);
+    match std::env::var("VBS_REMEDY").as_deref() {
+        Ok("avg") => {
+            // κ_N as the mean over 3³ points of the cell.
+            let h = pr.h;
+            m.kappa_n = cs
+                .iter()
+                .map(|c| {
+                    let mut s = 0.0;
+                    for a in [-1.0, 0.0, 1.0] {
+                        for b in [-1.0, 0.0, 1.0] {
+                            for d in [-1.0, 0.0, 1.0] {
+                                s += vbs.kappa([
+                                    c[0] + a * h / 3.0,
+                                    c[1] + b * h / 3.0,
+                                    c[2] + d * h / 3.0,
+                                ]);
+                            }
+                        }
+                    }
+                    s / 27.0
+                })
+                .collect();
+        }
+        Ok("limit") => {
+            let raised = limit_neighbour_ratio(&m.grid, &mut m.kappa_n, NEIGHBOUR_RATIO);
+            println!("limit_neighbour_ratio raised {raised} cells");
+        }
+        _ => {}
+    }
+    let k = pr.kappa;
+    let e = m.e_kappa(&m.state.phi).unwrap();
+    let emax = e.iter().cloned().fold(0.0, f64::max);
+    let cut = 1e-3 * emax;
+    let kn = &m.kappa_n;
+    let min_over = |f: &dyn Fn(usize) -> bool| {
+        (0..kn.len())
+            .filter(|&i| f(i))
+            .map(|i| kn[i])
+            .fold(f64::INFINITY, f64::min)
+    };
+    let phi0 = m.state.phi.clone();
+    println!(
+        "cells {} g_min {:.4} kN min grid {:.3e} band(e>cut) {:.3e} core(1e-6<phi<1-1e-6) {:.3e} max {:.3e}",
+        m.grid.len(),
+        vbs.g_min,
+        min_over(&|_| true),
+        min_over(&|i| e[i] > cut),
+        min_over(&|i| phi0[i] > 1e-6 && phi0[i] < 1.0 - 1e-6),
+        kn.iter().cloned().fold(0.0, f64::max)
+    );
+    let gvals: Vec<f64> = pos.iter().map(|&p| vbs.g_tilde(p)).collect();
+    let soft = (0..pos.len())
+        .min_by(|&a, &b| gvals[a].total_cmp(&gvals[b]))
+        .unwrap();
+    println!(
+        "softest particle {soft} at {:?}, g {:.4}",
+        pos[soft], gvals[soft]
+    );
+    let soft_cell = (0..kn.len())
+        .filter(|&i| e[i] > cut)
+        .min_by(|&a, &b| kn[a].total_cmp(&kn[b]))
+        .unwrap();
+    println!(
+        "min-kN band cell r={:.2} x {:?} phi {:.3}; cells with kN < 1 in core: {}",
+        norm(cs[soft_cell]),
+        cs[soft_cell],
+        phi0[soft_cell],
+        (0..kn.len())
+            .filter(|&i| phi0[i] > 1e-6 && phi0[i] < 1.0 - 1e-6 && kn[i] < 1.0)
+            .count()
+    );
+    let c0 = k / pr.tau;
+    for s in 1..=steps {
+        let sg = sigma(&m);
+        let e = m.e_kappa(&m.state.phi).unwrap();
+        let emax = e.iter().cloned().fold(0.0, f64::max);
+        let cut = 1e-3 * emax;
+        let phim = m.state.phi.clone();
+        // Worst frozen-coefficient amplification of the grid mode over the core.
+        let core = |i: usize| phim[i] > 1e-6 && phim[i] < 1.0 - 1e-6;
+        let mut worst = (1.0f64, 0usize);
+        for i in (0..sg.len()).filter(|&i| core(i)) {
+            let sm = (-sg[i]).max(0.0);
+            let eta = 12.0 * k / (pr.h * pr.h) + ddg_dw(phim[i]) / k;
+            let g = (c0 + sm * eta) / (c0 + m.kappa_n[i] * eta * eta / k);
+            if g > worst.0 {
+                worst = (g, i);
+            }
+        }
+        let smin = (0..sg.len())
+            .filter(|&i| e[i] > cut)
+            .map(|i| sg[i])
+            .fold(f64::INFINITY, f64::min);
+        let res = m.step();
+        let w = worst.1;
+        let dphi = |phi: &[f64]| {
+            (0..phi.len())
+                .map(|i| ((phi[i] - phim[i]).abs(), i))
+                .fold((0.0, 0), |a, b| if b.0 > a.0 { b } else { a })
+        };
+        match res {
+            Ok(st) => {
+                let (d, i) = dphi(&m.state.phi);
+                let (lo, hi) = m
+                    .state
+                    .phi
+                    .iter()
+                    .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
+                println!(
+                    "step {s}: phi in [{lo:.3}, {hi:.3}], at min-kN cell {:.3} -> {:.3} (sigma {:.2})",
+                    phim[soft_cell], m.state.phi[soft_cell], sg[soft_cell]
+                );
+                println!(
+                    "step {s}: margin {:.3e} sigma_min {smin:.3} worst g {:.2} at r={:.2} kN={:.2e} sigma={:.2} e/emax={:.1e} | max|dphi| {d:.3e} at r={:.2} kN={:.2e} sigma={:.2} phi_m={:.3} | it {} cells {}",
+                    st.profile_margin,
+                    worst.0,
+                    norm(cs[w]),
+                    m.kappa_n[w],
+                    sg[w],
+                    e[w] / emax,
+                    norm(cs[i]),
+                    m.kappa_n[i],
+                    sg[i],
+                    phim[i],
+                    st.phi_iterations,
+                    st.phi_cells
+                );
+            }
+            Err(err) => {
+                println!(
+                    "step {s}: {err}; worst g {:.2} at r={:.2} kN={:.2e} sigma={:.2}",
+                    worst.0,
+                    norm(cs[w]),
+                    m.kappa_n[w],
+                    sg[w]
+                );
+                break;
+            }
+        }
+    }
+}
+
+/// A diffuse sphere (R = 5, h = κ = 0.6, box 8) with κ_N = 1 except `hole` at the layer cell
+/// nearest to `r_hole`; σ ≡ 0 (M_A = 0, ρ frozen). Returns the morph and the hole's index.
+fn holed_sphere(hole: f64, r_hole: f64, tau: f64) -> (Morph, usize) {
+    let (r, h, k) = (5.0, 0.6, 0.6);
+    let grid = Grid::from_box([-8.1; 3], [8.1; 3], h).unwrap();
+    let cs = centres(&grid);
+    let phi = grid.sample(|x| profile(r - norm(x), k));
+    let target = [r_hole / 3f64.sqrt(); 3];
+    let s = (0..cs.len())
+        .min_by(|&a, &b| {
+            let d = |c: [f64; 3]| norm([c[0] - target[0], c[1] - target[1], c[2] - target[2]]);
+            d(cs[a]).total_cmp(&d(cs[b]))
+        })
+        .unwrap();
+    let mut kn = vec![1.0; cs.len()];
+    kn[s] = hole;
+    let p = MorphParams {
+        kappa: k,
+        gamma: 1.0,
+        m_a: 0.0,
+        m_v: 0.0,
+        tau,
+        epsilon: 0.4,
+        xi: 1e-6,
+        band_cut: 1e-3,
+        stabilization: 1.0,
+        couple_density: false,
+        solver_tol: 1e-8,
+        max_iters: 1000,
+        restart: 100,
+        tension: TensionScheme::Split,
+        phi_solver: PhiSolver::Band,
+        phi_band_tol: DEFAULT_PHI_BAND_TOL,
+        preconditioner: Default::default(),
+        density_preconditioner: Default::default(),
+        printed_signs: false,
+    };
+    let n = grid.len();
+    (Morph::new(grid, p, kn, phi, vec![-0.3; n]).unwrap(), s)
+}
+
+#[test]
+#[ignore]
+fn probe_hole() {
+    let r_hole = env("HOLE_R", 4.0);
+    for hole in [1e-4, 1e-2, 0.1, 0.25, 0.5, 1.0] {
+        let (mut m, s) = holed_sphere(hole, r_hole, env("HOLE_TAU", 0.1));
+        let p0 = m.state.phi[s];
+        let mut line = format!("hole {hole:.0e}: phi {p0:.3}");
+        for st in 1..=40 {
+            match m.step() {
+                Ok(_) => {
+                    if st % 5 == 0 {
+                        line += &format!(" {:.3}", m.state.phi[s]);
+                    }
+                }
+                Err(e) => {
+                    line += &format!(" | step {st}: {}", &e.to_string()[..60]);
+                    break;
+                }
+            }
+        }
+        println!("{line}");
+    }
+}
+
+/// Steps until `steps` or the first error; the error text and the steps done.
+fn run(m: &mut Morph, steps: usize) -> (usize, Option<String>) {
+    for s in 0..steps {
+        if let Err(e) = m.step() {
+            return (s, Some(e.to_string()));
+        }
+    }
+    (steps, None)
+}
+
+fn phi_range(phi: &[f64]) -> (f64, f64) {
+    phi.iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)))
+}
+
+/// The mechanism without VBS and without tension: one cell of κ_N = 1e-4 in a uniform κ_N = 1,
+/// M_A = 0 and ρ frozen (σ ≡ 0, so neither the explicit σ⁻ nor the profile margin is involved).
+/// φ at that cell drifts out of [−1, 2] (measured: step 20 for the cell at r ≈ 4, inside the
+/// layer, step 37 at r ≈ 5), while the same cell raised by [`limit_neighbour_ratio`] to
+/// 1/NEIGHBOUR_RATIO keeps φ within the double well's [−0.05, 1.05] (measured 0.905, 0.483 at
+/// step 40; 0.884, 0.400 with no soft cell).
+#[test]
+fn one_soft_cell_loses_its_profile_without_tension() {
+    for r_hole in [4.0, 5.0] {
+        let (mut soft, s) = holed_sphere(1e-4, r_hole, 0.1);
+        let (done, err) = run(&mut soft, 40);
+        println!("soft cell at r = {r_hole}: {done} steps, {err:?}");
+        let err = err.unwrap_or_else(|| panic!("r = {r_hole}: the soft cell kept its profile"));
+        assert!(err.contains("phase field left"), "{err}");
+
+        let (mut floored, s2) = holed_sphere(1e-4, r_hole, 0.1);
+        assert_eq!(s, s2);
+        let raised = limit_neighbour_ratio(&floored.grid, &mut floored.kappa_n, NEIGHBOUR_RATIO);
+        assert_eq!(raised, 1);
+        assert_eq!(floored.kappa_n[s], 1.0 / NEIGHBOUR_RATIO);
+        let (done, err) = run(&mut floored, 40);
+        assert_eq!((done, err.as_deref()), (40, None));
+        let (lo, hi) = phi_range(&floored.state.phi);
+        println!(
+            "floored: phi at the cell {:.3}, phi in [{lo:.4}, {hi:.4}]",
+            floored.state.phi[s]
+        );
+        assert!(lo > -0.05 && hi < 1.05, "[{lo}, {hi}]");
+    }
+}
+
+/// The 9-particle Fig 7.6 scene at the paper's δκ_N = 1e-4 (h = κ = 0.6, τ = 0.1): φ leaves
+/// [−1, 2] within a few steps (measured: step 3), and at the last good step φ is largest at the
+/// clamp cell, the band cell of least κ_N (= δκ_N), whose stiffest face neighbour has
+/// κ_N > 10³ δκ_N (measured 2.3, i.e. 2.3·10⁴×). With the grid floor the same scene runs 30
+/// steps (T = 3) with φ in [−0.05, 1.05] (measured max 1.031).
+#[test]
+fn paper_delta_fails_at_the_clamp_cell_and_runs_with_the_floor() {
+    let pr = Probe {
+        kappa: 0.6,
+        h: 0.6,
+        tau: 0.1,
+        delta: 1e-4,
+        tension: TensionScheme::Split,
+        solver: PhiSolver::Band,
+        half_width: 15.0,
+    };
+    let (mut m, _, _) = setup(stage_one_n9(), &pr);
+    let e = m.e_kappa(&m.state.phi).unwrap();
+    let cut = 1e-3 * e.iter().cloned().fold(0.0, f64::max);
+    let kn = m.kappa_n.clone();
+    let clamp = (0..kn.len())
+        .filter(|&i| e[i] > cut)
+        .min_by(|&a, &b| kn[a].total_cmp(&kn[b]))
+        .unwrap();
+    assert_eq!(kn[clamp], 1e-4);
+    let stiffest = m
+        .grid
+        .face_neighbours(clamp)
+        .iter()
+        .flatten()
+        .map(|&j| kn[j])
+        .fold(0.0, f64::max);
+    println!(
+        "clamp cell: kN {:.1e}, stiffest neighbour {stiffest:.3}",
+        kn[clamp]
+    );
+    assert!(stiffest > 1e3 * kn[clamp], "{stiffest}");
+    let mut last_good = m.state.phi.clone();
+    let mut failed = None;
+    for s in 1..=5 {
+        match m.step() {
+            Ok(_) => last_good = m.state.phi.clone(),
+            Err(e) => {
+                failed = Some((s, e.to_string()));
+                break;
+            }
+        }
+    }
+    let (s, err) = failed.expect("the paper's δκ_N ran 5 steps");
+    println!("raw kN: step {s}: {err}");
+    assert!(err.contains("phase field left"), "{err}");
+    let top = (0..last_good.len())
+        .max_by(|&a, &b| last_good[a].total_cmp(&last_good[b]))
+        .unwrap();
+    assert_eq!(
+        top, clamp,
+        "largest phi {} not at the clamp cell",
+        last_good[top]
+    );
+
+    let (mut m, _, _) = setup(stage_one_n9(), &pr);
+    let raised = limit_neighbour_ratio(&m.grid, &mut m.kappa_n, NEIGHBOUR_RATIO);
+    println!("floor raised {raised} cells");
+    assert!(raised >= 1);
+    let (done, err) = run(&mut m, 30);
+    let (lo, hi) = phi_range(&m.state.phi);
+    println!("floored: {done} steps, {err:?}, phi in [{lo:.4}, {hi:.4}]");
+    assert_eq!((done, err.as_deref()), (30, None));
+    assert!(lo > -0.05 && hi < 1.05, "[{lo}, {hi}]");
+}
+
+/// At δκ_N = 1 (the Fig 7.6 runs) the floor changes no cell, so their answers stand bitwise.
+#[test]
+fn floor_is_a_no_op_at_delta_one() {
+    let pr = Probe {
+        kappa: 0.6,
+        h: 0.6,
+        tau: 0.1,
+        delta: 1.0,
+        tension: TensionScheme::Split,
+        solver: PhiSolver::Band,
+        half_width: 15.0,
+    };
+    let (mut m, _, _) = setup(stage_one_n9(), &pr);
+    let before = m.kappa_n.clone();
+    assert_eq!(
+        limit_neighbour_ratio(&m.grid, &mut m.kappa_n, NEIGHBOUR_RATIO),
+        0
+    );
+    assert!(before
+        .iter()
+        .zip(&m.kappa_n)
+        .all(|(a, b)| a.to_bits() == b.to_bits()));
+}
