@@ -16,6 +16,9 @@
 //! δκ_N (default [`DEFAULT_DELTA`] = 10⁻⁴, as in the paper) keeps κ_N > 0: stage two divides by κ_N
 //! (the `ω/κ_N` terms of (4.18)), so `delta > 0` is required.
 //!
+//! On the grid, VBS κ_N gets a floor, [`limit_neighbour_ratio`]: without it the clamp point of
+//! `max(g̃ − g̃_min, 0)` is one cell with κ_N = δκ_N that loses its profile (tests/vbs.rs).
+//!
 //! Both types implement [`Stiffness`] (`kappa`, `kappa_many`); `kappa_many` is parallel (rayon).
 //! A non-finite query point gives NaN (no panic). Positions are in the units of stage two.
 

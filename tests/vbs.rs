@@ -175,7 +175,7 @@ fn probe_fig7_6_n9() {
         } else {
             PhiSolver::Band
         },
-        half_width: 15.0,
+        half_width: env("VBS_L", 15.0),
     };
     let steps = env("VBS_STEPS", 10.0) as usize;
     let (mut m, vbs, pos) = setup(&json, &pr);
@@ -204,8 +204,18 @@ fn probe_fig7_6_n9() {
                 .collect();
         }
         Ok("limit") => {
+            let before = m.kappa_n.clone();
             let raised = limit_neighbour_ratio(&m.grid, &mut m.kappa_n, NEIGHBOUR_RATIO);
             println!("limit_neighbour_ratio raised {raised} cells");
+            for i in (0..before.len()).filter(|&i| before[i] != m.kappa_n[i]) {
+                println!(
+                    "  cell r={:.2} phi {:.3}: {:.4e} -> {:.4e}",
+                    norm(cs[i]),
+                    m.state.phi[i],
+                    before[i],
+                    m.kappa_n[i]
+                );
+            }
         }
         _ => {}
     }
