@@ -80,6 +80,12 @@ impl Band {
         self.cells.is_empty()
     }
 
+    /// The neighbours (band-local, the cell itself where there is no face) and harmonic face
+    /// coefficients (0 there) of band cell `l`: (K u)_l = Σ_f coef_f (u_l − u_nbr(f)) / h².
+    pub fn faces(&self, l: usize) -> (&[u32; 6], &[f64; 6]) {
+        (&self.nbr[l], &self.coef[l])
+    }
+
     /// out = K u = −∇·(E∇u) on the band (zero flux across its edge).
     pub fn k_apply(&self, u: &[f64], out: &mut [f64]) {
         assert_eq!(u.len(), self.len());

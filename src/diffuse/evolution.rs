@@ -24,6 +24,7 @@
 //! Then A_κ = (√2/6)·area for a sharp layer; A₀ = A_κ(φ(0)) absorbs the factor in P_A.
 
 use super::band::Band;
+use super::density_mg::Factored;
 use super::grid::{Grid, GridError};
 use super::phi_band::{CoarseSpace as PhiCoarse, FourthOrder, PhiBand};
 use super::spectral::NeumannSpectral;
@@ -193,11 +194,18 @@ pub enum PhiPreconditioner {
 /// ([`MorphState::density_spectral_tau`]). Measured on Fig 7.4 at τ = 0.1 (`make bench`, one
 /// run): Jacobi 351 it, 0.312 s/step; spectral 52 it, 0.451 s/step. Test
 /// `spectral_density_preconditioner_converges_where_jacobi_stalls`.
+///
+/// `Factored` ([`super::density_mg`]): P⁻¹ = C E C E C, C one V-cycle on the band for
+/// E + aK (aggregation multigrid, a ≈ τ^⅓), so that P⁻¹B = q(Λ)/(1 + aΛ)³ for exact C: its
+/// cost follows the band and its count grows far slower than Jacobi's (one density step on a
+/// sphere, tests/density.rs: 12 → 22 iterations when κ = h is halved, Jacobi 35 → 323; 19 at
+/// τ × 10, Jacobi 119). Not part of `Auto`: on Fig 7.1 at κ = h = 0.6 Jacobi is cheaper.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DensityPreconditioner {
     Jacobi,
     Spectral,
+    Factored,
     #[default]
     Auto,
 }
@@ -963,6 +971,10 @@ impl Morph {
         let solved = match p.density_preconditioner {
             DensityPreconditioner::Jacobi => cg(&jacobi, &mut x),
             DensityPreconditioner::Spectral => cg(&spectral, &mut x),
+            DensityPreconditioner::Factored => {
+                let f = Factored::new(grid, &band, tau, s);
+                cg(&|r: &[f64], z: &mut [f64]| f.apply(r, z), &mut x)
+            }
             DensityPreconditioner::Auto
                 if self.state.density_spectral_tau.is_some_and(|t| tau >= t) =>
             {

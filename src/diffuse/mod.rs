@@ -39,6 +39,7 @@
 //!   [`crate::solvers::krylov`] (GMRES(m), BiCGStab; the paper used BiCGStab(ℓ)).
 
 pub mod band;
+pub mod density_mg;
 pub mod evolution;
 pub mod grid;
 pub mod init;

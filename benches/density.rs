@@ -1,0 +1,104 @@
+//! `cargo bench --bench density`: the density preconditioners, back to back in one run. The
+//! Fig 7.1 scene (32 particles, τ = 0.001) at κ = h = 0.6 and at κ = h = 0.3 (the thin
+//! interface of issue 10), and the Fig 7.4 scene (VBS, 9 particles, τ = 0.1), each with the
+//! Jacobi and the factored multigrid preconditioner: s/step, GMRES and CG iterations per step,
+//! and the final asphericity and energies (equal to solver tolerance). `CAPSID_BENCH_STEPS`
+//! sets the steps per run (default 20); `cargo bench --bench density -- fig7_1` or `fig7_4`
+//! runs one section. Absolute times are noisy on shared machines; compare rows of one run.
+
+use capsid::diffuse::evolution::DensityPreconditioner;
+use capsid::scene::{self, PfcScene};
+use capsid::stage1::{self, RunOptions};
+use capsid::stage2::{self, MorphScene, Outcome, Stage2Options};
+use std::path::{Path, PathBuf};
+
+/// The stage-one artifact of `stage1_scene`: `data/fig7/<dir>/defects.json` when `make fig7`
+/// made it, else computed into `tmp`.
+fn artifact(stage1_scene: &str, dir: &str, tmp: &Path) -> PathBuf {
+    let made = Path::new("data/fig7").join(dir).join("defects.json");
+    if made.exists() {
+        return made;
+    }
+    let s1: PfcScene = scene::load(Path::new(stage1_scene)).expect("stage-one scene");
+    let out = tmp.join(dir);
+    let opts = RunOptions {
+        progress: false,
+        ..Default::default()
+    };
+    stage1::run(&s1, &out, &opts).expect("stage one");
+    out.join("defects.json")
+}
+
+fn wanted(name: &str) -> bool {
+    let names: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with('-'))
+        .collect();
+    names.is_empty() || names.iter().any(|a| a == name)
+}
+
+fn run_row(label: &str, sc: &MorphScene, from: &Path, out: &Path) {
+    let opts = Stage2Options {
+        progress: false,
+        ..Default::default()
+    };
+    let res = stage2::run(sc, from, out, &opts).expect("stage two");
+    if let Outcome::Finished(s) = res {
+        let e = s.final_energies;
+        println!(
+            "| {label} | {:?} | {} | {} | {:.3} | {:.1} | {:.1} | {:.6e} | {:.9e} | {:.9e} |",
+            sc.density_preconditioner,
+            s.grid_cells.iter().product::<usize>(),
+            s.steps,
+            s.seconds_per_step,
+            s.mean_phi_iterations,
+            s.mean_rho_iterations,
+            s.asphericity,
+            e.helfrich,
+            e.pfc
+        );
+    }
+}
+
+fn main() {
+    let tmp = std::env::temp_dir().join(format!("capsid-bench-density-{}", std::process::id()));
+    let steps: usize = std::env::var("CAPSID_BENCH_STEPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(20);
+    println!("| scene | density preconditioner | cells | steps | s/step | GMRES it/step | CG it/step | asphericity | F_Helfrich | F_PFC |");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
+    let pcs = [
+        DensityPreconditioner::Jacobi,
+        DensityPreconditioner::Factored,
+    ];
+    if wanted("fig7_1") {
+        let from = artifact("stages/fig7_s1_n32.json", "s1_n32", &tmp);
+        for kh in [0.6, 0.3] {
+            let mut sc: MorphScene =
+                scene::load(Path::new("stages/fig7_1.json")).expect("stage-two scene");
+            sc.kappa = kh;
+            sc.h = kh;
+            sc.t_end = steps as f64 * sc.tau;
+            sc.output_times = vec![0.0, sc.t_end];
+            for pc in pcs {
+                sc.density_preconditioner = pc;
+                let label = format!("fig7_1 κ = h = {kh} (first {steps} steps)");
+                run_row(&label, &sc, &from, &tmp.join("fig7_1"));
+            }
+        }
+    }
+    if wanted("fig7_4") {
+        let from = artifact("stages/fig7_s1_n9.json", "s1_n9", &tmp);
+        let mut sc: MorphScene =
+            scene::load(Path::new("stages/fig7_4.json")).expect("stage-two scene");
+        sc.t_end = steps as f64 * sc.tau;
+        sc.output_times = vec![0.0, sc.t_end];
+        for pc in pcs {
+            sc.density_preconditioner = pc;
+            let label = format!("fig7_4 (first {steps} steps)");
+            run_row(&label, &sc, &from, &tmp.join("fig7_4"));
+        }
+    }
+    let _ = std::fs::remove_dir_all(&tmp);
+}

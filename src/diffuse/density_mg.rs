@@ -1,0 +1,320 @@
+//! A preconditioner of the density system whose CG iteration count does not grow as h shrinks.
+//!
+//! The density matrix is a polynomial in Λ = E⁻¹K: B = E q(Λ), q(λ) = 1 + τλ(s − 2λ + λ²)
+//! ([`super::evolution::DensityPreconditioner`]). With A = E + aK, (I + aΛ)⁻¹ = A⁻¹E, so
+//! P⁻¹ = A⁻¹ E A⁻¹ E A⁻¹ = (I + aΛ)⁻³E⁻¹ and P⁻¹B = q(Λ)/(1 + aΛ)³: its eigenvalues lie in
+//! the range of r(λ) = q(λ)/(1 + aλ)³ over λ ≥ 0, whatever h, E or the band. a is chosen to
+//! minimise max r / min r (≈ τ^⅓; the ratio is 4.4 at τ = 10⁻³, 5.8 at τ = 0.1 for s = 1.6).
+//! A⁻¹ is one symmetric V-cycle on the band: A = E + aK is a second-order operator, so
+//! aggregation of 2³ cells with piecewise-constant transfer keeps the 7-point structure on every
+//! level (Galerkin: masses and face coefficients summed), and damped Jacobi smooths what the
+//! coarse level cannot see. The cycle is a fixed symmetric positive definite operator, so
+//! P⁻¹ = C E C E C is one too and plain CG applies.
+
+use super::band::Band;
+use super::grid::Grid;
+use rayon::prelude::*;
+use std::cell::RefCell;
+
+/// Levels at least this long are swept in parallel (as [`Band`] does).
+const PAR_MIN: usize = 1 << 14;
+const CHUNK: usize = 4096;
+
+/// Jacobi weight of the smoother (D⁻¹A has its spectrum in (0, 2): Gershgorin).
+const OMEGA: f64 = 0.85;
+/// Smoothing sweeps before and after the coarse correction.
+const SWEEPS: usize = 2;
+/// Coarsening stops below this many cells, or when the mass dominates the level
+/// (Σ face coefficients ≤ `MASS_DOMINATED` · mass on every cell), and then the coarsest level
+/// is smoothed `COARSE_SWEEPS` times.
+const MIN_CELLS: usize = 64;
+const MASS_DOMINATED: f64 = 0.25;
+const COARSE_SWEEPS: usize = 4;
+const MAX_LEVELS: usize = 12;
+
+/// One level: (Ax)_l = mass_l x_l + Σ_f coef_lf (x_l − x_nbr(l,f)).
+struct Level {
+    mass: Vec<f64>,
+    /// Neighbour per face; the cell itself where there is none (coefficient 0).
+    nbr: Vec<[u32; 6]>,
+    coef: Vec<[f64; 6]>,
+    inv_diag: Vec<f64>,
+    /// Coarse cell of each cell (empty on the coarsest level).
+    parent: Vec<u32>,
+    /// Grid coordinates of each cell at this level's resolution.
+    ijk: Vec<[u32; 3]>,
+}
+
+impl Level {
+    fn len(&self) -> usize {
+        self.mass.len()
+    }
+
+    fn apply(&self, x: &[f64], y: &mut [f64]) {
+        let body = |(c, out): (usize, &mut [f64])| {
+            let off = c * CHUNK;
+            for (t, v) in out.iter_mut().enumerate() {
+                let l = off + t;
+                let (nb, cf) = (&self.nbr[l], &self.coef[l]);
+                let xl = x[l];
+                let mut s = self.mass[l] * xl;
+                for f in 0..6 {
+                    s += cf[f] * (xl - x[nb[f] as usize]);
+                }
+                *v = s;
+            }
+        };
+        if self.len() >= PAR_MIN {
+            y.par_chunks_mut(CHUNK).enumerate().for_each(body);
+        } else {
+            y.chunks_mut(CHUNK).enumerate().for_each(body);
+        }
+    }
+
+    fn finish(mass: Vec<f64>, nbr: Vec<[u32; 6]>, coef: Vec<[f64; 6]>, ijk: Vec<[u32; 3]>) -> Self {
+        let inv_diag = mass
+            .iter()
+            .zip(&coef)
+            .map(|(m, c)| 1.0 / (m + c.iter().sum::<f64>()))
+            .collect();
+        Level {
+            mass,
+            nbr,
+            coef,
+            inv_diag,
+            parent: Vec::new(),
+            ijk,
+        }
+    }
+
+    fn mass_dominated(&self) -> bool {
+        self.mass
+            .iter()
+            .zip(&self.coef)
+            .all(|(m, c)| c.iter().sum::<f64>() <= MASS_DOMINATED * m)
+    }
+
+    /// The Galerkin level of 2³ aggregates: sets `self.parent` and returns the coarse level.
+    fn coarsen(&mut self) -> Level {
+        let key = |c: &[u32; 3]| [c[2] / 2, c[1] / 2, c[0] / 2];
+        let mut keys: Vec<[u32; 3]> = self.ijk.iter().map(key).collect();
+        keys.sort_unstable();
+        keys.dedup();
+        self.parent = self
+            .ijk
+            .iter()
+            .map(|c| keys.binary_search(&key(c)).expect("own key") as u32)
+            .collect();
+        let nc = keys.len();
+        let mut mass = vec![0.0; nc];
+        let mut nbr: Vec<[u32; 6]> = (0..nc as u32).map(|a| [a; 6]).collect();
+        let mut coef = vec![[0.0; 6]; nc];
+        for l in 0..self.len() {
+            let a = self.parent[l] as usize;
+            mass[a] += self.mass[l];
+            for f in 0..6 {
+                let b = self.parent[self.nbr[l][f] as usize];
+                if b as usize != a {
+                    nbr[a][f] = b;
+                    coef[a][f] += self.coef[l][f];
+                }
+            }
+        }
+        let ijk = keys.iter().map(|k| [k[2], k[1], k[0]]).collect();
+        Level::finish(mass, nbr, coef, ijk)
+    }
+}
+
+/// The multigrid hierarchy of A = E + aK on the band and the preconditioner C E C E C.
+pub struct Factored {
+    levels: Vec<Level>,
+    e: Vec<f64>,
+    /// The shift a.
+    pub shift: f64,
+    /// Scratch vectors per level: right-hand sides, corrections, products.
+    work: RefCell<[Vec<Vec<f64>>; 3]>,
+}
+
+impl Factored {
+    /// The preconditioner of E q(Λ), q(λ) = 1 + τλ(s − 2λ + λ²), on `band`.
+    pub fn new(grid: &Grid, band: &Band, tau: f64, s: f64) -> Self {
+        let shift = best_shift(tau, s);
+        let scale = shift / (grid.h * grid.h);
+        let n = band.len();
+        let mut nbr = Vec::with_capacity(n);
+        let mut coef = Vec::with_capacity(n);
+        for l in 0..n {
+            let (nb, cf) = band.faces(l);
+            nbr.push(*nb);
+            coef.push(cf.map(|c| c * scale));
+        }
+        let ijk = band
+            .cells
+            .iter()
+            .map(|&c| grid.ijk(c).map(|v| v as u32))
+            .collect();
+        let mut levels = vec![Level::finish(band.e.clone(), nbr, coef, ijk)];
+        while levels.len() < MAX_LEVELS {
+            let last = levels.last_mut().expect("a level");
+            if last.len() < MIN_CELLS || last.mass_dominated() {
+                break;
+            }
+            let coarse = last.coarsen();
+            if coarse.len() == last.len() {
+                last.parent.clear();
+                break;
+            }
+            levels.push(coarse);
+        }
+        let zeros = || levels.iter().map(|l| vec![0.0; l.len()]).collect();
+        let work = [zeros(), zeros(), zeros()];
+        Factored {
+            levels,
+            e: band.e.clone(),
+            shift,
+            work: RefCell::new(work),
+        }
+    }
+
+    /// Number of levels (the band is level 0).
+    pub fn depth(&self) -> usize {
+        self.levels.len()
+    }
+
+    /// Cells per level.
+    pub fn sizes(&self) -> Vec<usize> {
+        self.levels.iter().map(Level::len).collect()
+    }
+
+    /// z = C r, one symmetric V-cycle for A z = r from z = 0.
+    pub fn cycle(&self, r: &[f64], z: &mut [f64]) {
+        let mut work = self.work.borrow_mut();
+        let [rs, zs, az] = &mut *work;
+        rs[0].copy_from_slice(r);
+        self.cycle_at(0, rs, zs, az);
+        z.copy_from_slice(&zs[0]);
+    }
+
+    /// zs[0] = C_k rs[0] on level k; the slices start at level k.
+    fn cycle_at(&self, k: usize, rs: &mut [Vec<f64>], zs: &mut [Vec<f64>], az: &mut [Vec<f64>]) {
+        let lv = &self.levels[k];
+        let n = lv.len();
+        let (r, rs_below) = rs.split_first_mut().expect("level");
+        let (z, zs_below) = zs.split_first_mut().expect("level");
+        let (az, az_below) = az.split_first_mut().expect("level");
+        let smooth = |z: &mut [f64], az: &mut [f64]| {
+            lv.apply(z, az);
+            for l in 0..n {
+                z[l] += OMEGA * lv.inv_diag[l] * (r[l] - az[l]);
+            }
+        };
+        for l in 0..n {
+            z[l] = OMEGA * lv.inv_diag[l] * r[l];
+        }
+        let coarsest = k + 1 == self.levels.len();
+        let sweeps = if coarsest { COARSE_SWEEPS } else { SWEEPS };
+        for _ in 1..sweeps {
+            smooth(z, az);
+        }
+        if coarsest {
+            return;
+        }
+        lv.apply(z, az);
+        let rc = &mut rs_below[0];
+        rc.iter_mut().for_each(|v| *v = 0.0);
+        for l in 0..n {
+            rc[lv.parent[l] as usize] += r[l] - az[l];
+        }
+        self.cycle_at(k + 1, rs_below, zs_below, az_below);
+        let zc = &zs_below[0];
+        for l in 0..n {
+            z[l] += zc[lv.parent[l] as usize];
+        }
+        for _ in 0..SWEEPS {
+            smooth(z, az);
+        }
+    }
+
+    /// z = C E C E C r ≈ B⁻¹r up to the factor q(Λ)/(1 + aΛ)³.
+    pub fn apply(&self, r: &[f64], z: &mut [f64]) {
+        let n = r.len();
+        let mut t = vec![0.0; n];
+        self.cycle(r, &mut t);
+        t.iter_mut().zip(&self.e).for_each(|(v, e)| *v *= e);
+        self.cycle(&t, z);
+        z.iter_mut().zip(&self.e).for_each(|(v, e)| *v *= e);
+        t.copy_from_slice(z);
+        self.cycle(&t, z);
+    }
+}
+
+/// max r / min r over λ ≥ 0 for r(λ) = q(λ)/(1 + aλ)³ (sampled on a log grid).
+pub fn factor_ratio(tau: f64, s: f64, a: f64) -> f64 {
+    let (mut lo, mut hi) = (1.0f64, 1.0f64);
+    for i in 0..=600 {
+        let l = 10f64.powf(-6.0 + 14.0 * i as f64 / 600.0);
+        let q = 1.0 + tau * l * (s - 2.0 * l + l * l);
+        let r = q / (1.0 + a * l).powi(3);
+        lo = lo.min(r);
+        hi = hi.max(r);
+    }
+    hi / lo
+}
+
+/// The shift a in [τ^⅓/4, 4τ^⅓] that minimises [`factor_ratio`].
+pub fn best_shift(tau: f64, s: f64) -> f64 {
+    let c = tau.cbrt();
+    (0..=80)
+        .map(|i| c * 4f64.powf(-1.0 + 2.0 * i as f64 / 80.0))
+        .map(|a| (factor_ratio(tau, s, a), a))
+        .fold((f64::INFINITY, c), |b, x| if x.0 < b.0 { x } else { b })
+        .1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The factored preconditioner is symmetric and positive definite on a band with walls.
+    #[test]
+    fn factored_preconditioner_is_spd() {
+        let g = Grid::from_box([-3.0; 3], [3.0; 3], 0.3).unwrap();
+        let e: Vec<f64> = g.sample(|x| {
+            let d = 2.0 - (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
+            let v = (-d * d / 0.3).exp();
+            if v > 1e-3 {
+                v + 1e-6
+            } else {
+                0.0
+            }
+        });
+        let band = Band::new(&g, &e);
+        let f = Factored::new(&g, &band, 1e-2, 1.6);
+        assert!(f.depth() > 2, "levels {:?}", f.sizes());
+        let n = band.len();
+        let u: Vec<f64> = (0..n)
+            .map(|l| ((l * 7919) % 101) as f64 / 101.0 - 0.5)
+            .collect();
+        let v: Vec<f64> = (0..n)
+            .map(|l| ((l * 104729) % 97) as f64 / 97.0 - 0.3)
+            .collect();
+        let (mut mu, mut mv) = (vec![0.0; n], vec![0.0; n]);
+        f.apply(&u, &mut mu);
+        f.apply(&v, &mut mv);
+        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        let (a, b) = (dot(&mu, &v), dot(&u, &mv));
+        assert!((a - b).abs() <= 1e-10 * a.abs().max(b.abs()), "{a} vs {b}");
+        assert!(dot(&mu, &u) > 0.0 && dot(&mv, &v) > 0.0);
+    }
+
+    /// q(λ)/(1 + aλ)³ with the chosen a stays within a factor 7 for τ from 10⁻⁴ to 1.
+    #[test]
+    fn shift_bounds_the_factor_ratio() {
+        for tau in [1e-4, 1e-3, 1e-2, 1e-1, 1.0] {
+            let a = best_shift(tau, 1.6);
+            let r = factor_ratio(tau, 1.6, a);
+            assert!(r < 7.0, "τ = {tau}: a = {a}, ratio {r}");
+            assert!(r <= factor_ratio(tau, 1.6, tau.cbrt()) + 1e-12);
+        }
+    }
+}

@@ -1,0 +1,103 @@
+//! The factored multigrid density preconditioner (`src/diffuse/density_mg.rs`): its CG iteration
+//! count stays flat when h is halved (with κ = h, the thin-interface case, and at fixed κ) and
+//! when τ grows tenfold, while Jacobi's grows; and it gives the Jacobi solution.
+
+use capsid::diffuse::evolution::{profile, DensityPreconditioner, Morph, MorphParams};
+use capsid::diffuse::grid::Grid;
+
+fn params(kappa: f64, tau: f64, pc: DensityPreconditioner) -> MorphParams {
+    MorphParams {
+        kappa,
+        gamma: 1.0,
+        m_a: 15.0,
+        m_v: 0.0,
+        tau,
+        epsilon: 0.4,
+        xi: 1e-6,
+        band_cut: 1e-3,
+        stabilization: 1.0,
+        couple_density: true,
+        solver_tol: 1e-8,
+        max_iters: 3000,
+        restart: 100,
+        tension: Default::default(),
+        phi_solver: Default::default(),
+        phi_band_tol: capsid::diffuse::evolution::DEFAULT_PHI_BAND_TOL,
+        preconditioner: Default::default(),
+        density_preconditioner: pc,
+        printed_signs: false,
+    }
+}
+
+/// A diffuse sphere of radius 4 in [−6, 6]³ with a hexagonal-ish density pattern on it.
+fn sphere(kappa: f64, h: f64, tau: f64, pc: DensityPreconditioner) -> Morph {
+    let g = Grid::from_box([-6.0; 3], [6.0; 3], h).unwrap();
+    let phi = g.sample(|x| {
+        profile(
+            4.0 - (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt(),
+            kappa,
+        )
+    });
+    let rho =
+        g.sample(|x| -0.3 + 0.4 * (1.7 * x[0]).cos() * (1.7 * x[1]).cos() * (1.7 * x[2]).cos());
+    let n = g.len();
+    Morph::new(g, params(kappa, tau, pc), vec![1.0; n], phi, rho).unwrap()
+}
+
+/// CG iterations of one density step (φ fixed) and the new ρ.
+fn density_step(kappa: f64, h: f64, tau: f64, pc: DensityPreconditioner) -> (usize, Vec<f64>) {
+    let mut m = sphere(kappa, h, tau, pc);
+    let its = m.relax_density(tau, 1).unwrap()[0];
+    (its, m.state.rho)
+}
+
+#[test]
+fn factored_density_cg_is_flat_in_h_and_tau() {
+    use DensityPreconditioner::{Factored, Jacobi};
+    // (κ, h, τ): the base, h halved with κ = h, h halved at fixed κ, τ × 10 at both h.
+    let cases = [
+        (0.6, 0.6, 1e-3),
+        (0.3, 0.3, 1e-3),
+        (0.6, 0.3, 1e-3),
+        (0.6, 0.6, 1e-2),
+        (0.3, 0.3, 1e-2),
+    ];
+    let mut its = Vec::new();
+    for &(kappa, h, tau) in &cases {
+        let (f, _) = density_step(kappa, h, tau, Factored);
+        let (j, _) = density_step(kappa, h, tau, Jacobi);
+        println!("κ = {kappa}, h = {h}, τ = {tau}: CG factored {f}, jacobi {j}");
+        its.push((f, j));
+    }
+    // Bound: halving h (at κ = h or at fixed κ) or τ × 10 at most doubles the count; Jacobi's
+    // grows 8× when h is halved ((τλ_max³)^½, λ_max ∝ h⁻²) and 3× for τ × 10.
+    let pairs = [(0, 1), (0, 2), (0, 3), (3, 4), (1, 4)];
+    for (a, b) in pairs {
+        assert!(
+            its[b].0 <= 2 * its[a].0,
+            "factored CG: {} iterations at {:?} against {} at {:?}",
+            its[b].0,
+            cases[b],
+            its[a].0,
+            cases[a]
+        );
+    }
+    // Jacobi is not flat (so the bound above is a property of the preconditioner).
+    assert!(its[1].1 > 3 * its[0].1, "{its:?}");
+}
+
+#[test]
+fn factored_density_solution_equals_the_jacobi_solution() {
+    use DensityPreconditioner::{Factored, Jacobi};
+    for (kappa, h, tau) in [(0.6, 0.6, 1e-3), (0.3, 0.3, 1e-2)] {
+        let (_, a) = density_step(kappa, h, tau, Factored);
+        let (_, b) = density_step(kappa, h, tau, Jacobi);
+        let scale = b.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let diff = a
+            .iter()
+            .zip(&b)
+            .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+        println!("κ = {kappa}, h = {h}, τ = {tau}: max |Δρ| = {diff:.3e} (max |ρ| = {scale:.3})");
+        assert!(diff <= 1e-6 * scale, "max |Δρ| = {diff:e}");
+    }
+}
