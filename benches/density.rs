@@ -1,7 +1,8 @@
 //! `cargo bench --bench density`: the density preconditioners, back to back in one run. The
 //! Fig 7.1 scene (32 particles, τ = 0.001) at κ = h = 0.6 and at κ = h = 0.3 (the thin
 //! interface of issue 10), and the Fig 7.4 scene (VBS, 9 particles, τ = 0.1), each with the
-//! Jacobi and the factored multigrid preconditioner: s/step, GMRES and CG iterations per step,
+//! Jacobi and the factored multigrid preconditioner: s/step (wall), CPU s/step (set-up included,
+//! the column to compare on a loaded machine), GMRES and CG iterations per step,
 //! and the final asphericity and energies (equal to solver tolerance). `CAPSID_BENCH_STEPS`
 //! sets the steps per run (default 20); `cargo bench --bench density -- fig7_1` or `fig7_4`
 //! runs one section. Absolute times are noisy on shared machines; compare rows of one run.
@@ -37,20 +38,43 @@ fn wanted(name: &str) -> bool {
     names.is_empty() || names.iter().any(|a| a == name)
 }
 
+/// CPU seconds (user + system, all threads) of this process so far; NaN off Linux. Less
+/// sensitive than wall time to other work on a shared machine.
+fn cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return f64::NAN;
+    };
+    // Fields after the command name: utime and stime are the 12th and 13th, in clock ticks.
+    let f: Vec<&str> = stat
+        .rsplit(')')
+        .next()
+        .unwrap_or("")
+        .split_whitespace()
+        .collect();
+    let tick = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok());
+    match (tick(11), tick(12)) {
+        (Some(u), Some(s)) => (u + s) / 100.0,
+        _ => f64::NAN,
+    }
+}
+
 fn run_row(label: &str, sc: &MorphScene, from: &Path, out: &Path) {
     let opts = Stage2Options {
         progress: false,
         ..Default::default()
     };
+    let cpu0 = cpu_seconds();
     let res = stage2::run(sc, from, out, &opts).expect("stage two");
+    let cpu = cpu_seconds() - cpu0;
     if let Outcome::Finished(s) = res {
         let e = s.final_energies;
         println!(
-            "| {label} | {:?} | {} | {} | {:.3} | {:.1} | {:.1} | {:.6e} | {:.9e} | {:.9e} |",
+            "| {label} | {:?} | {} | {} | {:.3} | {:.3} | {:.1} | {:.1} | {:.6e} | {:.9e} | {:.9e} |",
             sc.density_preconditioner,
             s.grid_cells.iter().product::<usize>(),
             s.steps,
             s.seconds_per_step,
+            cpu / s.steps as f64,
             s.mean_phi_iterations,
             s.mean_rho_iterations,
             s.asphericity,
@@ -66,8 +90,8 @@ fn main() {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(20);
-    println!("| scene | density preconditioner | cells | steps | s/step | GMRES it/step | CG it/step | asphericity | F_Helfrich | F_PFC |");
-    println!("|---|---|---|---|---|---|---|---|---|---|");
+    println!("| scene | density preconditioner | cells | steps | s/step | CPU s/step (incl. set-up) | GMRES it/step | CG it/step | asphericity | F_Helfrich | F_PFC |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     let pcs = [
         DensityPreconditioner::Jacobi,
         DensityPreconditioner::Factored,
