@@ -1,10 +1,12 @@
-//! A preconditioner of the density system whose CG iteration count does not grow as h shrinks.
+//! A preconditioner of the density system whose CG iteration count grows far slower than
+//! Jacobi's as h shrinks (tests/density.rs) and whose work is on the band cells only.
 //!
 //! The density matrix is a polynomial in Λ = E⁻¹K: B = E q(Λ), q(λ) = 1 + τλ(s − 2λ + λ²)
 //! ([`super::evolution::DensityPreconditioner`]). With A = E + aK, (I + aΛ)⁻¹ = A⁻¹E, so
 //! P⁻¹ = A⁻¹ E A⁻¹ E A⁻¹ = (I + aΛ)⁻³E⁻¹ and P⁻¹B = q(Λ)/(1 + aΛ)³: its eigenvalues lie in
 //! the range of r(λ) = q(λ)/(1 + aλ)³ over λ ≥ 0, whatever h, E or the band. a is chosen to
-//! minimise max r / min r (≈ τ^⅓; the ratio is 4.4 at τ = 10⁻³, 5.8 at τ = 0.1 for s = 1.6).
+//! minimise max r / min r (≈ τ^⅓; for s = 1.6 the ratio is 4.4 at τ = 10⁻³, 5.9 at τ = 0.1,
+//! 6.9 at τ = 1).
 //! A⁻¹ is one symmetric V-cycle on the band: A = E + aK is a second-order operator, so
 //! aggregation of 2³ cells with piecewise-constant transfer keeps the 7-point structure on every
 //! level (Galerkin: masses and face coefficients summed), and damped Jacobi smooths what the
