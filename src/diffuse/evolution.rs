@@ -28,8 +28,7 @@ use super::grid::{Grid, GridError};
 use super::phi_band::{CoarseSpace as PhiCoarse, FourthOrder, PhiBand};
 use super::spectral::NeumannSpectral;
 use crate::solvers::krylov::{
-    fgmres, gmres, FnOperator, FnPrecond, KrylovError, KrylovInfo, KrylovParams, LinearOperator,
-    Preconditioner,
+    fgmres, gmres, FnOperator, FnPrecond, KrylovError, KrylovParams, LinearOperator, Preconditioner,
 };
 use rayon::prelude::*;
 use std::cell::Cell;
@@ -294,6 +293,15 @@ pub struct MorphState {
     pub density_spectral_tau: Option<f64>,
 }
 
+/// Result of the band φ step.
+struct BandStep {
+    stats: StepStats,
+    /// e_κ(φ_m), correct on the density band (empty when ρ is frozen).
+    e_m: Vec<f64>,
+    /// The cells φ changed on (the core), `None` after the whole-grid fallback.
+    changed: Option<Vec<usize>>,
+}
+
 /// Result of one density step.
 struct DensityUpdate {
     rho: Vec<f64>,
@@ -552,12 +560,82 @@ impl Morph {
     }
 
     fn step_inner(&mut self, margin_out: &mut f64) -> Result<StepStats, MorphError> {
+        let tau = self.p.tau;
+        let phi_m = self.state.phi.clone();
+        let mut phi = phi_m.clone();
+        // The cells the step changed (None: possibly all).
+        let (stats, e_m, changed) = match self.p.phi_solver {
+            PhiSolver::Full => {
+                let (stats, e_m) = self.phi_step_full(&phi_m, &mut phi, margin_out)?;
+                (stats, e_m, None)
+            }
+            PhiSolver::Band => {
+                let b = self.phi_step_band(&phi_m, &mut phi, margin_out)?;
+                (b.stats, b.e_m, b.changed)
+            }
+        };
+        let margin = *margin_out;
+        let mut stats = stats;
+        // Only the changed cells need checking: the others kept φ_m, checked at its own step.
+        let changed_values = |f: &mut dyn FnMut(f64)| match &changed {
+            Some(cells) => cells.iter().for_each(|&c| f(phi[c])),
+            None => phi.iter().for_each(|&v| f(v)),
+        };
+        let mut finite = true;
+        changed_values(&mut |v| finite &= v.is_finite());
+        if !finite {
+            return Err(MorphError::BlowUp {
+                step: self.state.step + 1,
+                time: self.state.time + tau,
+                what: "non-finite phase field".into(),
+            });
+        }
+        // The double well holds φ in [0, 1] up to small overshoots; far outside, the step has
+        // lost the profile (seen at M_N = 300, τ = 0.1: the energy grew 10³⁰× before any NaN).
+        let (mut lo, mut hi) = (f64::MAX, f64::MIN);
+        changed_values(&mut |v| {
+            lo = lo.min(v);
+            hi = hi.max(v);
+        });
+        if lo < PHI_BOUNDS.0 || hi > PHI_BOUNDS.1 {
+            return Err(MorphError::PhiBounds {
+                step: self.state.step + 1,
+                time: self.state.time + tau,
+                lo,
+                hi,
+                margin,
+            });
+        }
+        if self.p.couple_density {
+            let d = self.density_step(&phi_m, &phi, &e_m)?;
+            self.state.rho = d.rho;
+            self.state.mu = d.mu;
+            if d.used_spectral {
+                self.note_spectral_fallback();
+            }
+            stats.rho_iterations = d.iterations;
+            stats.band_cells = d.cells;
+        }
+        self.state.phi = phi;
+        self.state.time += tau;
+        self.state.step += 1;
+        Ok(stats)
+    }
+
+    /// The whole-grid φ step (`PhiSolver::Full`, and the fallback of the band solve): every
+    /// quantity on every cell, GMRES preconditioned by DCT. Writes φ; returns the step's
+    /// statistics and e_κ(φ_m) on the grid.
+    fn phi_step_full(
+        &self,
+        phi_m: &[f64],
+        phi: &mut [f64],
+        margin_out: &mut f64,
+    ) -> Result<(StepStats, Vec<f64>), MorphError> {
         let grid = &self.grid;
         let n = grid.len();
         let p = &self.p;
         let (k, tau) = (p.kappa, p.tau);
-        let phi_m = self.state.phi.clone();
-        let e_m = self.e_kappa(&phi_m)?;
+        let e_m = self.e_kappa(phi_m)?;
         let a_m = grid.integrate(&e_m)?;
         let ddg: Vec<f64> = phi_m.iter().map(|f| ddg_dw(*f)).collect();
         // Affine part of the linearised w: w(φ) = κΔφ − κ⁻¹G''_m φ + r2.
@@ -586,12 +664,12 @@ impl Morph {
                 sg * ddg[i] * self.kappa_n[i] / (k * k) + sigma
             })
             .collect();
-        let w_m = self.w_of(&phi_m)?;
+        let w_m = self.w_of(phi_m)?;
         // Implicit area penalty: A(φ) ≈ A_m − h³⟨w_m, φ − φ_m⟩ (δA/δφ = −w) in M_A(A − A₀)w adds
         // the symmetric rank-one term M_A h³ w_m⟨w_m, φ⟩. With A lagged alone, A oscillated with
         // growing amplitude once τ M_A h³Σw_m²/(γκ) > 2 (VBS M_N = 300, τ = 0.1).
         let area_rank_one = p.m_a * grid.cell_volume();
-        let wm_phim: f64 = w_m.iter().zip(&phi_m).map(|(a, b)| a * b).sum();
+        let wm_phim: f64 = w_m.iter().zip(phi_m).map(|(a, b)| a * b).sum();
         let c0 = p.gamma * k / tau;
         let vol_sign = if p.printed_signs { -1.0 } else { 1.0 };
         let kn = &self.kappa_n;
@@ -656,228 +734,287 @@ impl Morph {
         let emax = e_m.iter().cloned().fold(0.0, f64::max);
         let margin = profile_margin(k, kn, &sigma_all, &e_m, p.band_cut * emax);
         *margin_out = margin;
-        let solver_err = |err| MorphError::Solver {
+        phi.copy_from_slice(phi_m);
+        let info = gmres(&op, &pre, &rhs, phi, &params).map_err(|err| MorphError::Solver {
             system: "phi",
             step: self.state.step + 1,
             err,
-        };
-        let mut phi = phi_m.clone();
-        let mut stats = StepStats {
+        })?;
+        let stats = StepStats {
+            phi_iterations: info.iterations,
+            phi_cells: n,
             profile_margin: margin,
             ..Default::default()
         };
-        let solve_full = |phi: &mut Vec<f64>| -> Result<KrylovInfo, KrylovError> {
-            phi.copy_from_slice(&phi_m);
-            gmres(&op, &pre, &rhs, phi, &params)
-        };
-        match p.phi_solver {
-            PhiSolver::Full => {
-                let info = solve_full(&mut phi).map_err(solver_err)?;
-                stats.phi_iterations = info.iterations;
-                stats.phi_cells = n;
+        Ok((stats, e_m))
+    }
+
+    /// The φ step on the band ([`PhiBand`], `PhiSolver::Band`): everything it evaluates lives on
+    /// the core C and its ghost ring G, read from φ_m through the grid stencils, each value
+    /// bitwise the whole-grid one at that cell. Off C ∪ G, |φ_m − bulk| ≤ tol by the band's
+    /// definition, so what the whole-grid step would take from there is bounded by tol²:
+    /// e_κ ≤ e_out = 6κ tol²/h² + tol²(1 + tol)²/κ per cell (its neighbours are off C too, at the
+    /// same bulk value for a layer the grid resolves: face differences ≤ 2 tol), which enters
+    /// A_m (a relative ≤ N e_out h³/A_κ, 4·10⁻⁹ at Fig 7.3) and is below the density band's cut
+    /// (checked each step; else e_m is taken from the whole grid); the residual is exact (the area
+    /// terms cancel, and the volume Σφ_m is the whole-grid sum when M_V ≠ 0); the stopping
+    /// criterion's ‖rhs‖ takes ⟨w_m, φ_m⟩ over C ∪ G. Falls back to [`Morph::phi_step_full`]
+    /// when the band solve fails.
+    fn phi_step_band(
+        &self,
+        phi_m: &[f64],
+        phi: &mut [f64],
+        margin_out: &mut f64,
+    ) -> Result<BandStep, MorphError> {
+        let grid = &self.grid;
+        let n = grid.len();
+        let p = &self.p;
+        let (k, tau) = (p.kappa, p.tau);
+        let kn = &self.kappa_n;
+        let h3 = grid.cell_volume();
+        let mut band = PhiBand::new(grid, phi_m, p.phi_band_tol, PHI_BAND_PAD);
+        let (nc, ne) = (band.n_core, band.len());
+        let cells = &band.cells;
+        let f_e = band.gather(phi_m);
+        let e_e: Vec<f64> = cells
+            .par_iter()
+            .zip(&f_e)
+            .map(|(&c, &f)| 0.5 * k * grid.grad_norm_sq_at(phi_m, c) + g_dw(f) / k)
+            .collect();
+        let w_e: Vec<f64> = cells
+            .par_iter()
+            .zip(&f_e)
+            .map(|(&c, &f)| k * grid.laplacian_at(phi_m, c) - dg_dw(f) / k)
+            .collect();
+        let ddg_e: Vec<f64> = f_e.iter().map(|&f| ddg_dw(f)).collect();
+        let kn_e = band.gather(kn);
+        let r2_e: Vec<f64> = f_e
+            .iter()
+            .zip(&ddg_e)
+            .map(|(f, d)| -(dg_dw(*f) - d * f) / k)
+            .collect();
+        let a_m = h3 * e_e.iter().sum::<f64>();
+        let sg = if p.printed_signs { -1.0 } else { 1.0 };
+        let (mut b_e, mut sigma_exp_e, mut sigma_all_e) =
+            (vec![0.0; ne], vec![0.0; ne], vec![0.0; ne]);
+        for l in 0..ne {
+            let c = cells[l];
+            let coupling = if p.couple_density {
+                self.state.rho[c] * self.state.mu[c]
+            } else {
+                0.0
+            };
+            let mut sigma = p.m_a * (a_m - self.a0) - coupling;
+            sigma_all_e[l] = sigma;
+            if p.tension == TensionScheme::Split && sigma < 0.0 {
+                sigma_exp_e[l] = sigma;
+                sigma = 0.0;
             }
-            PhiSolver::Band => {
-                let band = PhiBand::new(grid, &phi_m, p.phi_band_tol, PHI_BAND_PAD);
-                let (nc, ne) = (band.n_core, band.len());
-                // The correction δ = φ − φ_m on the core solves A_C δ = (rhs − Aφ_m)|_C.
-                let mut a_phi = vec![0.0; n];
-                op.apply(&phi_m, &mut a_phi);
-                let res: Vec<f64> = band.cells[..nc]
-                    .iter()
-                    .map(|&c| rhs[c] - a_phi[c])
-                    .collect();
-                // The whole-grid criterion ‖rhs − Aφ‖ ≤ tol‖rhs‖, with both norms over the core.
-                let rhs_core = band.cells[..nc]
-                    .iter()
-                    .map(|&c| rhs[c] * rhs[c])
-                    .sum::<f64>()
-                    .sqrt();
-                let (ddg_e, kn_e, b_e) = (band.gather(&ddg), band.gather(kn), band.gather(&b));
-                let wm_c = band.gather_core(&w_m);
-                let h3 = grid.cell_volume();
-                // w = κΔx − κ⁻¹G''x on core ∪ ghost of the zero-extended x.
-                let w_ext = |xe: &[f64]| -> Vec<f64> {
-                    let mut lx = vec![0.0; ne];
-                    band.laplacian(xe, &mut lx);
-                    (0..ne).map(|l| k * lx[l] - ddg_e[l] * xe[l] / k).collect()
-                };
-                let op_band = FnOperator::new(nc, |x: &[f64], y: &mut [f64]| {
-                    let mut xe = Vec::new();
-                    band.extend_core(x, &mut xe);
-                    let w = w_ext(&xe);
-                    let mut knw: Vec<f64> = (0..ne).map(|l| kn_e[l] * w[l]).collect();
-                    knw.push(0.0);
-                    band.laplacian(&knw, y);
-                    let vol = vol_sign * p.m_v * h3 * x.iter().sum::<f64>();
-                    let area = area_rank_one * wm_c.iter().zip(x).map(|(a, b)| a * b).sum::<f64>();
+            b_e[l] = sg * ddg_e[l] * kn_e[l] / (k * k) + sigma;
+        }
+        let emax = e_e.iter().cloned().fold(0.0, f64::max);
+        let cut = p.band_cut * emax;
+        let tol = p.phi_band_tol;
+        let e_out = 6.0 * k * tol * tol / (grid.h * grid.h) + (tol * (1.0 + tol)).powi(2) / k;
+        // The density band {e > cut} inside C ∪ G: e_m off C ∪ G is then 0 to the density step.
+        let e_m = if !p.couple_density {
+            Vec::new()
+        } else if e_out < cut {
+            let mut e = vec![0.0; n];
+            for (&c, &v) in cells.iter().zip(&e_e) {
+                e[c] = v;
+            }
+            e
+        } else {
+            self.e_kappa(phi_m)?
+        };
+        let margin = profile_margin(k, &kn_e, &sigma_all_e, &e_e, cut);
+        *margin_out = margin;
+        let c0 = p.gamma * k / tau;
+        let vol_sign = if p.printed_signs { -1.0 } else { 1.0 };
+        let area_rank_one = p.m_a * h3;
+        let laplacian_core = |v: Vec<f64>| {
+            let mut ext = v;
+            ext.push(0.0);
+            let mut out = vec![0.0; nc];
+            band.laplacian(&ext, &mut out);
+            out
+        };
+        // The correction δ = φ − φ_m on the core solves A_C δ = (rhs − Aφ_m)|_C, and
+        // rhs − Aφ_m = −Δ(κ_N w_m) + (b + σ_exp) w_m + M_V(V₀ − V_m) (w(φ_m) + r2 = w_m).
+        let lap_knw = laplacian_core((0..ne).map(|l| w_e[l] * kn_e[l]).collect());
+        let v_m = if p.m_v != 0.0 {
+            grid.integrate(phi_m)?
+        } else {
+            self.v0
+        };
+        let vol_res = vol_sign * p.m_v * (self.v0 - v_m);
+        let res: Vec<f64> = (0..nc)
+            .map(|l| -lap_knw[l] + (b_e[l] + sigma_exp_e[l]) * w_e[l] + vol_res)
+            .collect();
+        // The whole-grid criterion ‖rhs − Aφ‖ ≤ tol‖rhs‖, with both norms over the core.
+        let lap_knr2 = laplacian_core((0..ne).map(|l| r2_e[l] * kn_e[l]).collect());
+        let wm_phim: f64 = w_e.iter().zip(&f_e).map(|(a, b)| a * b).sum();
+        let rhs_core = (0..nc)
+            .map(|l| {
+                let r = c0 * f_e[l] + vol_sign * p.m_v * self.v0 - lap_knr2[l]
+                    + b_e[l] * r2_e[l]
+                    + sigma_exp_e[l] * w_e[l]
+                    + area_rank_one * wm_phim * w_e[l];
+                r * r
+            })
+            .sum::<f64>()
+            .sqrt();
+        let wm_c = &w_e[..nc];
+        // w = κΔx − κ⁻¹G''x on core ∪ ghost of the zero-extended x.
+        let w_ext = |xe: &[f64]| -> Vec<f64> {
+            let mut lx = vec![0.0; ne];
+            band.laplacian(xe, &mut lx);
+            (0..ne).map(|l| k * lx[l] - ddg_e[l] * xe[l] / k).collect()
+        };
+        let op_band = FnOperator::new(nc, |x: &[f64], y: &mut [f64]| {
+            let mut xe = Vec::new();
+            band.extend_core(x, &mut xe);
+            let w = w_ext(&xe);
+            let mut knw: Vec<f64> = (0..ne).map(|l| kn_e[l] * w[l]).collect();
+            knw.push(0.0);
+            band.laplacian(&knw, y);
+            let vol = vol_sign * p.m_v * h3 * x.iter().sum::<f64>();
+            let area = area_rank_one * wm_c.iter().zip(x).map(|(a, b)| a * b).sum::<f64>();
+            for l in 0..nc {
+                y[l] += c0 * x[l] - b_e[l] * w[l] + vol + area * wm_c[l];
+            }
+        });
+        // Two levels for A: the shape modes exactly in the coarse space (PᵀAP factorised),
+        // then QKQ on the remaining residual.
+        let near_null: Vec<f64> = f_e[..nc].iter().map(|f| f * (1.0 - f)).collect();
+        let coarse_a = PhiCoarse::fourth_order(
+            &band,
+            grid,
+            PHI_COARSE_BLOCK,
+            &near_null,
+            FourthOrder {
+                c0,
+                kappa: k,
+                ddg: &ddg_e,
+                kn: &kn_e,
+            },
+        );
+        let band_params = KrylovParams {
+            rel_tol: 0.0,
+            abs_tol: p.solver_tol * rhs_core,
+            max_iters: p.max_iters.min(PHI_BAND_MAX_ITERS),
+            restart: p.restart,
+        };
+        let (sk, sc0) = (k.sqrt(), c0.sqrt());
+        let inv_h2 = 1.0 / (grid.h * grid.h);
+        let inner = Cell::new(0usize);
+        let mut outer = 0usize;
+        let mut floor = PHI_Q_FLOOR / (k * sk);
+        let mut solved = false;
+        for _ in 0..PHI_Q_FLOOR_TRIES {
+            // Q = κ^{-½}(−κΔ + κ⁻¹G'') + max(√c₀ K^{-½}, μ) on the core (zero outside).
+            let q_mass: Vec<f64> = (0..nc)
+                .map(|l| ddg_e[l] / (k * sk) + (sc0 / kn_e[l].sqrt()).max(floor))
+                .collect();
+            let q_inv_diag: Vec<f64> = (0..nc)
+                .map(|l| 1.0 / (sk * band.faces(l) * inv_h2 + q_mass[l]))
+                .collect();
+            let q_apply = |x: &[f64], y: &mut [f64]| band.second_order(-sk, &q_mass, x, y);
+            let coarse = PhiCoarse::new(
+                &band,
+                grid,
+                PHI_COARSE_BLOCK,
+                &near_null,
+                &q_mass,
+                sk * inv_h2,
+            );
+            // CG preconditioner for Q: the two-level cycle, Jacobi without a coarse space.
+            let q_precond = |r: &[f64], z: &mut [f64]| match &coarse {
+                Some(cs) => cs.cycle(&q_apply, &q_inv_diag, PHI_SMOOTHER_WEIGHT, r, z),
+                None => {
                     for l in 0..nc {
-                        y[l] += c0 * x[l] - b_e[l] * w[l] + vol + area * wm_c[l];
+                        z[l] = r[l] * q_inv_diag[l];
                     }
-                });
-                // Two levels for A: the shape modes exactly in the coarse space (PᵀAP factorised),
-                // then QKQ on the remaining residual.
-                let near_null: Vec<f64> = band
-                    .gather_core(&phi_m)
-                    .iter()
-                    .map(|f| f * (1.0 - f))
-                    .collect();
-                let coarse_a = PhiCoarse::fourth_order(
-                    &band,
-                    grid,
-                    PHI_COARSE_BLOCK,
-                    &near_null,
-                    FourthOrder {
-                        c0,
-                        kappa: k,
-                        ddg: &ddg_e,
-                        kn: &kn_e,
-                    },
-                );
-                let band_params = KrylovParams {
-                    rel_tol: 0.0,
-                    abs_tol: p.solver_tol * rhs_core,
-                    max_iters: params.max_iters.min(PHI_BAND_MAX_ITERS),
-                    ..params
-                };
-                let (sk, sc0) = (k.sqrt(), c0.sqrt());
-                let inv_h2 = 1.0 / (grid.h * grid.h);
-                let inner = Cell::new(0usize);
-                let mut outer = 0usize;
-                let mut floor = PHI_Q_FLOOR / (k * sk);
-                let mut solved = false;
-                for _ in 0..PHI_Q_FLOOR_TRIES {
-                    // Q = κ^{-½}(−κΔ + κ⁻¹G'') + max(√c₀ K^{-½}, μ) on the core (zero outside).
-                    let q_mass: Vec<f64> = (0..nc)
-                        .map(|l| ddg_e[l] / (k * sk) + (sc0 / kn_e[l].sqrt()).max(floor))
-                        .collect();
-                    let q_inv_diag: Vec<f64> = (0..nc)
-                        .map(|l| 1.0 / (sk * band.faces(l) * inv_h2 + q_mass[l]))
-                        .collect();
-                    let q_apply = |x: &[f64], y: &mut [f64]| band.second_order(-sk, &q_mass, x, y);
-                    let coarse = PhiCoarse::new(
-                        &band,
-                        grid,
-                        PHI_COARSE_BLOCK,
-                        &near_null,
-                        &q_mass,
-                        sk * inv_h2,
-                    );
-                    // CG preconditioner for Q: the two-level cycle, Jacobi without a coarse space.
-                    let q_precond = |r: &[f64], z: &mut [f64]| match &coarse {
-                        Some(cs) => cs.cycle(&q_apply, &q_inv_diag, PHI_SMOOTHER_WEIGHT, r, z),
-                        None => {
-                            for l in 0..nc {
-                                z[l] = r[l] * q_inv_diag[l];
-                            }
-                        }
-                    };
-                    // A direction with pᵀQp ≤ 0 proves Q indefinite.
-                    let indefinite = Cell::new(false);
-                    // Q⁻¹r by CG from 0, stopped at PHI_INNER_TOL; its last iterate on a stall or
-                    // a breakdown (FGMRES takes any preconditioner; only the true residual decides).
-                    let q_solve = |r: &[f64], z: &mut [f64]| {
-                        z.iter_mut().for_each(|v| *v = 0.0);
-                        let its = conjugate_gradient(
-                            &q_apply,
-                            &q_precond,
-                            r,
-                            z,
-                            PHI_INNER_TOL,
-                            PHI_INNER_MAX,
-                        )
+                }
+            };
+            // A direction with pᵀQp ≤ 0 proves Q indefinite.
+            let indefinite = Cell::new(false);
+            // Q⁻¹r by CG from 0, stopped at PHI_INNER_TOL; its last iterate on a stall or a
+            // breakdown (FGMRES takes any preconditioner; only the true residual decides).
+            let q_solve = |r: &[f64], z: &mut [f64]| {
+                z.iter_mut().for_each(|v| *v = 0.0);
+                let its =
+                    conjugate_gradient(&q_apply, &q_precond, r, z, PHI_INNER_TOL, PHI_INNER_MAX)
                         .unwrap_or_else(|e| {
                             if matches!(e, KrylovError::Breakdown { .. }) {
                                 indefinite.set(true);
                             }
                             e.iterations()
                         });
-                        inner.set(inner.get() + its);
-                    };
-                    let pre_band = FnPrecond(|r: &[f64], z: &mut [f64]| {
-                        z.iter_mut().for_each(|v| *v = 0.0);
-                        let mut r1 = r.to_vec();
-                        if let Some(ca) = &coarse_a {
-                            ca.correct(r, z);
-                            let mut az = vec![0.0; nc];
-                            op_band.apply(z, &mut az);
-                            r1.iter_mut().zip(&az).for_each(|(a, b)| *a -= b);
-                        }
-                        let mut t = vec![0.0; nc];
-                        q_solve(&r1, &mut t);
-                        for l in 0..nc {
-                            t[l] /= kn_e[l];
-                        }
-                        let mut z2 = vec![0.0; nc];
-                        q_solve(&t, &mut z2);
-                        z.iter_mut().zip(&z2).for_each(|(a, b)| *a += b);
-                    });
-                    let mut delta = vec![0.0; nc];
-                    match fgmres(&op_band, &pre_band, &res, &mut delta, &band_params) {
-                        Ok(info) => {
-                            band.add_core(&delta, &mut phi);
-                            outer += info.iterations;
-                            solved = true;
-                            break;
-                        }
-                        Err(e) => {
-                            outer += e.iterations();
-                            // Q proved indefinite: the floor was too low for this L, raise it.
-                            if !indefinite.get() {
-                                break;
-                            }
-                            floor *= 2.0;
-                        }
+                inner.set(inner.get() + its);
+            };
+            let pre_band = FnPrecond(|r: &[f64], z: &mut [f64]| {
+                z.iter_mut().for_each(|v| *v = 0.0);
+                let mut r1 = r.to_vec();
+                if let Some(ca) = &coarse_a {
+                    ca.correct(r, z);
+                    let mut az = vec![0.0; nc];
+                    op_band.apply(z, &mut az);
+                    r1.iter_mut().zip(&az).for_each(|(a, b)| *a -= b);
+                }
+                let mut t = vec![0.0; nc];
+                q_solve(&r1, &mut t);
+                for l in 0..nc {
+                    t[l] /= kn_e[l];
+                }
+                let mut z2 = vec![0.0; nc];
+                q_solve(&t, &mut z2);
+                z.iter_mut().zip(&z2).for_each(|(a, b)| *a += b);
+            });
+            let mut delta = vec![0.0; nc];
+            match fgmres(&op_band, &pre_band, &res, &mut delta, &band_params) {
+                Ok(info) => {
+                    band.add_core(&delta, phi);
+                    outer += info.iterations;
+                    solved = true;
+                    break;
+                }
+                Err(e) => {
+                    outer += e.iterations();
+                    // Q proved indefinite: the floor was too low for this L, raise it.
+                    if !indefinite.get() {
+                        break;
                     }
+                    floor *= 2.0;
                 }
-                if solved {
-                    stats.phi_iterations = outer;
-                    stats.phi_cells = nc;
-                } else {
-                    // The band preconditioner failed (FGMRES did not converge in
-                    // PHI_BAND_MAX_ITERS): this step is solved on the whole grid instead
-                    // (`phi_cells` = all cells says so).
-                    let info = solve_full(&mut phi).map_err(solver_err)?;
-                    stats.phi_iterations = outer + info.iterations;
-                    stats.phi_cells = n;
-                }
-                stats.phi_inner_iterations = inner.get();
             }
         }
-        if phi.iter().any(|v| !v.is_finite()) {
-            return Err(MorphError::BlowUp {
-                step: self.state.step + 1,
-                time: self.state.time + tau,
-                what: "non-finite phase field".into(),
+        let inner = inner.get();
+        if !solved {
+            // The band preconditioner failed (FGMRES did not converge in PHI_BAND_MAX_ITERS):
+            // this step is solved on the whole grid instead (`phi_cells` = all cells says so).
+            let (mut stats, e_m) = self.phi_step_full(phi_m, phi, margin_out)?;
+            stats.phi_iterations += outer;
+            stats.phi_inner_iterations = inner;
+            return Ok(BandStep {
+                stats,
+                e_m,
+                changed: None,
             });
         }
-        // The double well holds φ in [0, 1] up to small overshoots; far outside, the step has
-        // lost the profile (seen at M_N = 300, τ = 0.1: the energy grew 10³⁰× before any NaN).
-        let (lo, hi) = phi
-            .iter()
-            .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
-        if lo < PHI_BOUNDS.0 || hi > PHI_BOUNDS.1 {
-            return Err(MorphError::PhiBounds {
-                step: self.state.step + 1,
-                time: self.state.time + tau,
-                lo,
-                hi,
-                margin,
-            });
-        }
-        if p.couple_density {
-            let d = self.density_step(&phi_m, &phi, &e_m)?;
-            self.state.rho = d.rho;
-            self.state.mu = d.mu;
-            if d.used_spectral {
-                self.note_spectral_fallback();
-            }
-            stats.rho_iterations = d.iterations;
-            stats.band_cells = d.cells;
-        }
-        self.state.phi = phi;
-        self.state.time += tau;
-        self.state.step += 1;
-        Ok(stats)
+        band.cells.truncate(nc);
+        Ok(BandStep {
+            stats: StepStats {
+                phi_iterations: outer,
+                phi_inner_iterations: inner,
+                phi_cells: nc,
+                profile_margin: margin,
+                ..Default::default()
+            },
+            e_m,
+            changed: Some(band.cells),
+        })
     }
 
     fn note_spectral_fallback(&mut self) {

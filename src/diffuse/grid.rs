@@ -228,6 +228,30 @@ impl Grid {
         out
     }
 
+    /// `Δu` at cell `p` alone: bitwise the value of [`laplacian`](Self::laplacian) there
+    /// (same faces, same order). `u` must have the grid's length.
+    #[inline]
+    pub fn laplacian_at(&self, u: &[f64], p: usize) -> f64 {
+        let [i, j, k] = self.ijk(p);
+        let up = u[p];
+        let mut s = 0.0;
+        self.faces(p, i, j, k).each(|q| s += u[q] - up);
+        s * (1.0 / (self.h * self.h))
+    }
+
+    /// `|∇u|²` at cell `p` alone: bitwise the value of [`grad_norm_sq`](Self::grad_norm_sq) there.
+    #[inline]
+    pub fn grad_norm_sq_at(&self, u: &[f64], p: usize) -> f64 {
+        let [i, j, k] = self.ijk(p);
+        let up = u[p];
+        let mut s = 0.0;
+        self.faces(p, i, j, k).each(|q| {
+            let d = u[q] - up;
+            s += d * d;
+        });
+        s * (0.5 / (self.h * self.h))
+    }
+
     /// The faces of cell `p = (i, j, k)`.
     #[inline(always)]
     fn faces(&self, p: usize, i: usize, j: usize, k: usize) -> Faces {
@@ -669,6 +693,27 @@ mod tests {
                 assert!((vlu - ulv).abs() <= 1e-13 * scale, "{vlu} vs {ulv}");
                 assert!(dot(&u, &lu) < 0.0);
             }
+        }
+    }
+
+    #[test]
+    fn per_cell_operators_match_the_whole_grid_bitwise() {
+        let g = Grid::new([6, 5, 7], 0.3, [1.0, 0.0, -1.0]).unwrap();
+        let (_, u, _) = random_fields(&g, 17);
+        let mut lap = vec![0.0; g.len()];
+        g.laplacian(&u, &mut lap).unwrap();
+        let gn = g.grad_norm_sq(&u).unwrap();
+        for p in 0..g.len() {
+            assert_eq!(
+                g.laplacian_at(&u, p).to_bits(),
+                lap[p].to_bits(),
+                "cell {p}"
+            );
+            assert_eq!(
+                g.grad_norm_sq_at(&u, p).to_bits(),
+                gn[p].to_bits(),
+                "cell {p}"
+            );
         }
     }
 

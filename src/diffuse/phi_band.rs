@@ -2,8 +2,9 @@
 //!
 //! Away from the interface the tanh profile is 1 − φ ≈ e^{−√2 d/κ} inside and φ ≈ e^{−√2 d/κ}
 //! outside, d the distance to the layer. The φ step of [`super::evolution`] solves for the
-//! correction φ − φ_m on the **core** C = {tol < φ_m < 1 − tol}, dilated by `pad` face layers,
-//! and holds every other cell at its value: a cell outside C sits within `tol` of 0 or 1, and
+//! correction φ − φ_m on the **core** C = {min(|φ_m|, |1 − φ_m|) > tol} (off bulk by more than
+//! `tol`, overshoots below 0 or above 1 included; non-finite values too), dilated by `pad` face layers, and
+//! holds every other cell at its value: a cell outside C sits within `tol` of 0 or 1, and
 //! the linearised step changes such a cell by about its own distance from bulk, so holding it
 //! costs at most ≈ tol in φ there (tol = 10⁻⁶ at κ = 0.6: half-width d = κ ln(10⁶)/√2 ≈ 5.9).
 //! C is rebuilt from φ_m at every step, so it follows the interface; the values live in the
@@ -38,7 +39,8 @@ pub struct PhiBand {
 }
 
 impl PhiBand {
-    /// The band of `phi`: C = {tol < φ < 1 − tol} dilated by `pad` face layers, and its ghost ring.
+    /// The band of `phi`: C = {min(|φ|, |1 − φ|) > tol} dilated by `pad` face layers, and its
+    /// ghost ring.
     pub fn new(grid: &Grid, phi: &[f64], tol: f64, pad: usize) -> Self {
         assert_eq!(phi.len(), grid.len(), "phi band: φ has the grid's length");
         let n = grid.len();
@@ -46,7 +48,7 @@ impl PhiBand {
         // 0: outside, 1: core, 2: ghost.
         let mut mark: Vec<u8> = phi
             .par_iter()
-            .map(|&f| u8::from(f > tol && f < 1.0 - tol))
+            .map(|&f| u8::from(!f.is_finite() || f.abs().min((1.0 - f).abs()) > tol))
             .collect();
         for _ in 0..pad {
             let grown: Vec<u8> = (0..n)
@@ -527,6 +529,14 @@ mod tests {
         for (c, f) in phi.iter().enumerate() {
             assert_eq!(core0.contains(&c), *f > tol && *f < 1.0 - tol);
         }
+        // Overshoots past the bulk values by more than tol are in the core, within tol not.
+        let mut shot = phi.clone();
+        let (far, near) = (shot.len() - 1, 0);
+        shot[far] = 1.0 + 2.0 * tol;
+        shot[near] = -0.5 * tol;
+        let bs = PhiBand::new(&g, &shot, tol, 0);
+        assert!(bs.cells[..bs.n_core].contains(&far));
+        assert!(!bs.cells[..bs.n_core].contains(&near));
         assert!(b2.n_core > b0.n_core);
         // Every cell of the pad-0 core is in the pad-2 core.
         let core2: std::collections::HashSet<usize> =
