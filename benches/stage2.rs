@@ -8,7 +8,8 @@
 //! diffuse sphere at the Fig 7.1 radius scaled by 1, 2, 3 (φ step alone, band solve), whose cost
 //! should grow like R². Absolute times are noisy on shared machines; compare the rows of one run.
 //! `cargo bench --bench stage2 -- fig7_3 sphere` runs only the sections named (fig7_1, n93,
-//! fig7_4, fig7_3, sphere).
+//! fig7_4, fig7_3, sphere, margin); `margin` (Fig 7.1 and the 93-particle scene with the box
+//! margin doubled) runs only when named.
 
 use capsid::diffuse::evolution::{
     profile, DensityPreconditioner, Morph, MorphParams, PhiPreconditioner, PhiSolver,
@@ -49,6 +50,11 @@ fn prepare(stage1_scene: &str, dir: &Path, stage2_scene: &str, steps: usize) -> 
     sc
 }
 
+/// Whether `name` is on the command line.
+fn named(name: &str) -> bool {
+    std::env::args().skip(1).any(|a| a == name)
+}
+
 /// The sections named on the command line (all without names).
 fn wanted(name: &str) -> bool {
     let names: Vec<String> = std::env::args()
@@ -78,6 +84,9 @@ fn main() {
     }
     if wanted("sphere") {
         sphere_scaling();
+    }
+    if named("margin") {
+        margin(&tmp, &opts);
     }
     let _ = std::fs::remove_dir_all(tmp);
 }
@@ -157,8 +166,8 @@ fn fig7_3(tmp: &Path, opts: &Stage2Options) {
 /// solve, 3 steps each: the core grows like R², the grid like R³.
 fn sphere_scaling() {
     println!();
-    println!("| R | grid cells | φ core cells | s/step | s/step ÷ s/step(R = 11.5) | (R/11.5)² | GMRES it/step | inner CG it/step |");
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("| R | grid cells | φ core cells | s/step | s/step ÷ s/step(R = 11.5) | (R/11.5)² | µs per core cell | GMRES it/step | inner CG it/step |");
+    println!("|---|---|---|---|---|---|---|---|---|");
     let (h, kappa): (f64, f64) = (0.6, 0.6);
     let mut base = None;
     for scale in [1.0, 2.0, 3.0] {
@@ -202,9 +211,10 @@ fn sphere_scaling() {
         let sps = t0.elapsed().as_secs_f64() / steps as f64;
         let b = *base.get_or_insert(sps);
         println!(
-            "| {r:.1} | {n} | {core} | {sps:.3} | {:.2} | {:.0} | {:.1} | {:.1} |",
+            "| {r:.1} | {n} | {core} | {sps:.3} | {:.2} | {:.0} | {:.2} | {:.1} | {:.1} |",
             sps / b,
             scale * scale,
+            sps * 1e6 / core as f64,
             its as f64 / steps as f64,
             inner as f64 / steps as f64
         );
@@ -274,6 +284,77 @@ fn n93(tmp: &Path, opts: &Stage2Options) {
                 run_columns(&s),
                 s.peak_memory_mb
             );
+        }
+    }
+}
+
+/// The box margin L − R at the scene's value and doubled (L' = 2L − R, `box_half_width`), one
+/// after the other in this process: s/step, iterations, peak memory (VmHWM, so the doubled
+/// margin's row is the peak of both runs), final asphericity, the symmetric Hausdorff distance
+/// between the final isosurfaces and the relative change of the final energies. Fig 7.1 for
+/// 100 steps, the 93-particle scene for 5.
+fn margin(tmp: &Path, opts: &Stage2Options) {
+    println!();
+    println!("| scene | margin L − R | cells | steps | s/step | GMRES it/step | CG it/step | peak memory [MiB] | asphericity | Hausdorff to normal | max rel. Δ energies |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    for (s1, s2, dir, steps) in [
+        ("stages/fig7_s1_n32.json", "stages/fig7_1.json", "s1", 100),
+        (
+            "stages/fig7_s1_n93.json",
+            "stages/fig7_6_n93.json",
+            "s1_n93",
+            5,
+        ),
+    ] {
+        let mut sc = prepare(s1, &tmp.join(dir), s2, steps);
+        let from = tmp.join(dir).join("defects.json");
+        let mut normal: Option<(capsid::io::TriMeshData, MorphSummary)> = None;
+        for doubled in [false, true] {
+            if let Some((_, s0)) = &normal {
+                // L' − R ≥ 2(L − R), L the rounded half-width of the normal run, with a cell
+                // count of the same parity (cell centres at the same points).
+                let n0 = s0.grid_cells[0];
+                let mut n1 = (2.0 * (2.0 * s0.box_half_width - s0.radius) / sc.h).ceil() as usize;
+                n1 += (n1 - n0) % 2;
+                sc.box_half_width = Some(0.5 * (n1 as f64 - 1e-6) * sc.h);
+            }
+            let out_dir = tmp.join(format!("{dir}_margin"));
+            let out = stage2::run(&sc, &from, &out_dir, opts).expect("stage two");
+            let Outcome::Finished(s) = out else { continue };
+            let last = s.surfaces.last().expect("final surface");
+            let mesh = capsid::io::read_vtu(&out_dir.join(&last.file)).expect("surface");
+            let (hd, de) = match &normal {
+                None => (0.0, 0.0),
+                Some((m0, s0)) => {
+                    let (a, b) = (&s0.final_energies, &s.final_energies);
+                    let rel = |x: f64, y: f64| (x - y).abs() / x.abs().max(1e-300);
+                    let de = [
+                        rel(a.a_kappa, b.a_kappa),
+                        rel(a.v_kappa, b.v_kappa),
+                        rel(a.helfrich, b.helfrich),
+                        rel(a.pfc, b.pfc),
+                        rel(a.rho_mass, b.rho_mass),
+                    ]
+                    .into_iter()
+                    .fold(0.0, f64::max);
+                    (
+                        capsid::chart::stage2::hausdorff(m0, &mesh).expect("hausdorff"),
+                        de,
+                    )
+                }
+            };
+            println!(
+                "| {} (first {steps} steps) | {:.2} | {} | {:.0} | {:.6e} | {hd:.2e} | {de:.1e} |",
+                sc.name,
+                s.box_half_width - s.radius,
+                run_columns(&s),
+                s.peak_memory_mb,
+                s.asphericity
+            );
+            let _ = std::fs::remove_dir_all(&out_dir);
+            if !doubled {
+                normal = Some((mesh, *s));
+            }
         }
     }
 }

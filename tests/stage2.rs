@@ -1300,6 +1300,70 @@ fn band_phi_solver_matches_the_full_grid() {
     }
 }
 
+/// The box changes nothing once the band is off its walls: the artifact's scene (R = 6.3, DDL,
+/// ρ coupled, 4 steps, solved to 1e-11 as in `band_phi_solver_matches_the_full_grid`) with the
+/// margin L − R = 8.4 (the band reaches 7.7 from the interface at the defaults: core 5.9, pad and
+/// ghost 1.8) and with it doubled (cell counts of the same parity, so the cell centres are the
+/// same points) ends in the same shape, Hausdorff distance ≤ 0.01 h, and A_κ, V_κ, F_Helfrich
+/// agree to 1e-6 relative, the bound of that test (measured 7e-8). At the scene's own margin 3.0
+/// the band and the profile's tail reach the walls (φ ≈ 10⁻³ there) and doubling it changed
+/// F_Helfrich by 2e-5, so this fails. Not asserted, open: F_PFC differs by 1.4e-4, the
+/// asphericity by 9e-6 and the Hausdorff distance is 2e-4 (the density side, not the φ step).
+#[test]
+fn doubling_the_box_margin_changes_neither_shape_nor_energies() {
+    let run = |extra: serde_json::Value, name: &str| {
+        let out = tmpdir(name);
+        let s = finished(stage2::run(&morph_scene(extra), stage_one(), &out, &quiet()).unwrap());
+        let last = s.surfaces.last().unwrap();
+        let mesh = capsid::io::read_vtu(&out.join(&last.file)).unwrap();
+        (s, mesh)
+    };
+    let h = 0.6;
+    // 49 cells: L = 14.7.
+    let half0 = 0.5 * (49.0 - 1e-6) * h;
+    let (s0, m0) = run(
+        serde_json::json!({ "solver_tol": 1e-11, "box_half_width": half0 }),
+        "margin1",
+    );
+    let n0 = s0.grid_cells[0];
+    let mut n1 = (2.0 * (2.0 * s0.box_half_width - s0.radius) / h).ceil() as usize;
+    n1 += (n1 - n0) % 2;
+    let half = 0.5 * (n1 as f64 - 1e-6) * h;
+    let (s1, m1) = run(
+        serde_json::json!({ "solver_tol": 1e-11, "box_half_width": half }),
+        "margin2",
+    );
+    let margin = |s: &MorphSummary| s.box_half_width - s.radius;
+    assert_eq!(s1.grid_cells[0], n1);
+    assert!(margin(&s0) > 8.0, "{}", margin(&s0));
+    assert!(margin(&s1) >= 2.0 * margin(&s0) - 1e-9);
+    let hd = capsid::chart::stage2::hausdorff(&m0, &m1).unwrap();
+    let rel = |a: f64, b: f64| (a - b).abs() / a.abs().max(1e-300);
+    let (e0, e1) = (&s0.final_energies, &s1.final_energies);
+    println!(
+        "margin {:.2} ({n0}³) -> {:.2} ({n1}³): Hausdorff {hd:.3e}, asphericity {:.6e} vs {:.6e}, \
+         A_κ rel {:.2e}, F_H rel {:.2e}, F_PFC rel {:.2e}, ρ mass rel {:.2e}",
+        margin(&s0),
+        margin(&s1),
+        s0.asphericity,
+        s1.asphericity,
+        rel(e0.a_kappa, e1.a_kappa),
+        rel(e0.helfrich, e1.helfrich),
+        rel(e0.pfc, e1.pfc),
+        rel(e0.rho_mass, e1.rho_mass)
+    );
+    assert_eq!(s0.steps, s1.steps);
+    assert!(hd <= 0.01 * h, "{hd}");
+    // The φ side: A_κ, V_κ and F_Helfrich.
+    for (a, b) in [
+        (e0.a_kappa, e1.a_kappa),
+        (e0.v_kappa, e1.v_kappa),
+        (e0.helfrich, e1.helfrich),
+    ] {
+        assert!(rel(a, b) < 1e-6, "{a} vs {b}");
+    }
+}
+
 /// The band preconditioner's iteration count does not grow with 1/h, τ or M_N: from the base
 /// case (h = 0.6, τ = 0.01, M_N = 120, ρ frozen) halving h, τ × 10 and M_N × 10 each keep the
 /// mean FGMRES count of 3 steps within 2× the base (the whole-grid DCT-preconditioned GMRES is
