@@ -1308,7 +1308,8 @@ fn band_phi_solver_matches_the_full_grid() {
 /// agree to 1e-6 relative, the bound of that test (measured 7e-8). At the scene's own margin 3.0
 /// the band and the profile's tail reach the walls (φ ≈ 10⁻³ there) and doubling it changed
 /// F_Helfrich by 2e-5, so this fails. Not asserted, open: F_PFC differs by 1.4e-4, the
-/// asphericity by 9e-6 and the Hausdorff distance is 2e-4 (the density side, not the φ step).
+/// asphericity by 9e-6 and the Hausdorff distance is 2e-4; F_PFC and the ρ mass differ at t = 0
+/// already, before any step (the set-up of ρ, not the φ step).
 #[test]
 fn doubling_the_box_margin_changes_neither_shape_nor_energies() {
     let run = |extra: serde_json::Value, name: &str| {
