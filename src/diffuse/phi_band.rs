@@ -45,30 +45,46 @@ impl PhiBand {
         assert_eq!(phi.len(), grid.len(), "phi band: φ has the grid's length");
         let n = grid.len();
         let neighbours = |p: usize| grid.face_neighbours(p);
-        // 0: outside, 1: core, 2: ghost.
-        let mut mark: Vec<u8> = phi
+        // One pass over φ for the cells off bulk; the dilation, the ghost ring and the local
+        // indices touch only the band and its neighbours (zeroed maps are allocated lazily).
+        let seeds: Vec<usize> = phi
             .par_iter()
-            .map(|&f| u8::from(!f.is_finite() || f.abs().min((1.0 - f).abs()) > tol))
+            .enumerate()
+            .filter(|(_, &f)| !f.is_finite() || f.abs().min((1.0 - f).abs()) > tol)
+            .map(|(p, _)| p)
             .collect();
-        for _ in 0..pad {
-            let grown: Vec<u8> = (0..n)
-                .into_par_iter()
-                .map(|p| {
-                    let hit = mark[p] == 1 || neighbours(p).iter().flatten().any(|&q| mark[q] == 1);
-                    u8::from(hit)
-                })
-                .collect();
-            mark = grown;
+        // 0: outside, 1: core, 2: ghost.
+        let mut mark = vec![0u8; n];
+        for &p in &seeds {
+            mark[p] = 1;
         }
-        let core: Vec<usize> = (0..n).filter(|&p| mark[p] == 1).collect();
+        // Breadth-first by face layers: the cells within `pad` faces of a seed.
+        let mut core = seeds.clone();
+        let mut front = seeds;
+        for _ in 0..pad {
+            let mut next = Vec::new();
+            for &p in &front {
+                for q in neighbours(p).into_iter().flatten() {
+                    if mark[q] == 0 {
+                        mark[q] = 1;
+                        next.push(q);
+                    }
+                }
+            }
+            core.extend_from_slice(&next);
+            front = next;
+        }
+        core.sort_unstable();
+        let mut ghost = Vec::new();
         for &p in &core {
             for q in neighbours(p).into_iter().flatten() {
                 if mark[q] == 0 {
                     mark[q] = 2;
+                    ghost.push(q);
                 }
             }
         }
-        let ghost: Vec<usize> = (0..n).filter(|&p| mark[p] == 2).collect();
+        ghost.sort_unstable();
         let n_core = core.len();
         let mut cells = core;
         cells.extend(ghost);
@@ -77,9 +93,10 @@ impl PhiBand {
             "phi band: too many cells for u32 indices"
         );
         let zero = cells.len() as u32;
-        let mut local = vec![u32::MAX; n];
+        // Local index + 1, 0 off the band.
+        let mut local = vec![0u32; n];
         for (l, &c) in cells.iter().enumerate() {
-            local[c] = l as u32;
+            local[c] = l as u32 + 1;
         }
         let nbr: Vec<[u32; 6]> = cells
             .par_iter()
@@ -88,7 +105,7 @@ impl PhiBand {
                 let mut nb = [l as u32; 6];
                 for (f, q) in neighbours(p).iter().enumerate() {
                     if let Some(q) = *q {
-                        nb[f] = if local[q] == u32::MAX { zero } else { local[q] };
+                        nb[f] = if local[q] == 0 { zero } else { local[q] - 1 };
                     }
                 }
                 nb
@@ -545,5 +562,20 @@ mod tests {
         // Cells are sorted within core and within ghost ring.
         assert!(b2.cells[..b2.n_core].windows(2).all(|w| w[0] < w[1]));
         assert!(b2.cells[b2.n_core..].windows(2).all(|w| w[0] < w[1]));
+        // The core is the cells within 2 faces of an off-bulk cell and the ghost ring those at
+        // 3: the face distance in a box is the Manhattan distance of the indices.
+        let seeds: Vec<[usize; 3]> = core0.iter().map(|&c| g.ijk(c)).collect();
+        let ghost2: std::collections::HashSet<usize> =
+            b2.cells[b2.n_core..].iter().copied().collect();
+        for c in 0..g.len() {
+            let [i, j, k] = g.ijk(c);
+            let d = seeds
+                .iter()
+                .map(|s| s[0].abs_diff(i) + s[1].abs_diff(j) + s[2].abs_diff(k))
+                .min()
+                .unwrap();
+            assert_eq!(core2.contains(&c), d <= 2, "cell {c}");
+            assert_eq!(ghost2.contains(&c), d == 3, "cell {c}");
+        }
     }
 }
