@@ -1580,3 +1580,76 @@ fn band_phi_solve_stays_on_the_band_where_kappa_n_is_large() {
         );
     }
 }
+
+/// Where κ_N is large φ overshoots past bulk within a step or two; the band core
+/// {min(|φ|, |1 − φ|) > tol} solves those cells (the old core {tol < φ < 1 − tol} held them at
+/// their overshoot). The artifact's scene at Fig 7.3's parameters (DDL M_N = 1200, M_A = 3,
+/// τ = 0.01, ρ coupled), 3 steps with both solvers to 1e-11: overshoots beyond tol exist, and
+/// A_κ, F_Helfrich and the asphericity agree to 1e-6 relative.
+#[test]
+fn band_phi_solver_matches_the_full_grid_where_phi_overshoots() {
+    use capsid::diffuse::evolution::PhiSolver;
+    let tol = capsid::diffuse::evolution::DEFAULT_PHI_BAND_TOL;
+    let run = |solver: PhiSolver| {
+        let mut p = params(3.0, 0.0, 0.01, true);
+        p.phi_solver = solver;
+        p.solver_tol = 1e-11;
+        let (mut m, art) = morph_from_artifact(p, 0.6);
+        m.kappa_n = ico_ddl(art.resolved.radius, 1200.0).kappa_many(&cell_centres(&m.grid));
+        let mut over = Vec::new();
+        for _ in 0..3 {
+            m.step().unwrap();
+            let n = m.state.phi.iter().filter(|&&f| f < -tol || f > 1.0 + tol);
+            over.push(n.count());
+        }
+        (m, over)
+    };
+    let (full, over_full) = run(PhiSolver::Full);
+    let (band, over_band) = run(PhiSolver::Band);
+    let (ef, eb) = (full.energies().unwrap(), band.energies().unwrap());
+    let rel = |a: f64, b: f64| (a - b).abs() / a.abs().max(1e-300);
+    let (af, ab) = (iso_radius(&full).1, iso_radius(&band).1);
+    println!(
+        "cells past bulk by > tol: full {over_full:?}, band {over_band:?}; asphericity \
+         {af:.6e} vs {ab:.6e}; A_κ rel {:.2e}, F_H rel {:.2e}",
+        rel(ef.a_kappa, eb.a_kappa),
+        rel(ef.helfrich, eb.helfrich)
+    );
+    assert!(over_full[..2].iter().any(|&c| c > 0), "{over_full:?}");
+    assert!(rel(ef.a_kappa, eb.a_kappa) < 1e-6);
+    assert!(rel(ef.helfrich, eb.helfrich) < 1e-6);
+    assert!(rel(af, ab) < 1e-6, "{af} {ab}");
+}
+
+/// A checkpoint of version 3 (before the κ_N neighbour-ratio floor and the band core change),
+/// checksum intact, is refused on resume, naming the version.
+#[test]
+fn version_3_checkpoint_is_refused() {
+    let sc = morph_scene(serde_json::json!({}));
+    let out = tmpdir("ckpt-v3");
+    let stop = Stage2Options {
+        stop_after: Some(1),
+        ..quiet()
+    };
+    stage2::run(&sc, stage_one(), &out, &stop).unwrap();
+    let ck = out.join(stage2::CHECKPOINT_FILE);
+    let (meta, arrays) = read_ckpt(&out);
+    let named: Vec<(&str, &[f64])> = arrays
+        .iter()
+        .map(|(n, a)| (n.as_str(), a.as_slice()))
+        .collect();
+    assert_eq!(stage2::CHECKPOINT_VERSION, 4);
+    capsid::io::write_checked_binary(&ck, stage2::CHECKPOINT_SCHEMA, 3, &meta, &named).unwrap();
+    let resume = Stage2Options {
+        resume: true,
+        ..quiet()
+    };
+    let msg = stage2::run(&sc, stage_one(), &out, &resume)
+        .err()
+        .expect("must fail")
+        .to_string();
+    println!("{msg}");
+    assert!(msg.contains("schema_version") && msg.contains('3'), "{msg}");
+    assert!(!out.join("summary.json").exists());
+    std::fs::remove_dir_all(out).unwrap();
+}

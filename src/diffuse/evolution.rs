@@ -86,7 +86,7 @@ pub struct MorphParams {
     pub tension: TensionScheme,
     /// Where the φ step solves: on the band of the interface (default) or on the whole grid.
     pub phi_solver: PhiSolver,
-    /// The φ band's core is {tol < φ_m < 1 − tol} (dilated by [`PHI_BAND_PAD`] cells).
+    /// The φ band's core is {min(|φ_m|, |1 − φ_m|) > tol} (dilated by [`PHI_BAND_PAD`] cells).
     pub phi_band_tol: f64,
     /// Preconditioner of the whole-grid φ solve (`phi_solver` = full).
     pub preconditioner: PhiPreconditioner,
@@ -117,7 +117,7 @@ pub enum TensionScheme {
     Split,
 }
 
-/// Face layers added around the φ band's core {tol < φ_m < 1 − tol}: the interface moves less
+/// Face layers added around the φ band's core {min(|φ_m|, |1 − φ_m|) > tol}: the interface moves less
 /// than a cell per step in every scene, and the pad keeps the cells it reaches inside the core.
 pub const PHI_BAND_PAD: usize = 2;
 
@@ -764,9 +764,10 @@ impl Morph {
     /// e_κ ≤ e_out = 6κ tol²/h² + tol²(1 + tol)²/κ per cell (its neighbours are off C too, at the
     /// same bulk value for a layer the grid resolves: face differences ≤ 2 tol), which enters
     /// A_m (a relative ≤ N e_out h³/A_κ, 4·10⁻⁹ at Fig 7.3) and is below the density band's cut
-    /// (checked each step; else e_m is taken from the whole grid); the residual is exact (the area
-    /// terms cancel, and the volume Σφ_m is the whole-grid sum when M_V ≠ 0); the stopping
-    /// criterion's ‖rhs‖ takes ⟨w_m, φ_m⟩ over C ∪ G. Falls back to [`Morph::phi_step_full`]
+    /// (checked each step; else e_m and the profile margin are taken from the whole grid); the
+    /// residual is exact up to that truncation of A_m (the area terms cancel, and the volume Σφ_m
+    /// is the whole-grid sum when M_V ≠ 0); the stopping norm ‖rhs‖ is approximate: over the core,
+    /// with ⟨w_m, φ_m⟩ over C ∪ G only. Falls back to [`Morph::phi_step_full`]
     /// when the band solve fails.
     fn phi_step_band(
         &self,
@@ -825,18 +826,28 @@ impl Morph {
         let tol = p.phi_band_tol;
         let e_out = 6.0 * k * tol * tol / (grid.h * grid.h) + (tol * (1.0 + tol)).powi(2) / k;
         // The density band {e > cut} inside C ∪ G: e_m off C ∪ G is then 0 to the density step.
-        let e_m = if !p.couple_density {
-            Vec::new()
+        let (e_m, margin) = if !p.couple_density {
+            (
+                Vec::new(),
+                profile_margin(k, &kn_e, &sigma_all_e, &e_e, cut),
+            )
         } else if e_out < cut {
             let mut e = vec![0.0; n];
             for (&c, &v) in cells.iter().zip(&e_e) {
                 e[c] = v;
             }
-            e
+            (e, profile_margin(k, &kn_e, &sigma_all_e, &e_e, cut))
         } else {
-            self.e_kappa(phi_m)?
+            // The density band may reach off C ∪ G: the margin over the whole grid too (σ with
+            // the band's A_m, as in the solve).
+            let e = self.e_kappa(phi_m)?;
+            let sigma: Vec<f64> = (0..n)
+                .map(|c| p.m_a * (a_m - self.a0) - self.state.rho[c] * self.state.mu[c])
+                .collect();
+            let cut = p.band_cut * e.iter().cloned().fold(0.0, f64::max);
+            let margin = profile_margin(k, kn, &sigma, &e, cut);
+            (e, margin)
         };
-        let margin = profile_margin(k, &kn_e, &sigma_all_e, &e_e, cut);
         *margin_out = margin;
         let c0 = p.gamma * k / tau;
         let vol_sign = if p.printed_signs { -1.0 } else { 1.0 };
@@ -860,7 +871,8 @@ impl Morph {
         let res: Vec<f64> = (0..nc)
             .map(|l| -lap_knw[l] + (b_e[l] + sigma_exp_e[l]) * w_e[l] + vol_res)
             .collect();
-        // The whole-grid criterion ‖rhs − Aφ‖ ≤ tol‖rhs‖, with both norms over the core.
+        // ‖rhs − Aφ‖ ≤ tol‖rhs‖ with both norms over the core and ⟨w_m, φ_m⟩ over C ∪ G: an
+        // approximation of the whole-grid criterion.
         let lap_knr2 = laplacian_core((0..ne).map(|l| r2_e[l] * kn_e[l]).collect());
         let wm_phim: f64 = w_e.iter().zip(&f_e).map(|(a, b)| a * b).sum();
         let rhs_core = (0..nc)

@@ -16,8 +16,9 @@ pub const CHECKPOINT_FILE: &str = "checkpoint.bin";
 pub const OLD_CHECKPOINT_FILE: &str = "checkpoint.json";
 /// Schema of the stage-two checkpoint.
 pub const CHECKPOINT_SCHEMA: &str = "capsid-morph-checkpoint";
-/// 3: the binary form (2 was checked JSON).
-pub const CHECKPOINT_VERSION: u32 = 3;
+/// 4: κ_N with the neighbour-ratio floor and the band core {min(|φ|, |1 − φ|) > tol}; 3 (the
+/// binary form before them) is refused, 2 was checked JSON.
+pub const CHECKPOINT_VERSION: u32 = 4;
 
 /// [`StepStats`] in a checkpoint (the profile margin is ∞ without negative tension, which JSON
 /// cannot hold: `None` there).
