@@ -120,14 +120,14 @@ pub struct MorphScene {
     /// whole grid, the reference).
     #[serde(default)]
     pub phi_solver: PhiSolver,
-    /// The band holds the cells with tol < φ < 1 − tol (plus a pad); the others are held.
+    /// The band core holds the cells with min(|φ|, |1 − φ|) > tol (plus a pad); the others are held.
     #[serde(default = "d_phi_band_tol")]
     pub phi_band_tol: f64,
     /// Preconditioner of the full-grid φ solve: "scaled" (default) or "mean".
     #[serde(default)]
     pub phi_preconditioner: PhiPreconditioner,
     /// Preconditioner of the density CG: "auto" (default: Jacobi, spectral if Jacobi stalls),
-    /// "jacobi" or "spectral".
+    /// "jacobi", "spectral" or "factored" (multigrid on the band).
     #[serde(default)]
     pub density_preconditioner: DensityPreconditioner,
     /// Diffuse PFC alone (φ fixed) for this long before the coupled run.
