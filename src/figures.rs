@@ -8,6 +8,7 @@ use crate::io::IoError;
 use crate::io::{write_atomic, TriMeshData};
 use crate::mesh::{dot, norm, normalize, sub};
 use crate::plot::*;
+use crate::stage2::SurfaceRef;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -32,6 +33,8 @@ pub enum FigureError {
     },
     #[error("rasterising {figure}: {msg}")]
     Raster { figure: String, msg: String },
+    #[error("{path}: the run recorded no surfaces")]
+    NoSurfaces { path: PathBuf },
 }
 
 type Result<T, E = FigureError> = std::result::Result<T, E>;
@@ -411,6 +414,20 @@ fn load_morph(dir: &Path) -> Result<MorphRun> {
         })?,
         dir: dir.to_path_buf(),
     })
+    .and_then(|r| {
+        ends(&r)?;
+        Ok(r)
+    })
+}
+
+/// The first and last surfaces of a run; a run without any is an error naming its summary.
+fn ends(r: &MorphRun) -> Result<(&SurfaceRef, &SurfaceRef)> {
+    let s = &r.summary.surfaces;
+    s.first()
+        .zip(s.last())
+        .ok_or_else(|| FigureError::NoSurfaces {
+            path: r.dir.join("summary.json"),
+        })
 }
 
 /// The scars of a stage-two run's final particles, read from its `summary.json`.
@@ -456,15 +473,20 @@ const DEFAULT_VIEW: [f64; 3] = [0.35, 0.5, 0.8];
 /// Size of a Fig 7.3 panel in pixels.
 const PANEL_73: (f64, f64) = (600.0, 560.0);
 
-fn surface_view(run: &MorphRun, index: usize, colour: Colour, title: &str) -> Result<String> {
-    let mesh = crate::io::read_vtu(&run.dir.join(&run.summary.surfaces[index].file))?;
+fn surface_view(
+    run: &MorphRun,
+    surface: &SurfaceRef,
+    colour: Colour,
+    title: &str,
+) -> Result<String> {
+    let mesh = crate::io::read_vtu(&run.dir.join(&surface.file))?;
     let marks: Vec<Mark> = run
         .summary
         .final_particles
         .iter()
         .map(|p| (p.position, p.coordination))
         .collect();
-    let title = format!("{title}, t = {:.3}", run.summary.surfaces[index].time);
+    let title = format!("{title}, t = {:.3}", surface.time);
     Ok(mesh_panel(
         &mesh,
         colour,
@@ -571,19 +593,34 @@ fn mesh_panel(
 
 /// Fig 7.3: initial density, final shape and final κ_N, seen from two opposite sides, with the
 /// 5- and 7-fold particles marked and the neighbours within a scar joined; the scar list goes to
-/// `fig7_3_scars.json`, the particles with their scar to `fig7_3_particles.csv`.
-fn fig7_3(data: &Path, r: &MorphRun, written: &mut Vec<PathBuf>) -> Result<()> {
+/// `fig7_3_scars.json`, the particles with their scar to `fig7_3_particles.csv`. Final scars that
+/// cannot be found leave the links and those two files out; an input surface that cannot be
+/// read skips the figure: `Ok(Some(why))`.
+fn fig7_3(data: &Path, r: &MorphRun, written: &mut Vec<PathBuf>) -> Result<Option<String>> {
     use crate::stage2::particles::{Particle3, ScarReport};
-    let summary_path = r.dir.join("summary.json");
-    let scar_err = |path: &Path, err| FigureError::Scars {
-        path: path.to_path_buf(),
-        err,
+    let read = || -> Result<_> {
+        let (s0, s1) = ends(r)?;
+        let first = crate::io::read_vtu(&r.dir.join(&s0.file))?;
+        let fmesh = crate::io::read_vtu(&r.dir.join(&s1.file))?;
+        Ok((first, fmesh, s0.time, s1.time))
     };
+    let (first, fmesh, t0, t1) = match read() {
+        Ok(m) => m,
+        Err(e) => return Ok(Some(e.to_string())),
+    };
+    let summary_path = r.dir.join("summary.json");
     let fin = ScarReport::new(
         &r.summary.final_particles,
         &summary_path.display().to_string(),
     )
-    .map_err(|e| scar_err(&summary_path, e))?;
+    .map_err(|err| {
+        let e = FigureError::Scars {
+            path: summary_path.clone(),
+            err,
+        };
+        eprintln!("fig7: Fig 7.3 final scars not joined, fig7_3_scars.json and fig7_3_particles.csv not written: {e}");
+    })
+    .ok();
     // The initial panels mark the stage-one particles the run started from, when that artifact
     // is still there (its path as recorded, relative to where `capsid morph` ran).
     let from = PathBuf::from(&r.summary.from);
@@ -601,7 +638,12 @@ fn fig7_3(data: &Path, r: &MorphRun, written: &mut Vec<PathBuf>) -> Result<()> {
             // Stage one counts coordination on the sphere itself; should the directions from
             // the centroid triangulate differently, mark the defects without links.
             let rep = ScarReport::new(&p, &r.summary.from)
-                .map_err(|e| eprintln!("fig7: Fig 7.3 stage-one scars not joined: {e}"))
+                .map_err(|e| {
+                    eprintln!(
+                        "fig7: Fig 7.3 stage-one scars of {} not joined: {e}",
+                        from.display()
+                    )
+                })
                 .ok();
             Some((p, rep))
         }
@@ -615,11 +657,8 @@ fn fig7_3(data: &Path, r: &MorphRun, written: &mut Vec<PathBuf>) -> Result<()> {
     };
     let marks =
         |p: &[Particle3]| -> Vec<Mark> { p.iter().map(|p| (p.position, p.coordination)).collect() };
-    let last = r.summary.surfaces.len() - 1;
-    let first = crate::io::read_vtu(&r.dir.join(&r.summary.surfaces[0].file))?;
-    let fmesh = crate::io::read_vtu(&r.dir.join(&r.summary.surfaces[last].file))?;
-    let (t0, t1) = (r.summary.surfaces[0].time, r.summary.surfaces[last].time);
-    let (fin_marks, fin_links) = (marks(&r.summary.final_particles), links(&fin));
+    let fin_marks = marks(&r.summary.final_particles);
+    let fin_links = fin.as_ref().map(links).unwrap_or_default();
     let (ini_marks, ini_links, ini_text) = match &initial {
         Some((p, Some(rep))) => (
             marks(p),
@@ -665,7 +704,7 @@ fn fig7_3(data: &Path, r: &MorphRun, written: &mut Vec<PathBuf>) -> Result<()> {
     let n = r.summary.particles_final;
     let title = format!(
         "Fig 7.3: {n} particles, DDL (5-fold red, 7-fold blue, neighbours in a scar joined); at t = {t1:.2}: {}",
-        fin.lengths_text()
+        fin.as_ref().map_or("scars not found".into(), |f| f.lengths_text())
     );
     let (w, h) = PANEL_73;
     // The SVG of six 0.2-million-triangle views is over the rasteriser's element limit as a
@@ -680,6 +719,13 @@ fn fig7_3(data: &Path, r: &MorphRun, written: &mut Vec<PathBuf>) -> Result<()> {
     write_atomic(&png, &grid_png(&panels, 3, w, h, &title)?)?;
     written.push(png);
     save(data, "fig7_3.csv", &series_csv(r), written)?;
+    let Some(fin) = fin else {
+        // No stale scar list beside a figure drawn without one.
+        for f in ["fig7_3_scars.json", "fig7_3_particles.csv"] {
+            let _ = std::fs::remove_file(data.join(f));
+        }
+        return Ok(None);
+    };
     let mut scar_of = vec![-1i64; r.summary.final_particles.len()];
     for (k, s) in fin.scars.iter().enumerate() {
         for &i in &s.particles {
@@ -697,7 +743,7 @@ fn fig7_3(data: &Path, r: &MorphRun, written: &mut Vec<PathBuf>) -> Result<()> {
     save(data, "fig7_3_particles.csv", &csv, written)?;
     let json = serde_json::to_string_pretty(&fin).expect("a scar report serialises");
     save(data, "fig7_3_scars.json", &format!("{json}\n"), written)?;
-    Ok(())
+    Ok(None)
 }
 
 fn series_plot(
@@ -751,10 +797,19 @@ fn series_csv(run: &MorphRun) -> String {
 }
 
 /// Draw the Fig 7 panels from the runs under `data` that exist (a missing run is reported and
-/// skipped, so a partial `make fig7` still shows what it has).
+/// skipped, so a partial `make fig7` still shows what it has). The skipped figures are listed
+/// even when a figure fails.
 pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
     let mut written = Vec::new();
     let mut missing = Vec::new();
+    let res = fig7_draw(data, &mut written, &mut missing);
+    for m in &missing {
+        eprintln!("fig7: skipped {m}");
+    }
+    res.map(|_| written)
+}
+
+fn fig7_draw(data: &Path, written: &mut Vec<PathBuf>, missing: &mut Vec<String>) -> Result<()> {
     let mut get = |name: &str, figure: &str| -> Option<MorphRun> {
         match load_morph(&data.join(name)) {
             Ok(r) => Some(r),
@@ -775,10 +830,11 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
                 .iter()
                 .position(|s| (s.time - t).abs() < 1e-6)
             {
-                panels.push(surface_view(r, i, Colour::KappaN, "kappa_N")?);
+                let s = &r.summary.surfaces[i];
+                panels.push(surface_view(r, s, Colour::KappaN, "kappa_N")?);
             }
         }
-        let last = r.summary.surfaces.len() - 1;
+        let (_, last) = ends(r)?;
         panels.push(surface_view(r, last, Colour::Radius, "radius deviation")?);
         panels.push(series_plot(
             "asphericity <dR^2>/R^2",
@@ -797,18 +853,18 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
                 480.0,
                 "Fig 7.1: 32 particles (12 disclinations, red), DDL",
             ),
-            &mut written,
+            written,
         )?;
-        save(data, "fig7_1.csv", &series_csv(r), &mut written)?;
+        save(data, "fig7_1.csv", &series_csv(r), written)?;
     }
     let mut panels72 = Vec::new();
     for name in ["fig7_2_n6", "fig7_2_n9", "fig7_2_n12"] {
         if let Some(r) = get(name, "a Fig 7.2 panel") {
-            let last = r.summary.surfaces.len() - 1;
+            let (first, last) = ends(&r)?;
             let n = r.summary.particles_final;
             panels72.push(surface_view(
                 &r,
-                0,
+                first,
                 Colour::Rho,
                 &format!("{n} particles: initial rho"),
             )?);
@@ -824,14 +880,14 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
                 Colour::KappaN,
                 &format!("{n}: final kappa_N"),
             )?);
-            save(data, &format!("{name}.csv"), &series_csv(&r), &mut written)?;
+            save(data, &format!("{name}.csv"), &series_csv(&r), written)?;
         }
     }
     if let Some(r) = &f71 {
-        let last = r.summary.surfaces.len() - 1;
+        let (first, last) = ends(r)?;
         panels72.push(surface_view(
             r,
-            0,
+            first,
             Colour::Rho,
             "32 particles: initial rho",
         )?);
@@ -854,7 +910,7 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
                 480.0,
                 "Fig 7.2: DDL, initial / final / kappa_N",
             ),
-            &mut written,
+            written,
         )?;
     }
     if let Some(r) = get("fig7_4", "Figs 7.4 and 7.5") {
@@ -866,10 +922,11 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
                 .iter()
                 .position(|s| (s.time - t).abs() < 1e-6)
             {
-                panels.push(surface_view(&r, i, Colour::KappaN, "kappa_N (VBS)")?);
+                let s = &r.summary.surfaces[i];
+                panels.push(surface_view(&r, s, Colour::KappaN, "kappa_N (VBS)")?);
             }
         }
-        let last = r.summary.surfaces.len() - 1;
+        let (_, last) = ends(&r)?;
         panels.push(surface_view(&r, last, Colour::Radius, "radius deviation")?);
         save_raster(
             data,
@@ -881,7 +938,7 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
                 480.0,
                 "Fig 7.4: 9 particles (4-fold orange, 5-fold red), VBS",
             ),
-            &mut written,
+            written,
         )?;
         save(
             data,
@@ -893,14 +950,14 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
                 &|s| s.f_pfc.clone(),
                 false,
             ),
-            &mut written,
+            written,
         )?;
-        save(data, "fig7_4_5.csv", &series_csv(&r), &mut written)?;
+        save(data, "fig7_4_5.csv", &series_csv(&r), written)?;
     }
     let mut panels76 = Vec::new();
     for name in ["fig7_6_n9", "fig7_6_n12", "fig7_6_n32", "fig7_6_n93"] {
         if let Some(r) = get(name, "a Fig 7.6 panel") {
-            let last = r.summary.surfaces.len() - 1;
+            let (_, last) = ends(&r)?;
             let n = r.summary.particles_final;
             panels76.push(surface_view(
                 &r,
@@ -908,7 +965,7 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
                 Colour::Radius,
                 &format!("{n} particles, final (radius deviation)"),
             )?);
-            save(data, &format!("{name}.csv"), &series_csv(&r), &mut written)?;
+            save(data, &format!("{name}.csv"), &series_csv(&r), written)?;
         }
     }
     if !panels76.is_empty() {
@@ -916,16 +973,15 @@ pub fn fig7(data: &Path) -> Result<Vec<PathBuf>> {
             data,
             "fig7_6",
             &grid_svg(&panels76, 2, 520.0, 480.0, "Fig 7.6: VBS final shapes"),
-            &mut written,
+            written,
         )?;
     }
     if let Some(r) = get("fig7_3", "Fig 7.3") {
-        fig7_3(data, &r, &mut written)?;
+        if let Some(why) = fig7_3(data, &r, written)? {
+            missing.push(format!("Fig 7.3 ({why})"));
+        }
     }
-    for m in &missing {
-        eprintln!("fig7: skipped {m}");
-    }
-    Ok(written)
+    Ok(())
 }
 
 #[cfg(test)]

@@ -121,3 +121,112 @@ fn fig7_draws_fig7_3_when_its_run_exists_and_skips_it_otherwise() {
         let _ = std::fs::remove_dir_all(d);
     }
 }
+
+fn copy_run(src: &Path, dst: &Path) {
+    std::fs::create_dir_all(dst).unwrap();
+    for e in std::fs::read_dir(src).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_file() {
+            std::fs::copy(e.path(), dst.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+fn edit_summary(run: &Path, f: impl FnOnce(&mut serde_json::Value)) {
+    let p = run.join("summary.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    f(&mut v);
+    std::fs::write(&p, serde_json::to_string(&v).unwrap()).unwrap();
+}
+
+#[test]
+fn fig7_degrades_on_broken_runs_and_lists_what_it_skipped() {
+    let work = tmpdir("work-broken");
+    let base = tmpdir("base");
+    tiny_run(&work, &base.join("run"));
+    let run = base.join("run");
+
+    // A run without surfaces is skipped with its summary named, not a panic.
+    let d = tmpdir("nosurf");
+    copy_run(&run, &d.join("fig7_4"));
+    copy_run(&run, &d.join("fig7_3"));
+    edit_summary(&d.join("fig7_4"), |v| v["surfaces"] = serde_json::json!([]));
+    let (ok, err) = fig7(&d);
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("skipped Figs 7.4 and 7.5") && err.contains("recorded no surfaces"),
+        "{err}"
+    );
+    assert!(d.join("fig7_3.png").exists());
+
+    // A missing Fig 7.3 surface: the other figures are drawn, Fig 7.3 skipped naming the file.
+    let d = tmpdir("novtu");
+    copy_run(&run, &d.join("fig7_4"));
+    copy_run(&run, &d.join("fig7_3"));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
+    let surfaces = summary["surfaces"].as_array().unwrap();
+    let vtu = surfaces.last().unwrap()["file"].as_str().unwrap();
+    std::fs::remove_file(d.join("fig7_3").join(vtu)).unwrap();
+    let (ok, err) = fig7(&d);
+    assert!(ok, "{err}");
+    assert!(d.join("fig7_4.png").exists());
+    assert!(!d.join("fig7_3.png").exists());
+    let skip = err
+        .lines()
+        .find(|l| l.contains("skipped Fig 7.3"))
+        .unwrap_or_else(|| panic!("{err}"));
+    assert!(skip.contains(vtu), "{err}");
+    assert!(err.contains("skipped Fig 7.1"), "{err}");
+
+    // A run whose triangulation failed (all coordinations 0): `capsid scars` says so naming the
+    // summary; Fig 7.3 is drawn without links and without the scar list.
+    let d = tmpdir("nocoord");
+    copy_run(&run, &d.join("fig7_3"));
+    std::fs::write(d.join("fig7_3_scars.json"), "stale").unwrap();
+    edit_summary(&d.join("fig7_3"), |v| {
+        for p in v["final_particles"].as_array_mut().unwrap() {
+            p["coordination"] = 0.into();
+        }
+    });
+    let o = Command::new(env!("CARGO_BIN_EXE_capsid"))
+        .arg("scars")
+        .arg(d.join("fig7_3/summary.json"))
+        .output()
+        .unwrap();
+    let serr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        serr.contains("recorded no coordination") && serr.contains("fig7_3/summary.json"),
+        "{serr}"
+    );
+    let (ok, err) = fig7(&d);
+    assert!(ok, "{err}");
+    assert!(err.contains("final scars not joined"), "{err}");
+    assert!(d.join("fig7_3.png").exists());
+    assert!(!d.join("fig7_3_scars.json").exists());
+    assert!(!d.join("fig7_3_particles.csv").exists());
+
+    // Stage one gone (b807a9f): the initial panels are drawn unmarked, with a warning.
+    let d = tmpdir("nos1");
+    copy_run(&run, &d.join("fig7_3"));
+    let from = PathBuf::from(summary["from"].as_str().unwrap());
+    std::fs::remove_dir_all(from.parent().unwrap()).unwrap();
+    let (ok, err) = fig7(&d);
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("initial panels without stage-one defects"),
+        "{err}"
+    );
+    assert!(d.join("fig7_3.png").exists());
+    assert!(d.join("fig7_3_scars.json").exists());
+    for p in [work, base] {
+        let _ = std::fs::remove_dir_all(p);
+    }
+    for n in ["nosurf", "novtu", "nocoord", "nos1"] {
+        let _ = std::fs::remove_dir_all(
+            std::env::temp_dir().join(format!("capsid-fig7-{}-{n}", std::process::id())),
+        );
+    }
+}

@@ -201,12 +201,19 @@ pub enum ScarError {
         recorded: usize,
         found: usize,
     },
+    #[error("the run recorded no coordination (all {particles} particles have coordination 0: its triangulation of them failed)")]
+    NoCoordination { particles: usize },
 }
 
 /// The scars of 3-D particles along the triangulation their coordination is counted on (the
 /// convex hull of the directions from the centroid, as in `particles_3d`). Errors when a recorded
-/// coordination differs from that triangulation's degree.
+/// coordination differs from that triangulation's degree, or none was recorded (all 0).
 pub fn scars(particles: &[Particle3]) -> Result<Vec<Scar>, ScarError> {
+    if !particles.is_empty() && particles.iter().all(|p| p.coordination == 0) {
+        return Err(ScarError::NoCoordination {
+            particles: particles.len(),
+        });
+    }
     let nb = neighbours_delaunay(&directions(particles))?;
     for (index, (p, s)) in particles.iter().zip(&nb).enumerate() {
         if p.coordination != s.len() {
@@ -453,6 +460,28 @@ mod tests {
             ),
             "{e}"
         );
+    }
+
+    #[test]
+    fn all_coordinations_zero_is_a_run_without_coordination() {
+        let (v, _) = icosahedron();
+        let mut p = with_coordination(&v);
+        for q in &mut p {
+            q.coordination = 0;
+        }
+        let e = scars(&p).unwrap_err();
+        assert!(
+            matches!(e, ScarError::NoCoordination { particles: 12 }),
+            "{e}"
+        );
+        assert!(e.to_string().contains("recorded no coordination"), "{e}");
+        // One zero among recorded coordinations is still a mismatch.
+        let mut p = with_coordination(&v);
+        p[0].coordination = 0;
+        assert!(matches!(
+            scars(&p).unwrap_err(),
+            ScarError::Coordination { index: 0, .. }
+        ));
     }
 
     #[test]
