@@ -448,8 +448,8 @@ impl Stiffness for Vbs {
 
 /// Largest ratio between κ_N of a face neighbour and κ_N of a cell that [`limit_neighbour_ratio`]
 /// leaves. At cell s the double well enters the discrete F_H = Σ κ_N w²/(2κ) only through w_s,
-/// weighted by κ_N(s)ℓ_s², ℓ_s = 6κ/h² + G''/κ ≥ 5/h² for h ≤ κ (G'' ≥ −1), while the
-/// neighbours' w pull on φ_s with (κ/h²)² Σ_nb κ_N(nb) ≤ 6 max_nb κ_N/h⁴ (at h = κ). The cell's
+/// weighted by κ_N(s)ℓ_s², ℓ_s = 6κ/h² + G''/κ ≥ 5κ/h² for h ≤ κ (G'' ≥ −1), while the
+/// neighbours' w pull on φ_s with (κ/h²)² Σ_nb κ_N(nb) ≤ 6κ² max_nb κ_N/h⁴. The cell's
 /// own weight is the larger when κ_N(s) ≥ (6/25) max_nb κ_N, i.e. a ratio ≤ 25/6; below it
 /// φ_s follows its neighbours instead of its profile and can leave [0, 1] even with σ ≡ 0
 /// (docs/model.md, profile stability and δκ_N).
@@ -464,11 +464,24 @@ pub fn limit_neighbour_ratio(
     kn: &mut [f64],
     ratio: f64,
 ) -> usize {
+    limit_neighbour_ratio_passes(grid, kn, ratio).0
+}
+
+/// [`limit_neighbour_ratio`] and the number of sweeps it took. Sweeps alternate forward and
+/// backward, so a value travels either way in one pass; the fixed point (the least one, each
+/// raised value mx/ratio from the final field) is the same as with one-way sweeps.
+pub fn limit_neighbour_ratio_passes(
+    grid: &crate::diffuse::grid::Grid,
+    kn: &mut [f64],
+    ratio: f64,
+) -> (usize, usize) {
     assert!(ratio >= 1.0 && kn.len() == grid.len());
     let mut raised = vec![false; kn.len()];
-    loop {
+    let n = kn.len();
+    for pass in 0.. {
         let mut changed = false;
-        for i in 0..kn.len() {
+        for t in 0..n {
+            let i = if pass % 2 == 0 { t } else { n - 1 - t };
             let mx = grid
                 .face_neighbours(i)
                 .iter()
@@ -482,9 +495,10 @@ pub fn limit_neighbour_ratio(
             }
         }
         if !changed {
-            return raised.iter().filter(|&&r| r).count();
+            return (raised.iter().filter(|&&r| r).count(), pass + 1);
         }
     }
+    unreachable!()
 }
 
 #[cfg(test)]
@@ -716,6 +730,58 @@ mod tests {
         for (i, j) in [(0, 1), (2, 1), (1, 0), (1, 2)] {
             assert_eq!(k[g.idx(i, j, 2)], 2.0);
         }
+    }
+
+    /// The pre-fix floor: forward sweeps only (values move one cell per pass to lower indices).
+    fn one_way_floor(g: &crate::diffuse::grid::Grid, kn: &mut [f64], ratio: f64) -> (usize, usize) {
+        let mut raised = vec![false; kn.len()];
+        for pass in 1.. {
+            let mut changed = false;
+            for i in 0..kn.len() {
+                let mx = g
+                    .face_neighbours(i)
+                    .iter()
+                    .flatten()
+                    .map(|&j| kn[j])
+                    .fold(f64::NEG_INFINITY, f64::max);
+                if kn[i] * ratio < mx {
+                    kn[i] = mx / ratio;
+                    raised[i] = true;
+                    changed = true;
+                }
+            }
+            if !changed {
+                return (raised.iter().filter(|&&r| r).count(), pass);
+            }
+        }
+        unreachable!()
+    }
+
+    #[test]
+    fn alternating_floor_is_bitwise_the_one_way_floor_in_fewer_passes() {
+        let g = crate::diffuse::grid::Grid::new([23, 17, 11], 1.0, [0.0; 3]).unwrap();
+        let mut rng = SplitMix64::new(11);
+        for _ in 0..3 {
+            // Log-uniform over 8 decades: most cells get raised, over long runs.
+            let k0: Vec<f64> = (0..g.len())
+                .map(|_| 10f64.powf(rng.range(-8.0, 0.0)))
+                .collect();
+            let (mut a, mut b) = (k0.clone(), k0.clone());
+            let (na, pa) = one_way_floor(&g, &mut a, NEIGHBOUR_RATIO);
+            let (nb, pb) = limit_neighbour_ratio_passes(&g, &mut b, NEIGHBOUR_RATIO);
+            assert_eq!(na, nb);
+            assert!(na > g.len() / 2, "{na}");
+            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+            assert!(pb <= pa, "{pb} > {pa}");
+        }
+        // A soft run below a stiff last cell: one-way needs a pass per cell, alternating three.
+        let line = crate::diffuse::grid::Grid::new([40, 1, 1], 1.0, [0.0; 3]).unwrap();
+        let mut k0 = vec![1e-300; 40];
+        k0[39] = 1.0;
+        let (mut a, mut b) = (k0.clone(), k0);
+        assert_eq!(one_way_floor(&line, &mut a, 4.0), (39, 40));
+        assert_eq!(limit_neighbour_ratio_passes(&line, &mut b, 4.0), (39, 3));
+        assert_eq!(a, b);
     }
 
     #[test]

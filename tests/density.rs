@@ -1,6 +1,7 @@
 //! The factored multigrid density preconditioner (`src/diffuse/density_mg.rs`): its CG iteration
-//! count stays flat when h is halved (with κ = h, the thin-interface case, and at fixed κ) and
-//! when τ grows tenfold, while Jacobi's grows; and it gives the Jacobi solution.
+//! count at most doubles when h is halved (with κ = h, the thin-interface case, and at fixed κ)
+//! or τ grows tenfold, and grows by a smaller factor than Jacobi's; and it gives the Jacobi
+//! solution.
 
 use capsid::diffuse::evolution::{profile, DensityPreconditioner, Morph, MorphParams};
 use capsid::diffuse::grid::Grid;
@@ -52,7 +53,7 @@ fn density_step(kappa: f64, h: f64, tau: f64, pc: DensityPreconditioner) -> (usi
 }
 
 #[test]
-fn factored_density_cg_is_flat_in_h_and_tau() {
+fn factored_cg_grows_slower_than_jacobi() {
     use DensityPreconditioner::{Factored, Jacobi};
     // (κ, h, τ): the base, h halved with κ = h, h halved at fixed κ, τ × 10 at both h.
     let cases = [
@@ -69,8 +70,9 @@ fn factored_density_cg_is_flat_in_h_and_tau() {
         println!("κ = {kappa}, h = {h}, τ = {tau}: CG factored {f}, jacobi {j}");
         its.push((f, j));
     }
-    // Bound: halving h (at κ = h or at fixed κ) or τ × 10 at most doubles the count; Jacobi's
-    // grows 8× when h is halved ((τλ_max³)^½, λ_max ∝ h⁻²) and 3× for τ × 10.
+    // Bound: halving h (at κ = h or at fixed κ) or τ × 10 at most doubles the count (not flat:
+    // 12 → 22 measured); Jacobi's grows 8× when h is halved ((τλ_max³)^½, λ_max ∝ h⁻²) and 3×
+    // for τ × 10, and the factored count grows by less in every pair.
     let pairs = [(0, 1), (0, 2), (0, 3), (3, 4), (1, 4)];
     for (a, b) in pairs {
         assert!(
@@ -80,6 +82,18 @@ fn factored_density_cg_is_flat_in_h_and_tau() {
             cases[b],
             its[a].0,
             cases[a]
+        );
+        let growth = |x: usize, y: usize| y as f64 / x as f64;
+        let (gf, gj) = (growth(its[a].0, its[b].0), growth(its[a].1, its[b].1));
+        println!(
+            "{:?} -> {:?}: factored ×{gf:.2}, jacobi ×{gj:.2}",
+            cases[a], cases[b]
+        );
+        assert!(
+            gf < gj,
+            "factored ×{gf} against jacobi ×{gj}, {:?} -> {:?}",
+            cases[a],
+            cases[b]
         );
     }
     // Jacobi is not flat (so the bound above is a property of the preconditioner).

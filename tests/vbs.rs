@@ -14,8 +14,10 @@ use capsid::diffuse::grid::Grid;
 use capsid::diffuse::init::DensityExtension;
 use capsid::scene::PfcScene;
 use capsid::stage1::{self, RunOptions};
-use capsid::stage2::particles_3d;
-use capsid::stiffness::{limit_neighbour_ratio, Vbs, NEIGHBOUR_RATIO};
+use capsid::stage2::{self, particles_3d, vbs_kappa, MorphScene, Stage2Options};
+use capsid::stiffness::{
+    limit_neighbour_ratio, limit_neighbour_ratio_passes, Vbs, NEIGHBOUR_RATIO,
+};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -64,9 +66,21 @@ struct Probe {
     half_width: f64,
 }
 
+/// What [`setup`] returns: the morph carries the floored κ_N of `stage2::vbs_kappa`.
+struct Setup {
+    m: Morph,
+    vbs: Vbs,
+    pos: Vec<[f64; 3]>,
+    /// κ_N before the floor.
+    raw: Vec<f64>,
+    /// Cells the floor raised, as `vbs_kappa` reports.
+    raised: usize,
+}
+
 /// The driver's fresh start (stage2::run) for a VBS scene on an artifact: sphere φ, ρ extended,
-/// 3-D particles, VBS κ_N (M_N = 300, β = 0.03 as Fig 7.6). Returns the morph and the VBS.
-fn setup(json: &Path, pr: &Probe) -> (Morph, Vbs, Vec<[f64; 3]>) {
+/// 3-D particles, VBS κ_N (M_N = 300, β = 0.03 as Fig 7.6) from `stage2::vbs_kappa`, the
+/// driver's own κ_N path.
+fn setup(json: &Path, pr: &Probe) -> Setup {
     let (art, mesh) = DefectsArtifact::load_checked(json).unwrap();
     let r = art.resolved.radius;
     let ncell = (2.0 * pr.half_width / pr.h).ceil();
@@ -109,25 +123,17 @@ fn setup(json: &Path, pr: &Probe) -> (Morph, Vbs, Vec<[f64; 3]>) {
         m.refresh_mu().unwrap();
     }
     let parts = particles_3d(&m).unwrap();
-    let cs = centres(&m.grid);
-    let band_pts: Vec<[f64; 3]> = cs
-        .iter()
-        .zip(&band0)
-        .filter(|(_, b)| **b > 0.0)
-        .map(|(c, _)| *c)
-        .collect();
     let pos: Vec<[f64; 3]> = parts.iter().map(|p| p.position).collect();
-    let vbs = Vbs::new(
-        pos.clone(),
-        parts.iter().map(|p| p.g).collect(),
-        0.03,
-        300.0,
-        pr.delta,
-        &band_pts,
-    )
-    .unwrap();
-    m.kappa_n = vbs.kappa_many(&cs);
-    (m, vbs, pos)
+    let (vbs, kn, raised) = vbs_kappa(&m, &parts, 300.0, 0.03, pr.delta).unwrap();
+    let raw = vbs.kappa_many(&centres(&m.grid));
+    m.kappa_n = kn;
+    Setup {
+        m,
+        vbs,
+        pos,
+        raw,
+        raised,
+    }
 }
 
 /// Per-cell σ = M_A(A − A₀) − ρμ at the current state.
@@ -178,7 +184,13 @@ fn probe_fig7_6_n9() {
         half_width: env("VBS_L", 15.0),
     };
     let steps = env("VBS_STEPS", 10.0) as usize;
-    let (mut m, vbs, pos) = setup(&json, &pr);
+    let Setup {
+        mut m,
+        vbs,
+        pos,
+        raw,
+        raised,
+    } = setup(&json, &pr);
     let cs = centres(&m.grid);
     match std::env::var("VBS_REMEDY").as_deref() {
         Ok("avg") => {
@@ -204,9 +216,9 @@ fn probe_fig7_6_n9() {
                 .collect();
         }
         Ok("limit") => {
-            let before = m.kappa_n.clone();
-            let raised = limit_neighbour_ratio(&m.grid, &mut m.kappa_n, NEIGHBOUR_RATIO);
-            println!("limit_neighbour_ratio raised {raised} cells");
+            let before = &raw;
+            let passes = limit_neighbour_ratio_passes(&m.grid, &mut raw.clone(), NEIGHBOUR_RATIO).1;
+            println!("limit_neighbour_ratio raised {raised} cells in {passes} sweeps");
             for i in (0..before.len()).filter(|&i| before[i] != m.kappa_n[i]) {
                 println!(
                     "  cell r={:.2} phi {:.3}: {:.4e} -> {:.4e}",
@@ -217,7 +229,7 @@ fn probe_fig7_6_n9() {
                 );
             }
         }
-        _ => {}
+        _ => m.kappa_n = raw.clone(),
     }
     let k = pr.kappa;
     let e = m.e_kappa(&m.state.phi).unwrap();
@@ -460,7 +472,10 @@ fn paper_delta_fails_at_the_clamp_cell_and_runs_with_the_floor() {
         solver: PhiSolver::Band,
         half_width: 15.0,
     };
-    let (mut m, _, _) = setup(stage_one_n9(), &pr);
+    let Setup {
+        mut m, raw, raised, ..
+    } = setup(stage_one_n9(), &pr);
+    let floored = std::mem::replace(&mut m.kappa_n, raw);
     let e = m.e_kappa(&m.state.phi).unwrap();
     let cut = 1e-3 * e.iter().cloned().fold(0.0, f64::max);
     let kn = m.kappa_n.clone();
@@ -504,10 +519,26 @@ fn paper_delta_fails_at_the_clamp_cell_and_runs_with_the_floor() {
         last_good[top]
     );
 
-    let (mut m, _, _) = setup(stage_one_n9(), &pr);
-    let raised = limit_neighbour_ratio(&m.grid, &mut m.kappa_n, NEIGHBOUR_RATIO);
-    println!("floor raised {raised} cells");
+    // The driver's κ_N (stage2::vbs_kappa) is the raw field under the floor, clamp cell raised.
+    let mut want = kn.clone();
+    let n = limit_neighbour_ratio(&m.grid, &mut want, NEIGHBOUR_RATIO);
+    println!(
+        "floor raised {raised} cells, clamp cell to {:.3}",
+        floored[clamp]
+    );
     assert!(raised >= 1);
+    assert_eq!(raised, n);
+    assert!(want
+        .iter()
+        .zip(&floored)
+        .all(|(a, b)| a.to_bits() == b.to_bits()));
+    assert!(
+        floored[clamp] >= stiffest / NEIGHBOUR_RATIO,
+        "{}",
+        floored[clamp]
+    );
+
+    let Setup { mut m, .. } = setup(stage_one_n9(), &pr);
     let (done, err) = run(&mut m, 30);
     let (lo, hi) = phi_range(&m.state.phi);
     println!("floored: {done} steps, {err:?}, phi in [{lo:.4}, {hi:.4}]");
@@ -515,7 +546,8 @@ fn paper_delta_fails_at_the_clamp_cell_and_runs_with_the_floor() {
     assert!(lo > -0.05 && hi < 1.05, "[{lo}, {hi}]");
 }
 
-/// At δκ_N = 1 (the Fig 7.6 runs) the floor changes no cell, so their answers stand bitwise.
+/// At δκ_N = 1 the floor changes no cell of the 9-particle Fig 7.6 κ_N, so that run stands
+/// bitwise (at N = 93 it raises 2 cells: docs/study.md).
 #[test]
 fn floor_is_a_no_op_at_delta_one() {
     let pr = Probe {
@@ -527,14 +559,51 @@ fn floor_is_a_no_op_at_delta_one() {
         solver: PhiSolver::Band,
         half_width: 15.0,
     };
-    let (mut m, _, _) = setup(stage_one_n9(), &pr);
-    let before = m.kappa_n.clone();
-    assert_eq!(
-        limit_neighbour_ratio(&m.grid, &mut m.kappa_n, NEIGHBOUR_RATIO),
-        0
-    );
-    assert!(before
+    let Setup { m, raw, raised, .. } = setup(stage_one_n9(), &pr);
+    assert_eq!(raised, 0);
+    assert!(raw
         .iter()
         .zip(&m.kappa_n)
         .all(|(a, b)| a.to_bits() == b.to_bits()));
+}
+
+/// `capsid morph` itself: one step of the 9-particle scene at δκ_N = 1e-4 runs, and summary.json
+/// records the cells the floor raised (as many as `vbs_kappa` reports on the same start).
+#[test]
+fn stage2_run_floors_vbs_and_records_the_cells() {
+    let sc: MorphScene = serde_json::from_value(serde_json::json!({
+        "name": "vbs_floor", "particles": 9,
+        "stiffness": {"kind": "vbs", "m_n": 300.0, "beta": 0.03, "delta": 1e-4},
+        "kappa": 0.6, "m_a": 1.0, "m_v": 0.0, "tau": 0.1, "t_end": 0.1, "h": 0.6,
+        "output_times": [0.1], "record_every": 1, "rebuild_every": 0, "box_half_width": 15.0
+    }))
+    .unwrap();
+    let out = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("capsid-vbs-{}-run", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let opts = Stage2Options {
+        progress: false,
+        ..Stage2Options::default()
+    };
+    let o = stage2::run(&sc, stage_one_n9(), &out, &opts).unwrap();
+    assert!(matches!(o, stage2::Outcome::Finished(_)));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let pr = Probe {
+        kappa: 0.6,
+        h: 0.6,
+        tau: 0.1,
+        delta: 1e-4,
+        tension: TensionScheme::Split,
+        solver: PhiSolver::Band,
+        half_width: 15.0,
+    };
+    let raised = setup(stage_one_n9(), &pr).raised;
+    println!(
+        "summary kappa_floor_cells {}, vbs_kappa {raised}",
+        v["kappa_floor_cells"]
+    );
+    assert!(raised >= 1);
+    assert_eq!(v["kappa_floor_cells"].as_u64(), Some(raised as u64));
+    let _ = std::fs::remove_dir_all(&out);
 }

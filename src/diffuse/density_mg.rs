@@ -277,10 +277,25 @@ pub fn best_shift(tau: f64, s: f64) -> f64 {
 mod tests {
     use super::*;
 
-    /// The factored preconditioner is symmetric and positive definite on a band with walls.
-    #[test]
-    fn factored_preconditioner_is_spd() {
-        let g = Grid::from_box([-3.0; 3], [3.0; 3], 0.3).unwrap();
+    /// u·Pv = v·Pu and u·Pu > 0 on four seeded random pairs.
+    fn check_spd(f: &Factored, n: usize) {
+        let mut rng = crate::rng::SplitMix64::new(5);
+        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        for _ in 0..4 {
+            let u: Vec<f64> = (0..n).map(|_| rng.range(-1.0, 1.0)).collect();
+            let v: Vec<f64> = (0..n).map(|_| rng.range(-1.0, 1.0)).collect();
+            let (mut mu, mut mv) = (vec![0.0; n], vec![0.0; n]);
+            f.apply(&u, &mut mu);
+            f.apply(&v, &mut mv);
+            let (a, b) = (dot(&mu, &v), dot(&u, &mv));
+            let scale = dot(&mu, &mu).sqrt() * dot(&v, &v).sqrt();
+            assert!((a - b).abs() <= 1e-12 * scale, "{a} vs {b}");
+            assert!(dot(&mu, &u) > 0.0 && dot(&mv, &v) > 0.0);
+        }
+    }
+
+    fn shell(h: f64) -> (Grid, Band) {
+        let g = Grid::from_box([-3.0; 3], [3.0; 3], h).unwrap();
         let e: Vec<f64> = g.sample(|x| {
             let d = 2.0 - (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
             let v = (-d * d / 0.3).exp();
@@ -291,22 +306,32 @@ mod tests {
             }
         });
         let band = Band::new(&g, &e);
+        (g, band)
+    }
+
+    /// The factored preconditioner is symmetric and positive definite on a band with walls.
+    #[test]
+    fn factored_preconditioner_is_spd() {
+        let (g, band) = shell(0.3);
         let f = Factored::new(&g, &band, 1e-2, 1.6);
         assert!(f.depth() > 2, "levels {:?}", f.sizes());
-        let n = band.len();
-        let u: Vec<f64> = (0..n)
-            .map(|l| ((l * 7919) % 101) as f64 / 101.0 - 0.5)
-            .collect();
-        let v: Vec<f64> = (0..n)
-            .map(|l| ((l * 104729) % 97) as f64 / 97.0 - 0.3)
-            .collect();
-        let (mut mu, mut mv) = (vec![0.0; n], vec![0.0; n]);
-        f.apply(&u, &mut mu);
-        f.apply(&v, &mut mv);
-        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
-        let (a, b) = (dot(&mu, &v), dot(&u, &mv));
-        assert!((a - b).abs() <= 1e-10 * a.abs().max(b.abs()), "{a} vs {b}");
-        assert!(dot(&mu, &u) > 0.0 && dot(&mv, &v) > 0.0);
+        check_spd(&f, band.len());
+    }
+
+    /// The same when coarsening stops because the mass dominates (τ = 10⁻⁷, a small shift:
+    /// levels 5832, 824).
+    #[test]
+    fn factored_preconditioner_is_spd_with_a_mass_dominated_coarsest_level() {
+        let (g, band) = shell(0.3);
+        let f = Factored::new(&g, &band, 1e-7, 1.6);
+        let last = f.levels.last().unwrap();
+        assert!(f.depth() >= 2, "levels {:?}", f.sizes());
+        assert!(
+            last.mass_dominated() && last.len() >= MIN_CELLS,
+            "{:?}",
+            f.sizes()
+        );
+        check_spd(&f, band.len());
     }
 
     /// q(λ)/(1 + aλ)³ with the chosen a stays within a factor 7 for τ from 10⁻⁴ to 1.

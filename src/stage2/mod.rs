@@ -38,6 +38,7 @@ pub mod scene;
 pub mod steady;
 
 pub use checkpoint::{read_checkpoint, CHECKPOINT_FILE, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION};
+pub use kappa::vbs_kappa;
 pub use outputs::{asphericity, peak_memory_mb, MorphSummary, SurfaceRef, TimeSeries};
 pub use particles::{centroid, particles_3d, Particle3};
 pub use scene::{MorphScene, StiffnessModel};
@@ -253,13 +254,13 @@ impl Setup {
 }
 
 /// A fresh start: ρ extended from stage one into the layer, the optional diffuse-PFC relaxation,
-/// the 3-D particles and κ_N from them.
+/// the 3-D particles and κ_N from them; also the cells the κ_N floor raised.
 fn fresh_start(
     scene: &MorphScene,
     s: &Setup,
     m: &mut Morph,
     evo: impl Fn(MorphError) -> Stage2Error,
-) -> Result<Record, Stage2Error> {
+) -> Result<(Record, usize), Stage2Error> {
     let none = |err| Stage2Error::Evolution {
         err,
         checkpoint: "(none)".into(),
@@ -286,8 +287,9 @@ fn fresh_start(
         defects_initial: parts.iter().filter(|p| p.coordination != 6).count(),
         ..Record::default()
     };
-    m.kappa_n = kappa::build_kappa(scene, m, &parts, s.art.resolved.lattice_spacing)?;
-    Ok(record)
+    let (kn, floored) = kappa::build_kappa(scene, m, &parts, s.art.resolved.lattice_spacing)?;
+    m.kappa_n = kn;
+    Ok((record, floored))
 }
 
 /// The state after the last step that passed: restored into the checkpoint on a failure.
@@ -493,6 +495,8 @@ pub fn run(
         }
         other => other,
     };
+    // Cells the VBS floor raised in the κ_N last built; unknown after a resume until a rebuild.
+    let mut floor_cells = None;
     let (mut rec, wall_before) = if opts.resume && ck.path.exists() {
         let r = ck.load(m.grid.len(), outputs.len())?;
         m.state = r.state;
@@ -506,7 +510,9 @@ pub fn run(
             msg: "a checkpoint of an older capsid (JSON, before the binary checkpoint.bin): this build cannot resume it; remove it or run without --resume".into(),
         });
     } else {
-        (fresh_start(scene, &setup, &mut m, none)?, 0.0)
+        let (rec, floored) = fresh_start(scene, &setup, &mut m, none)?;
+        floor_cells = Some(floored);
+        (rec, 0.0)
     };
     let wall = |start: &Instant| wall_before + start.elapsed().as_secs_f64();
     let steps_total = (scene.t_end / scene.tau).round() as usize;
@@ -576,8 +582,10 @@ pub fn run(
             };
             // Keep the previous κ_N when the particles cannot be triangulated (coordination 0).
             if parts.len() >= 4 && parts.iter().all(|p| p.coordination > 0) {
-                m.kappa_n =
+                let (kn, floored) =
                     kappa::build_kappa(scene, &m, &parts, setup.art.resolved.lattice_spacing)?;
+                m.kappa_n = kn;
+                floor_cells = Some(floored);
                 // κ_N changed without a gradient step: the energy reference starts anew.
                 rec.last_total = None;
             }
@@ -612,6 +620,7 @@ pub fn run(
         &m,
         &rec,
         steady_stop,
+        floor_cells,
         wall(&start),
         unsaved,
     ) {
@@ -633,6 +642,7 @@ fn summarise(
     m: &Morph,
     rec: &Record,
     steady_stop: bool,
+    kappa_floor_cells: Option<usize>,
     wall: f64,
     evo: impl Fn(MorphError) -> Stage2Error,
 ) -> Result<MorphSummary, Stage2Error> {
@@ -677,6 +687,7 @@ fn summarise(
         peak_memory_mb: peak_memory_mb(),
         final_energies: m.energies().map_err(&evo)?,
         final_particles: parts,
+        kappa_floor_cells,
         stop: Some(StopInfo {
             reason: if steady_stop { "steady" } else { "t_end" }.into(),
             time: m.state.time,

@@ -112,6 +112,10 @@ pub struct MorphSummary {
     pub peak_memory_mb: f64,
     pub final_energies: Energies,
     pub final_particles: Vec<Particle3>,
+    /// Cells the VBS κ_N floor raised in the κ_N last built (0 for DDL; absent after a resume
+    /// with no rebuild since, and in summaries of older builds).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kappa_floor_cells: Option<usize>,
     /// Steady state or t_end, and when (absent in summaries of older builds).
     #[serde(default)]
     pub stop: Option<StopInfo>,
