@@ -71,8 +71,8 @@ fn factored_cg_grows_slower_than_jacobi() {
         its.push((f, j));
     }
     // Bound: halving h (at κ = h or at fixed κ) or τ × 10 at most doubles the count (not flat:
-    // 12 → 22 measured); Jacobi's grows 8× when h is halved ((τλ_max³)^½, λ_max ∝ h⁻²) and 3×
-    // for τ × 10, and the factored count grows by less in every pair.
+    // 12 → 22 measured); Jacobi's grows 8× when h is halved ((τλ_max³)^½, λ_max ∝ h⁻²; 9–11×
+    // measured) and 1.7–3.4× for τ × 10, and the factored count grows by less in every pair.
     let pairs = [(0, 1), (0, 2), (0, 3), (3, 4), (1, 4)];
     for (a, b) in pairs {
         assert!(
