@@ -99,12 +99,9 @@ fn main() {
     if wanted("fig7_1") {
         let from = artifact("stages/fig7_s1_n32.json", "s1_n32", &tmp);
         for kh in [0.6, 0.3] {
-            let mut sc: MorphScene =
-                scene::load(Path::new("stages/fig7_1.json")).expect("stage-two scene");
+            let mut sc = first_steps("stages/fig7_1.json", steps);
             sc.kappa = kh;
             sc.h = kh;
-            sc.t_end = steps as f64 * sc.tau;
-            sc.output_times = vec![0.0, sc.t_end];
             for pc in pcs {
                 sc.density_preconditioner = pc;
                 let label = format!("fig7_1 κ = h = {kh} (first {steps} steps)");
@@ -114,10 +111,7 @@ fn main() {
     }
     if wanted("fig7_4") {
         let from = artifact("stages/fig7_s1_n9.json", "s1_n9", &tmp);
-        let mut sc: MorphScene =
-            scene::load(Path::new("stages/fig7_4.json")).expect("stage-two scene");
-        sc.t_end = steps as f64 * sc.tau;
-        sc.output_times = vec![0.0, sc.t_end];
+        let mut sc = first_steps("stages/fig7_4.json", steps);
         for pc in pcs {
             sc.density_preconditioner = pc;
             let label = format!("fig7_4 (first {steps} steps)");
@@ -125,4 +119,12 @@ fn main() {
         }
     }
     let _ = std::fs::remove_dir_all(&tmp);
+}
+
+/// The scene at `path`, cut to its first `steps` steps with outputs at the start and the end.
+fn first_steps(path: &str, steps: usize) -> MorphScene {
+    let mut sc: MorphScene = scene::load(Path::new(path)).expect("stage-two scene");
+    sc.t_end = steps as f64 * sc.tau;
+    sc.output_times = vec![0.0, sc.t_end];
+    sc
 }

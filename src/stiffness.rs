@@ -467,6 +467,27 @@ pub fn limit_neighbour_ratio(
     limit_neighbour_ratio_passes(grid, kn, ratio).0
 }
 
+/// Raises κ_N at cell i to 1/ratio of its stiffest face neighbour if it is below; true if raised.
+fn raise_to_neighbours(
+    grid: &crate::diffuse::grid::Grid,
+    kn: &mut [f64],
+    i: usize,
+    ratio: f64,
+) -> bool {
+    let mx = grid
+        .face_neighbours(i)
+        .iter()
+        .flatten()
+        .map(|&j| kn[j])
+        .fold(f64::NEG_INFINITY, f64::max);
+    if kn[i] * ratio < mx {
+        kn[i] = mx / ratio;
+        true
+    } else {
+        false
+    }
+}
+
 /// [`limit_neighbour_ratio`] and the number of sweeps it took. Sweeps alternate forward and
 /// backward, so a value travels either way in one pass; the fixed point (the least one, each
 /// raised value mx/ratio from the final field) is the same as with one-way sweeps.
@@ -482,14 +503,7 @@ pub fn limit_neighbour_ratio_passes(
         let mut changed = false;
         for t in 0..n {
             let i = if pass % 2 == 0 { t } else { n - 1 - t };
-            let mx = grid
-                .face_neighbours(i)
-                .iter()
-                .flatten()
-                .map(|&j| kn[j])
-                .fold(f64::NEG_INFINITY, f64::max);
-            if kn[i] * ratio < mx {
-                kn[i] = mx / ratio;
+            if raise_to_neighbours(grid, kn, i, ratio) {
                 raised[i] = true;
                 changed = true;
             }
@@ -737,16 +751,9 @@ mod tests {
         let mut raised = vec![false; kn.len()];
         for pass in 1.. {
             let mut changed = false;
-            for i in 0..kn.len() {
-                let mx = g
-                    .face_neighbours(i)
-                    .iter()
-                    .flatten()
-                    .map(|&j| kn[j])
-                    .fold(f64::NEG_INFINITY, f64::max);
-                if kn[i] * ratio < mx {
-                    kn[i] = mx / ratio;
-                    raised[i] = true;
+            for (i, r) in raised.iter_mut().enumerate() {
+                if super::raise_to_neighbours(g, kn, i, ratio) {
+                    *r = true;
                     changed = true;
                 }
             }
