@@ -17,7 +17,7 @@ DOCS_FIG7 := fig7_1.png fig7_2.png fig7_3.png fig7_4.png fig7_5.svg fig7_6.png
 # particles, ~25 min) is last, so an interrupted run has the small figures done.
 FIG7_RUNS := fig7_1:n32 fig7_2_n6:n6 fig7_2_n9:n9 fig7_2_n12:n12 fig7_4:n9 fig7_6_n9:n9 fig7_6_n12:n12 fig7_6_n32:n32 fig7_6_n93:n93 fig7_3:n344
 
-.PHONY: all build fig5 fig7 fig7-large chart study test test-rust test-verify verify bench lint clean-data
+.PHONY: all build fig5 fig7 fig7-large chart study study-kappa test test-rust test-verify verify bench lint clean-data
 
 all: build
 
@@ -86,6 +86,41 @@ study: build
 	done
 	$(BIN) study --data data/study
 	cp $(addprefix data/study/,$(DOCS_STUDY)) docs/
+
+# The interface-width limit (opt-in, not part of `make study`: ≈ 1.5 h on 2 cores, the κ = 0.3
+# DDL run alone ≈ 1 h): the Fig 7.1 (DDL, N = 32) and Fig 7.6 N = 9 (VBS) scenes at κ = h = 0.6,
+# 0.42, 0.3 into data/study/kappa/<scene>, then study_kappa.{svg,png,json}. Keep/resume as in
+# `make fig7`: a run whose summary.json is newer than its scene and artifact is kept, a checkpoint
+# newer than its scene resumes. A failed run does not stop the others; the figure is drawn from
+# the finished ones (the failed are listed as unfinished) and the target then fails.
+KAPPA_RUNS := $(foreach s,fig7_6_n9:n9 fig7_1:n32,$(foreach k,0.6 0.42 0.3,$(word 1,$(subst :, ,$(s)))_k$(k):$(word 2,$(subst :, ,$(s)))))
+KAPPA_S1 := data/fig7/s1_n9/defects.json data/fig7/s1_n32/defects.json
+
+# A stage-one artifact of the Fig 7 scenes, remade when its scene is newer (as `make fig7` does).
+data/fig7/s1_%/defects.json: stages/fig7_s1_%.json | build
+	@mkdir -p data/fig7
+	$(BIN) pfc --scene $< --out data/fig7/s1_$* > data/fig7/s1_$*.log 2>&1 || { cat data/fig7/s1_$*.log; exit 1; }
+
+study-kappa: build $(KAPPA_S1)
+	@mkdir -p data/study/kappa
+	@failed=""; for pair in $(KAPPA_RUNS); do \
+	  run=$${pair%%:*}; s1=$${pair##*:}; \
+	  a=data/fig7/s1_$$s1/defects.json; sc=stages/study/kappa/$$run.json; d=data/study/kappa/$$run; \
+	  o=$$d/summary.json; \
+	  if [ ! -f $$o ] || [ $$sc -nt $$o ] || [ $$a -nt $$o ]; then \
+	    echo "stage two: $$run (from $$a)"; \
+	    c=$$d/checkpoint.bin; r=""; \
+	    if [ -f $$c ] && [ $$sc -nt $$c ]; then rm $$c; fi; \
+	    [ -f $$c ] && r=--resume; \
+	    if $(BIN) morph --scene $$sc --from $$a --out $$d $$r > $$d.log 2>&1; then \
+	      tail -n 2 $$d.log | head -n 1; \
+	    else \
+	      tail -n 1 $$d.log; failed="$$failed $$run"; \
+	    fi; \
+	  fi; \
+	done; \
+	$(BIN) study --data data/study --kappa && cp data/study/study_kappa.svg docs/ || exit 1; \
+	if [ -n "$$failed" ]; then echo "study-kappa: failed:$$failed (see data/study/kappa/<run>.log)"; exit 1; fi
 
 $(VENV)/.installed: verify/requirements.txt
 	python3 -m venv $(VENV)

@@ -109,10 +109,14 @@ enum Command {
         data: PathBuf,
     },
     /// Size study: Δe, Δg and R*/R(N) against N with fits, from the rstar.json under a directory
-    /// (default data/study); writes study_*.svg/png and study.json there.
+    /// (default data/study); writes study_*.svg/png and study.json there. When <data>/kappa holds
+    /// stage-two runs named <family>_k<κ>, also the interface-width limit (study_kappa.*).
     Study {
         #[arg(long, default_value = "data/study")]
         data: PathBuf,
+        /// Only the interface-width limit, from <data>/kappa.
+        #[arg(long)]
+        kappa: bool,
     },
 }
 
@@ -296,31 +300,81 @@ fn run() -> Result<()> {
                 println!("wrote {}", w.display());
             }
         }
-        Command::Study { data } => {
-            let r = capsid::study::study(&data)
+        Command::Study { data, kappa } => {
+            let all = capsid::study::study_all(&data, kappa)
                 .with_context(|| format!("capsid study --data {}", data.display()))?;
-            for row in &r.rows {
-                let rule = row.at_rule.as_ref();
-                let f = |v: Option<f64>| v.map_or("missing".to_string(), |v| format!("{v:.4}"));
-                println!(
-                    "N = {}: R*/R(N) = {:.4}{}, Δe at R* {:.4}, at R(N) {}, Δg at R* {:.4}, at R(N) {}",
-                    row.n,
-                    row.r_star_over_r_rule,
-                    match (row.excluded_lower, row.excluded_upper) {
-                        (true, _) => " (lower edge)",
-                        (_, true) => " (upper edge)",
-                        _ => "",
-                    },
-                    row.at_r_star.delta_e,
-                    f(rule.map(|d| d.delta_e)),
-                    row.at_r_star.delta_g,
-                    f(rule.map(|d| d.delta_g)),
-                );
+            if let Some(r) = &all.size {
+                print_size_study(r);
             }
-            for w in &r.files {
-                println!("wrote {}", w.display());
+            if let Some(k) = &all.kappa {
+                print_kappa_study(k);
             }
         }
     }
     Ok(())
+}
+
+fn print_size_study(r: &capsid::study::StudyReport) {
+    for row in &r.rows {
+        let rule = row.at_rule.as_ref();
+        let f = |v: Option<f64>| v.map_or("missing".to_string(), |v| format!("{v:.4}"));
+        println!(
+            "N = {}: R*/R(N) = {:.4}{}, Δe at R* {:.4}, at R(N) {}, Δg at R* {:.4}, at R(N) {}",
+            row.n,
+            row.r_star_over_r_rule,
+            match (row.excluded_lower, row.excluded_upper) {
+                (true, _) => " (lower edge)",
+                (_, true) => " (upper edge)",
+                _ => "",
+            },
+            row.at_r_star.delta_e,
+            f(rule.map(|d| d.delta_e)),
+            row.at_r_star.delta_g,
+            f(rule.map(|d| d.delta_g)),
+        );
+    }
+    for w in &r.files {
+        println!("wrote {}", w.display());
+    }
+}
+
+fn print_kappa_study(k: &capsid::study::kappa::KappaReport) {
+    for f in &k.families {
+        for r in &f.runs {
+            println!(
+                "{}: κ = h = {}, {} steps to t = {}, asphericity {:.4e}",
+                r.scene_name, r.kappa, r.steps, r.simulated_time, r.asphericity
+            );
+        }
+        for s in &f.steps {
+            println!(
+                "{}: κ {} -> {}: Hausdorff {:.4} (= {:.3e} R), asphericity change {:+.2}%",
+                f.family,
+                s.kappa_coarse,
+                s.kappa_fine,
+                s.hausdorff,
+                s.hausdorff_over_r,
+                100.0 * s.asphericity_rel_change
+            );
+        }
+        if let Some(o) = &f.observed_rate {
+            match o.order {
+                Some(p) => println!(
+                    "{}: observed rate p = {p:.2} over κ = {:?}; κ = {} is about {:.4} (= {:.3e} R) from the κ -> 0 shape at that rate",
+                    f.family,
+                    o.kappas,
+                    o.kappas[0],
+                    o.extrapolated_error.unwrap_or(f64::NAN),
+                    o.extrapolated_error_over_r.unwrap_or(f64::NAN)
+                ),
+                None => println!("{}: {}", f.family, o.note),
+            }
+        }
+    }
+    for u in &k.unfinished {
+        println!("unfinished (not used): {u}");
+    }
+    for w in &k.files {
+        println!("wrote {}", w.display());
+    }
 }

@@ -11,6 +11,10 @@
 //! The value at R(N) is the search's point at that radius (the search starts at the scene's R₀,
 //! which is R(N) for a scene with `particles`). A search whose scene gives another radius (N = 812,
 //! whose R(N) loses the state) has no such point: it is reported as missing, never interpolated.
+//!
+//! The interface-width limit of stage two (`<data>/kappa/`, `study_kappa.*`) is [`kappa`].
+
+pub mod kappa;
 
 use crate::figures::svg_to_png;
 use crate::io::{write_atomic, write_json, IoError};
@@ -32,8 +36,17 @@ pub enum StudyError {
         path: String,
         err: serde_json::Error,
     },
+    #[error("{path}: not a valid stage-two summary.json: {err}")]
+    ParseSummary {
+        path: String,
+        err: serde_json::Error,
+    },
     #[error("{path}: {msg}")]
     Invalid { path: String, msg: String },
+    #[error("{dir}: no finished stage-two run in its subdirectories ({unfinished} unfinished; run `make study-kappa`)")]
+    NoKappaRuns { dir: String, unfinished: usize },
+    #[error("{dir}: nothing to study: no rstar.json in it or its subdirectories, and no runs in {dir}/kappa")]
+    Nothing { dir: String },
     #[error("two R* searches for N = {n}: {first} and {second}")]
     Duplicate {
         n: usize,
@@ -597,6 +610,53 @@ pub fn study(data: &Path) -> Result<StudyReport> {
     )?;
     files.push(f);
     Ok(StudyReport { rows, fits, files })
+}
+
+/// What [`study_all`] drew: the size study, the κ study, either or both.
+#[derive(Clone, Debug)]
+pub struct StudyAll {
+    pub size: Option<StudyReport>,
+    pub kappa: Option<kappa::KappaReport>,
+}
+
+/// `capsid study --data <data> [--kappa]`: the size study (skipped, when `<data>/kappa` has runs,
+/// if there is no rstar.json) and the κ study when `<data>/kappa` has run directories; with
+/// `kappa_only`, the κ study alone.
+pub fn study_all(data: &Path, kappa_only: bool) -> Result<StudyAll> {
+    let kdir = data.join("kappa");
+    let command = format!(
+        "capsid study --data {}{}",
+        data.display(),
+        if kappa_only { " --kappa" } else { "" }
+    );
+    if kappa_only {
+        let k = kappa::kappa_study(&kdir, data, &command)?;
+        return Ok(StudyAll {
+            size: None,
+            kappa: Some(k),
+        });
+    }
+    let has_kappa = kappa::has_runs(&kdir);
+    let size = match study(data) {
+        Ok(r) => Some(r),
+        Err(StudyError::NoRuns { .. }) if has_kappa => None,
+        Err(e) => return Err(e),
+    };
+    let kappa = match has_kappa {
+        true => match kappa::kappa_study(&kdir, data, &command) {
+            Ok(k) => Some(k),
+            // Only unfinished runs: nothing to draw yet.
+            Err(StudyError::NoKappaRuns { .. }) if size.is_some() => None,
+            Err(StudyError::NoKappaRuns { .. }) => {
+                return Err(StudyError::Nothing {
+                    dir: data.display().to_string(),
+                })
+            }
+            Err(e) => return Err(e),
+        },
+        false => None,
+    };
+    Ok(StudyAll { size, kappa })
 }
 
 #[cfg(test)]

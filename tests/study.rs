@@ -221,3 +221,292 @@ fn malformed_or_missing_rstar_json_is_named() {
     assert!(e.contains("N = 42") && e.contains("good/rstar.json"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+// ---------------------------------------------------------------------------------------------
+// The interface-width limit (`capsid study --kappa`): fake run directories whose final surfaces
+// are one geodesic mesh scaled to known radii. For two such meshes the outer vertices sit on the
+// radial normals of the inner ones, so the Hausdorff distance is exactly the radius gap.
+
+use capsid::stage2::{MorphSummary, StopInfo, SurfaceRef};
+use capsid::study::kappa;
+
+fn sphere_mesh(r: f64) -> capsid::io::TriMeshData {
+    let m = capsid::mesh::SphereMesh::geodesic(6, r);
+    capsid::io::TriMeshData {
+        points: m.vertices,
+        triangles: m.triangles,
+        point_data: vec![],
+    }
+}
+
+fn summary(name: &str, k: f64, asph: f64, sha: &str) -> MorphSummary {
+    MorphSummary {
+        schema: "capsid-morph".into(),
+        schema_version: 1,
+        scene_name: name.into(),
+        scene: serde_json::json!({"name": name, "kappa": k, "h": k, "stiffness": {"kind": "vbs"}}),
+        from: "data/fig7/s1_n9/defects.json".into(),
+        from_sha256: sha.into(),
+        radius: 5.6,
+        grid_spacing: k,
+        grid_cells: [50, 50, 50],
+        box_half_width: 15.0,
+        area_penalty: true,
+        particles_stage1: 9,
+        particles_initial: 9,
+        particles_final: 9,
+        defects_initial: 9,
+        defects_final: 9,
+        defect_directions: vec![],
+        asphericity: asph,
+        surfaces: vec![
+            SurfaceRef {
+                file: "surface_0000.vtu".into(),
+                time: 0.0,
+            },
+            SurfaceRef {
+                file: "surface_0001.vtu".into(),
+                time: 30.0,
+            },
+        ],
+        steps: 300,
+        simulated_time: 30.0,
+        wall_time_s: 60.0,
+        mean_phi_iterations: 10.0,
+        mean_rho_iterations: 20.0,
+        seconds_per_step: 0.2,
+        peak_memory_mb: 40.0,
+        final_energies: Default::default(),
+        final_particles: vec![],
+        kappa_floor_cells: Some(0),
+        stop: Some(StopInfo {
+            reason: "t_end".into(),
+            time: 30.0,
+            asphericity_rate: None,
+            energy_rate: None,
+        }),
+    }
+}
+
+/// A finished run `<kdir>/<name>` whose final surface is a sphere of radius r (the first one,
+/// at t = 0, a sphere of radius 1 that must not be used).
+fn fake_run(kdir: &Path, name: &str, k: f64, r: f64, asph: f64) {
+    let d = kdir.join(name);
+    std::fs::create_dir_all(&d).unwrap();
+    for (f, radius) in [("surface_0000.vtu", 1.0), ("surface_0001.vtu", r)] {
+        let vtu = capsid::io::vtu_string(&sphere_mesh(radius));
+        std::fs::write(d.join(f), vtu).unwrap();
+    }
+    capsid::io::write_json(&d.join("summary.json"), &summary(name, k, asph, "abc")).unwrap();
+}
+
+#[test]
+fn kappa_study_measures_the_radius_gaps_and_writes_every_point() {
+    let data = tmpdir("kappa-ok");
+    let kdir = data.join("kappa");
+    // Family "vbs9": R(κ) = 5 + κ², so H between successive κ is κ_i² − κ_j² and the observed
+    // rate is 2; the κ = 0.6 shape is 0.36 from the κ → 0 one.
+    let ks = [0.6, 0.42, 0.3];
+    let asph = [0.012, 0.010, 0.009];
+    for (&k, &a) in ks.iter().zip(&asph) {
+        fake_run(&kdir, &format!("vbs9_k{k}"), k, 5.0 + k * k, a);
+    }
+    // Family "ddl": two κ only.
+    fake_run(&kdir, "ddl_k0.6", 0.6, 3.0, 0.02);
+    fake_run(&kdir, "ddl_k0.3", 0.3, 3.5, 0.01);
+    // An unfinished run (checkpoint only) is listed, not used; files beside the runs are ignored.
+    std::fs::create_dir_all(kdir.join("vbs9_k0.2")).unwrap();
+    std::fs::write(kdir.join("vbs9_k0.2/checkpoint.bin"), b"x").unwrap();
+    std::fs::write(kdir.join("vbs9_k0.6.log"), b"log").unwrap();
+
+    let all = study::study_all(&data, false).unwrap();
+    assert!(all.size.is_none(), "no rstar.json: no size study");
+    let rep = all.kappa.unwrap();
+    assert_eq!(rep.unfinished.len(), 1);
+    assert!(
+        rep.unfinished[0].ends_with("vbs9_k0.2"),
+        "{:?}",
+        rep.unfinished
+    );
+    for f in ["study_kappa.svg", "study_kappa.png", "study_kappa.json"] {
+        assert!(std::fs::metadata(data.join(f)).unwrap().len() > 500, "{f}");
+    }
+    let svg = std::fs::read_to_string(data.join("study_kappa.svg")).unwrap();
+    for label in [
+        "interface width κ (= h), dimensionless",
+        "asphericity ⟨ΔR²⟩/R̄² (dimensionless)",
+        "Hausdorff distance / stage-one radius R (dimensionless)",
+        "vbs9 (VBS, N = 9, R = 5.600)",
+    ] {
+        assert!(svg.contains(label), "{label}");
+    }
+
+    let js: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("study_kappa.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        js["command"],
+        "capsid study --data ".to_string() + &data.display().to_string()
+    );
+    let fams = js["families"].as_array().unwrap();
+    assert_eq!(fams.len(), 2);
+    assert_eq!(fams[0]["family"], "ddl");
+    let v = &fams[1];
+    assert_eq!(v["family"], "vbs9");
+    assert_eq!(v["model"], "vbs");
+    let kappas: Vec<f64> = v["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["kappa"].as_f64().unwrap())
+        .collect();
+    assert_eq!(kappas, ks);
+    let steps = v["steps"].as_array().unwrap();
+    assert_eq!(steps.len(), 2);
+    for (s, w) in steps.iter().zip(ks.windows(2)) {
+        let gap = w[0] * w[0] - w[1] * w[1];
+        let h = s["hausdorff"].as_f64().unwrap();
+        assert!((h - gap).abs() < 1e-9, "{s}: gap {gap}");
+        assert!((s["hausdorff_over_r"].as_f64().unwrap() - gap / 5.6).abs() < 1e-9);
+        assert!(s["centroid_offset"].as_f64().unwrap() < 1e-9, "{s}");
+    }
+    let rel = steps[0]["asphericity_rel_change"].as_f64().unwrap();
+    assert!((rel - (0.010 - 0.012) / 0.010).abs() < 1e-12, "{rel}");
+    let c = &v["coarsest_to_finest"];
+    assert!(
+        (c["hausdorff"].as_f64().unwrap() - (0.36 - 0.09)).abs() < 1e-9,
+        "{c}"
+    );
+    let o = &v["observed_rate"];
+    assert!((o["order"].as_f64().unwrap() - 2.0).abs() < 1e-6, "{o}");
+    assert!(
+        (o["extrapolated_error"].as_f64().unwrap() - 0.36).abs() < 1e-6,
+        "{o}"
+    );
+    // Two κ: no rate; the one step is also the coarsest-to-finest distance.
+    let d = &fams[0];
+    assert!(d["observed_rate"].is_null());
+    assert!((d["steps"][0]["hausdorff"].as_f64().unwrap() - 0.5).abs() < 1e-9);
+    assert_eq!(d["coarsest_to_finest"], d["steps"][0]);
+
+    // Every plotted point is in the JSON: asphericity (2 + 3 points), then the Hausdorff panel
+    // (ddl: 1 step; vbs9: 2 steps and the coarsest-to-finest point).
+    let figs = js["figures"].as_array().unwrap();
+    let lens = |f: &serde_json::Value| -> Vec<usize> {
+        f["series"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["points"].as_array().unwrap().len())
+            .collect()
+    };
+    assert_eq!(lens(&figs[0]), [2, 3]);
+    assert_eq!(lens(&figs[1]), [1, 2, 1]);
+    // Asphericity relative to the smallest κ: (0.012 − 0.009)/0.009 at κ = 0.6, 0 at κ = 0.3.
+    assert_eq!(lens(&figs[2]), [2, 3]);
+    let p = &figs[2]["series"][1]["points"];
+    assert!((p[0][1].as_f64().unwrap() - 1.0 / 3.0).abs() < 1e-12, "{p}");
+    assert_eq!(p[2][1].as_f64().unwrap(), 0.0);
+    assert_eq!(
+        figs[0]["series"][1]["points"][2],
+        serde_json::json!([0.3, 0.009])
+    );
+    assert_eq!(figs[0]["x_label"], "interface width κ (= h), dimensionless");
+    let _ = std::fs::remove_dir_all(&data);
+}
+
+#[test]
+fn kappa_study_names_missing_or_malformed_summaries() {
+    let data = tmpdir("kappa-bad");
+    let kdir = data.join("kappa");
+    // Nothing at all: the size study's error; only an unfinished run: nothing to study.
+    let e = study::study_all(&data, false).unwrap_err().to_string();
+    assert!(e.contains("no rstar.json"), "{e}");
+    std::fs::create_dir_all(kdir.join("a_k0.6")).unwrap();
+    std::fs::write(kdir.join("a_k0.6/.capsid.lock"), b"1").unwrap();
+    let e = study::study_all(&data, false).unwrap_err().to_string();
+    assert!(e.contains("nothing to study"), "{e}");
+    let e = study::study_all(&data, true).unwrap_err().to_string();
+    assert!(
+        e.contains("no finished stage-two run") && e.contains("1 unfinished"),
+        "{e}"
+    );
+
+    // A run directory without summary.json (and no checkpoint): the file is named.
+    std::fs::create_dir_all(kdir.join("a_k0.42")).unwrap();
+    let e = study::study_all(&data, true).unwrap_err().to_string();
+    assert!(e.contains("a_k0.42/summary.json"), "{e}");
+
+    // A summary.json lacking a field: the file and the field are named.
+    let mut v = serde_json::to_value(summary("a_k0.42", 0.42, 0.01, "abc")).unwrap();
+    v.as_object_mut().unwrap().remove("asphericity");
+    capsid::io::write_json(&kdir.join("a_k0.42/summary.json"), &v).unwrap();
+    let e = study::study_all(&data, true).unwrap_err().to_string();
+    assert!(
+        e.contains("a_k0.42/summary.json") && e.contains("asphericity"),
+        "{e}"
+    );
+    std::fs::write(kdir.join("a_k0.42/summary.json"), "{\"schema\":").unwrap();
+    let e = study::study_all(&data, true).unwrap_err().to_string();
+    assert!(
+        e.contains("a_k0.42/summary.json") && e.contains("not a valid stage-two summary.json"),
+        "{e}"
+    );
+
+    // A name without _k<κ>, or one that disagrees with scene.kappa.
+    let _ = std::fs::remove_dir_all(kdir.join("a_k0.42"));
+    fake_run(&kdir, "a_k0.42", 0.42, 5.0, 0.01);
+    let mut s = summary("plain", 0.42, 0.01, "abc");
+    let p = kdir.join("a_k0.42/summary.json");
+    capsid::io::write_json(&p, &s).unwrap();
+    let e = study::study_all(&data, true).unwrap_err().to_string();
+    assert!(
+        e.contains("a_k0.42/summary.json") && e.contains("_k<κ>"),
+        "{e}"
+    );
+    s.scene_name = "a_k0.3".into();
+    capsid::io::write_json(&p, &s).unwrap();
+    let e = study::study_all(&data, true).unwrap_err().to_string();
+    assert!(e.contains("scene.kappa = 0.42") && e.contains("0.3"), "{e}");
+
+    // A missing final surface file is named; so are runs of one family from two artifacts.
+    capsid::io::write_json(&p, &summary("a_k0.42", 0.42, 0.01, "abc")).unwrap();
+    std::fs::remove_file(kdir.join("a_k0.42/surface_0001.vtu")).unwrap();
+    let e = study::study_all(&data, true).unwrap_err().to_string();
+    assert!(e.contains("a_k0.42/surface_0001.vtu"), "{e}");
+    fake_run(&kdir, "a_k0.42", 0.42, 5.0, 0.01);
+    fake_run(&kdir, "a_k0.3", 0.3, 5.1, 0.01);
+    capsid::io::write_json(
+        &kdir.join("a_k0.3/summary.json"),
+        &summary("a_k0.3", 0.3, 0.01, "other"),
+    )
+    .unwrap();
+    let e = study::study_all(&data, true).unwrap_err().to_string();
+    assert!(
+        e.contains("a_k0.3/summary.json") && e.contains("from_sha256"),
+        "{e}"
+    );
+    // Fixed, the two finished runs are used and the locked one is listed as unfinished.
+    fake_run(&kdir, "a_k0.3", 0.3, 5.1, 0.01);
+    let k = study::study_all(&data, true).unwrap().kappa.unwrap();
+    assert_eq!(k.families[0].runs.len(), 2);
+    assert_eq!(k.unfinished.len(), 1);
+    let _ = std::fs::remove_dir_all(&data);
+}
+
+#[test]
+fn kappa_names_and_observed_order() {
+    assert_eq!(
+        kappa::split_name("fig7_6_n9_k0.42"),
+        Some(("fig7_6_n9", 0.42))
+    );
+    assert_eq!(kappa::split_name("fig7_1_k0.3"), Some(("fig7_1", 0.3)));
+    assert_eq!(kappa::split_name("fig7_1"), None);
+    assert_eq!(kappa::split_name("_k0.3"), None);
+    assert_eq!(kappa::split_name("a_kx"), None);
+    // A constant κ ratio r: p = ln(H01/H12) / ln r.
+    let p = kappa::observed_order([0.8, 0.4, 0.2], 2f64.powf(1.5)).unwrap();
+    assert!((p - 1.5).abs() < 1e-9, "{p}");
+    // Distances that grow as κ shrinks fit no positive rate.
+    assert!(kappa::observed_order([0.6, 0.42, 0.3], 0.5).is_none());
+}

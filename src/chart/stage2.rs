@@ -12,35 +12,12 @@ use crate::plot::{LinePlot, Series, Style};
 use crate::scene::PfcScene;
 use crate::stage1::{self, RunOptions};
 use crate::stage2::{self, MorphScene, Outcome, Stage2Error, Stage2Options};
-use parry3d_f64::math::Vector;
-use parry3d_f64::query::PointQuery;
-use parry3d_f64::shape::TriMesh;
 use serde_json::json;
 use std::path::{Path, PathBuf};
 
-fn to_parry(m: &crate::io::TriMeshData) -> Result<TriMesh> {
-    let v: Vec<Vector> = m
-        .points
-        .iter()
-        .map(|p| Vector::new(p[0], p[1], p[2]))
-        .collect();
-    let t: Vec<[u32; 3]> = m
-        .triangles
-        .iter()
-        .map(|t| [t[0] as u32, t[1] as u32, t[2] as u32])
-        .collect();
-    TriMesh::new(v, t).map_err(|e| ChartError::Failed(format!("isosurface: {e:?}")))
-}
-
-/// Symmetric Hausdorff distance over the vertices of each mesh to the other mesh.
+/// Symmetric Hausdorff distance between two isosurfaces ([`crate::stage2::outputs::hausdorff`]).
 pub fn hausdorff(a: &crate::io::TriMeshData, b: &crate::io::TriMeshData) -> Result<f64> {
-    let (ta, tb) = (to_parry(a)?, to_parry(b)?);
-    let one = |pts: &[[f64; 3]], m: &TriMesh| {
-        pts.iter()
-            .map(|p| m.distance_to_local_point(Vector::new(p[0], p[1], p[2]), false))
-            .fold(0.0, f64::max)
-    };
-    Ok(one(&a.points, &tb).max(one(&b.points, &ta)))
+    crate::stage2::outputs::hausdorff(a, b).map_err(ChartError::Failed)
 }
 
 struct Run {

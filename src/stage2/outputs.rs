@@ -5,7 +5,11 @@ use super::steady::StopInfo;
 use super::Stage2Error;
 use crate::diffuse::evolution::{Energies, Morph};
 use crate::diffuse::isosurface::{extract_isosurface, SurfaceMesh};
+use crate::io::TriMeshData;
 use crate::mesh::{norm, sub};
+use parry3d_f64::math::Vector;
+use parry3d_f64::query::PointQuery;
+use parry3d_f64::shape::TriMesh;
 use serde::{Deserialize, Serialize};
 
 /// Mean-square asphericity ⟨ΔR²⟩/R̄² of a closed surface, area-weighted over triangle centroids.
@@ -48,6 +52,35 @@ pub fn asphericity(s: &SurfaceMesh) -> f64 {
         .map(|(c, a)| a * (norm(sub(*c, rc)) - rbar).powi(2))
         .sum::<f64>()
         / (area * rbar * rbar)
+}
+
+fn to_parry(m: &TriMeshData) -> Result<TriMesh, String> {
+    if m.triangles.is_empty() {
+        return Err("isosurface: no triangles".into());
+    }
+    let v: Vec<Vector> = m
+        .points
+        .iter()
+        .map(|p| Vector::new(p[0], p[1], p[2]))
+        .collect();
+    let t: Vec<[u32; 3]> = m
+        .triangles
+        .iter()
+        .map(|t| [t[0] as u32, t[1] as u32, t[2] as u32])
+        .collect();
+    TriMesh::new(v, t).map_err(|e| format!("isosurface: {e:?}"))
+}
+
+/// Symmetric Hausdorff distance between two closed surfaces: the largest distance from a vertex
+/// of either to the triangles of the other (parry3d point projection), in the meshes' units.
+pub fn hausdorff(a: &TriMeshData, b: &TriMeshData) -> Result<f64, String> {
+    let (ta, tb) = (to_parry(a)?, to_parry(b)?);
+    let one = |pts: &[[f64; 3]], m: &TriMesh| {
+        pts.iter()
+            .map(|p| m.distance_to_local_point(Vector::new(p[0], p[1], p[2]), false))
+            .fold(0.0, f64::max)
+    };
+    Ok(one(&a.points, &tb).max(one(&b.points, &ta)))
 }
 
 /// One row of the time series.
