@@ -342,8 +342,13 @@ fn print_kappa_study(k: &capsid::study::kappa::KappaReport) {
     for f in &k.families {
         for r in &f.runs {
             println!(
-                "{}: κ = h = {}, {} steps to t = {}, asphericity {:.4e}",
-                r.scene_name, r.kappa, r.steps, r.simulated_time, r.asphericity
+                "{}: κ = h = {}, {} steps to t = {} ({}), asphericity {:.4e}",
+                r.scene_name,
+                r.kappa,
+                r.steps,
+                r.simulated_time,
+                r.stop_reason.as_deref().unwrap_or("stop not recorded"),
+                r.asphericity
             );
         }
         for s in &f.steps {
