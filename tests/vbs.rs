@@ -81,6 +81,12 @@ struct Setup {
 /// 3-D particles, VBS κ_N (M_N = 300, β = 0.03 as Fig 7.6) from `stage2::vbs_kappa`, the
 /// driver's own κ_N path.
 fn setup(json: &Path, pr: &Probe) -> Setup {
+    let m = fresh(json, pr);
+    vbs_setup(m, pr)
+}
+
+/// The driver's fresh start up to the density: sphere φ and ρ extended from the artifact.
+fn fresh(json: &Path, pr: &Probe) -> Morph {
     let (art, mesh) = DefectsArtifact::load_checked(json).unwrap();
     let r = art.resolved.radius;
     let ncell = (2.0 * pr.half_width / pr.h).ceil();
@@ -122,6 +128,11 @@ fn setup(json: &Path, pr: &Probe) -> Setup {
     if m.p.couple_density {
         m.refresh_mu().unwrap();
     }
+    m
+}
+
+/// 3-D particles and the VBS κ_N of `stage2::vbs_kappa` on a fresh start.
+fn vbs_setup(mut m: Morph, pr: &Probe) -> Setup {
     let parts = particles_3d(&m).unwrap();
     let pos: Vec<[f64; 3]> = parts.iter().map(|p| p.position).collect();
     let (vbs, kn, raised) = vbs_kappa(&m, &parts, 300.0, 0.03, pr.delta).unwrap();
@@ -606,4 +617,52 @@ fn stage2_run_floors_vbs_and_records_the_cells() {
     assert!(raised >= 1);
     assert_eq!(v["kappa_floor_cells"].as_u64(), Some(raised as u64));
     let _ = std::fs::remove_dir_all(&out);
+}
+
+/// The spread max g − min g of the 3-D particles' g on a fresh start of the 9-particle scene at
+/// κ = h, after `relax` steps of the diffuse density alone (τ = 0.01, φ fixed).
+fn initial_g_spread(kappa: f64, relax: usize) -> (usize, f64) {
+    let pr = Probe {
+        kappa,
+        h: kappa,
+        tau: 0.01,
+        delta: 1.0,
+        tension: TensionScheme::Split,
+        solver: PhiSolver::Band,
+        half_width: 10.0,
+    };
+    let mut m = fresh(stage_one_n9(), &pr);
+    if relax > 0 {
+        m.relax_density(0.01, relax).unwrap();
+    }
+    let g: Vec<f64> = particles_3d(&m).unwrap().iter().map(|p| p.g).collect();
+    let (lo, hi) = g
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &x| {
+            (l.min(x), h.max(x))
+        });
+    (g.len(), hi - lo)
+}
+
+/// The density extended from the stage-one mesh is rough on a fine grid, and the particles' g
+/// (f − |∇ρ|² − ½(Δρ)² at the maxima) that VBS interpolates inherits it: at κ = h = 0.3 their
+/// spread is several times that at κ = h = 0.6, which made the VBS κ_N (and F_H at t = 0) grow
+/// as h shrinks. One step of density relaxation (the scene's `relax_time`) removes it: the
+/// spreads then agree. The VBS κ-sequence scenes relax for this reason (docs/study.md).
+#[test]
+fn vbs_g_on_a_fine_grid_needs_the_density_relaxed() {
+    let (n6, raw6) = initial_g_spread(0.6, 0);
+    let (n3, raw3) = initial_g_spread(0.3, 0);
+    let (m6, rel6) = initial_g_spread(0.6, 1);
+    let (m3, rel3) = initial_g_spread(0.3, 1);
+    assert_eq!([n6, n3, m6, m3], [9; 4]);
+    eprintln!("g spread: raw {raw6:.4} (h 0.6) {raw3:.4} (h 0.3); relaxed {rel6:.4} {rel3:.4}");
+    assert!(
+        raw3 > 3.0 * raw6,
+        "raw spreads {raw6} (h 0.6), {raw3} (h 0.3)"
+    );
+    assert!(
+        rel3 < 1.5 * rel6 && rel6 < 1.5 * rel3,
+        "relaxed spreads {rel6} (h 0.6), {rel3} (h 0.3)"
+    );
 }
