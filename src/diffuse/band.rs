@@ -119,9 +119,15 @@ impl Band {
 
     /// Λu = E⁻¹K u on the band.
     pub fn lambda(&self, u: &[f64]) -> Vec<f64> {
-        let mut out = self.k(u);
-        out.iter_mut().zip(&self.e).for_each(|(o, e)| *o /= e);
+        let mut out = vec![0.0; self.len()];
+        self.lambda_into(u, &mut out);
         out
+    }
+
+    /// out = Λu = E⁻¹Ku into a band vector.
+    pub fn lambda_into(&self, u: &[f64], out: &mut [f64]) {
+        self.k_apply(u, out);
+        out.iter_mut().zip(&self.e).for_each(|(o, e)| *o /= e);
     }
 
     /// Δ_κ u = E⁻¹∇·(E∇u) = −Λu on the band.

@@ -135,6 +135,8 @@ pub struct Factored {
     pub shift: f64,
     /// Scratch vectors per level: right-hand sides, corrections, products.
     work: RefCell<[Vec<Vec<f64>>; 3]>,
+    /// Scratch of [`Factored::apply`].
+    t: RefCell<Vec<f64>>,
 }
 
 impl Factored {
@@ -175,6 +177,7 @@ impl Factored {
             e: band.e.clone(),
             shift,
             work: RefCell::new(work),
+            t: RefCell::new(Vec::new()),
         }
     }
 
@@ -240,13 +243,15 @@ impl Factored {
     /// z = C E C E C r ≈ B⁻¹r up to the factor q(Λ)/(1 + aΛ)³.
     pub fn apply(&self, r: &[f64], z: &mut [f64]) {
         let n = r.len();
-        let mut t = vec![0.0; n];
+        let mut t = std::mem::take(&mut *self.t.borrow_mut());
+        t.resize(n, 0.0);
         self.cycle(r, &mut t);
         t.iter_mut().zip(&self.e).for_each(|(v, e)| *v *= e);
         self.cycle(&t, z);
         z.iter_mut().zip(&self.e).for_each(|(v, e)| *v *= e);
         t.copy_from_slice(z);
         self.cycle(&t, z);
+        *self.t.borrow_mut() = t;
     }
 }
 

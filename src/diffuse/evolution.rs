@@ -33,6 +33,7 @@ use crate::solvers::krylov::{
 };
 use rayon::prelude::*;
 use std::cell::Cell;
+use std::sync::Mutex;
 
 /// G(r) = r²(1 − r)².
 pub fn g_dw(r: f64) -> f64 {
@@ -364,6 +365,8 @@ pub struct Morph {
     pub state: MorphState,
     /// [`profile_margin`] of the last step attempted (also of one that failed).
     pub last_profile_margin: f64,
+    /// Scratch vectors of the solves, kept across steps.
+    pool: Pool,
 }
 
 impl Morph {
@@ -406,6 +409,7 @@ impl Morph {
                 density_spectral_tau: None,
             },
             last_profile_margin: f64::INFINITY,
+            pool: Pool::default(),
         };
         let e = m.e_kappa(&m.state.phi)?;
         m.a0 = m.grid.integrate(&e)?;
@@ -886,23 +890,29 @@ impl Morph {
             .sum::<f64>()
             .sqrt();
         let wm_c = &w_e[..nc];
-        // w = κΔx − κ⁻¹G''x on core ∪ ghost of the zero-extended x.
-        let w_ext = |xe: &[f64]| -> Vec<f64> {
-            let mut lx = vec![0.0; ne];
-            band.laplacian(xe, &mut lx);
-            (0..ne).map(|l| k * lx[l] - ddg_e[l] * xe[l] / k).collect()
-        };
+        let pool = &self.pool;
         let op_band = FnOperator::new(nc, |x: &[f64], y: &mut [f64]| {
-            let mut xe = Vec::new();
+            let mut xe = pool.zeros(ne + 1);
             band.extend_core(x, &mut xe);
-            let w = w_ext(&xe);
-            let mut knw: Vec<f64> = (0..ne).map(|l| kn_e[l] * w[l]).collect();
-            knw.push(0.0);
+            // w = κΔx − κ⁻¹G''x on core ∪ ghost of the zero-extended x.
+            let mut w = pool.zeros(ne);
+            band.laplacian(&xe, &mut w);
+            for l in 0..ne {
+                w[l] = k * w[l] - ddg_e[l] * xe[l] / k;
+            }
+            // κ_N w, zero-extended.
+            let mut knw = pool.zeros(ne + 1);
+            for l in 0..ne {
+                knw[l] = kn_e[l] * w[l];
+            }
             band.laplacian(&knw, y);
             let vol = vol_sign * p.m_v * h3 * x.iter().sum::<f64>();
             let area = area_rank_one * wm_c.iter().zip(x).map(|(a, b)| a * b).sum::<f64>();
             for l in 0..nc {
                 y[l] += c0 * x[l] - b_e[l] * w[l] + vol + area * wm_c[l];
+            }
+            for v in [xe, w, knw] {
+                pool.put(v);
             }
         });
         // Two levels for A: the shape modes exactly in the coarse space (PᵀAP factorised),
@@ -964,33 +974,44 @@ impl Morph {
             // breakdown (FGMRES takes any preconditioner; only the true residual decides).
             let q_solve = |r: &[f64], z: &mut [f64]| {
                 z.iter_mut().for_each(|v| *v = 0.0);
-                let its =
-                    conjugate_gradient(&q_apply, &q_precond, r, z, PHI_INNER_TOL, PHI_INNER_MAX)
-                        .unwrap_or_else(|e| {
-                            if matches!(e, KrylovError::Breakdown { .. }) {
-                                indefinite.set(true);
-                            }
-                            e.iterations()
-                        });
+                let its = conjugate_gradient(
+                    &q_apply,
+                    &q_precond,
+                    r,
+                    z,
+                    PHI_INNER_TOL,
+                    PHI_INNER_MAX,
+                    pool,
+                )
+                .unwrap_or_else(|e| {
+                    if matches!(e, KrylovError::Breakdown { .. }) {
+                        indefinite.set(true);
+                    }
+                    e.iterations()
+                });
                 inner.set(inner.get() + its);
             };
             let pre_band = FnPrecond(|r: &[f64], z: &mut [f64]| {
                 z.iter_mut().for_each(|v| *v = 0.0);
-                let mut r1 = r.to_vec();
+                let mut r1 = pool.copy(r);
                 if let Some(ca) = &coarse_a {
                     ca.correct(r, z);
-                    let mut az = vec![0.0; nc];
+                    let mut az = pool.zeros(nc);
                     op_band.apply(z, &mut az);
                     r1.iter_mut().zip(&az).for_each(|(a, b)| *a -= b);
+                    pool.put(az);
                 }
-                let mut t = vec![0.0; nc];
+                let mut t = pool.zeros(nc);
                 q_solve(&r1, &mut t);
                 for l in 0..nc {
                     t[l] /= kn_e[l];
                 }
-                let mut z2 = vec![0.0; nc];
+                let mut z2 = pool.zeros(nc);
                 q_solve(&t, &mut z2);
                 z.iter_mut().zip(&z2).for_each(|(a, b)| *a += b);
+                for v in [r1, t, z2] {
+                    pool.put(v);
+                }
             });
             let mut delta = vec![0.0; nc];
             match fgmres(&op_band, &pre_band, &res, &mut delta, &band_params) {
@@ -1071,13 +1092,22 @@ impl Morph {
             .collect();
         let s = 1.0 - p.epsilon + p.stabilization;
         // B ρ = Eρ + τK(sρ − 2Λρ + Λ²ρ), K u = −∇·(E∇u), Λ = E⁻¹K.
+        let pool = &self.pool;
         let apply_b = |x: &[f64], y: &mut [f64]| {
-            let lx = band.lambda(x);
-            let llx = band.lambda(&lx);
-            let q: Vec<f64> = (0..nb).map(|i| s * x[i] - 2.0 * lx[i] + llx[i]).collect();
+            let mut lx = pool.zeros(nb);
+            band.lambda_into(x, &mut lx);
+            let mut llx = pool.zeros(nb);
+            band.lambda_into(&lx, &mut llx);
+            let mut q = pool.zeros(nb);
+            for i in 0..nb {
+                q[i] = s * x[i] - 2.0 * lx[i] + llx[i];
+            }
             band.k_apply(&q, y);
             for i in 0..nb {
                 y[i] = e[i] * x[i] + tau * y[i];
+            }
+            for v in [lx, llx, q] {
+                pool.put(v);
             }
         };
         let g: Vec<f64> = rho_m
@@ -1114,7 +1144,15 @@ impl Morph {
         };
         let mut x = rho_m.clone();
         let cg = |pre: &dyn Fn(&[f64], &mut [f64]), x: &mut [f64]| {
-            conjugate_gradient(&apply_b, pre, &rhs, x, p.solver_tol, p.max_iters)
+            conjugate_gradient(
+                &apply_b,
+                pre,
+                &rhs,
+                x,
+                p.solver_tol,
+                p.max_iters,
+                &self.pool,
+            )
         };
         let mut used_spectral = false;
         let solved = match p.density_preconditioner {
@@ -1168,7 +1206,48 @@ impl Morph {
     }
 }
 
-/// Preconditioned conjugate gradients for the SPD density system (`precond` applies M⁻¹, SPD).
+/// Scratch vectors kept across applications and steps, so that the solves do not map (and
+/// page-fault) fresh memory each time: [`Pool::zeros`] hands out a zeroed vector, [`Pool::put`]
+/// returns it. Only allocation changes; the arithmetic is the same.
+#[derive(Default)]
+pub(crate) struct Pool(Mutex<Vec<Vec<f64>>>);
+
+impl Pool {
+    /// A vector of `n` zeros: the pooled one of least capacity ≥ n, else the largest.
+    pub(crate) fn zeros(&self, n: usize) -> Vec<f64> {
+        let mut v = self.take(n);
+        v.resize(n, 0.0);
+        v
+    }
+
+    /// A pooled copy of `src`.
+    pub(crate) fn copy(&self, src: &[f64]) -> Vec<f64> {
+        let mut v = self.take(src.len());
+        v.extend_from_slice(src);
+        v
+    }
+
+    fn take(&self, n: usize) -> Vec<f64> {
+        let mut pool = self.0.lock().expect("pool lock");
+        let pick = pool
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| v.capacity() >= n)
+            .min_by_key(|(_, v)| v.capacity())
+            .or_else(|| pool.iter().enumerate().max_by_key(|(_, v)| v.capacity()))
+            .map(|(i, _)| i);
+        let mut v = pick.map(|i| pool.swap_remove(i)).unwrap_or_default();
+        v.clear();
+        v
+    }
+
+    pub(crate) fn put(&self, v: Vec<f64>) {
+        self.0.lock().expect("pool lock").push(v);
+    }
+}
+
+/// Preconditioned conjugate gradients for the SPD density system (`precond` applies M⁻¹, SPD);
+/// its vectors come from `pool`.
 fn conjugate_gradient(
     a: &dyn Fn(&[f64], &mut [f64]),
     precond: &dyn Fn(&[f64], &mut [f64]),
@@ -1176,6 +1255,7 @@ fn conjugate_gradient(
     x: &mut [f64],
     tol: f64,
     max_iters: usize,
+    pool: &Pool,
 ) -> Result<usize, KrylovError> {
     let n = b.len();
     let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
@@ -1184,24 +1264,55 @@ fn conjugate_gradient(
         x.iter_mut().for_each(|v| *v = 0.0);
         return Ok(0);
     }
-    let mut ax = vec![0.0; n];
-    a(x, &mut ax);
-    let mut r: Vec<f64> = (0..n).map(|i| b[i] - ax[i]).collect();
-    let mut z = vec![0.0; n];
-    precond(&r, &mut z);
-    let mut pvec = z.clone();
-    let mut rz = dot(&r, &z);
-    let mut ap = vec![0.0; n];
+    let mut ax = pool.zeros(n);
+    let mut r = pool.zeros(n);
+    let mut z = pool.zeros(n);
+    let mut pvec = pool.zeros(n);
+    let mut ap = pool.zeros(n);
+    let bufs = [
+        &mut ax[..],
+        &mut r[..],
+        &mut z[..],
+        &mut pvec[..],
+        &mut ap[..],
+    ];
+    let res = cg_iterate(a, precond, b, x, tol, max_iters, bnorm, bufs);
+    for v in [ax, r, z, pvec, ap] {
+        pool.put(v);
+    }
+    res
+}
+
+#[allow(clippy::too_many_arguments)]
+fn cg_iterate(
+    a: &dyn Fn(&[f64], &mut [f64]),
+    precond: &dyn Fn(&[f64], &mut [f64]),
+    b: &[f64],
+    x: &mut [f64],
+    tol: f64,
+    max_iters: usize,
+    bnorm: f64,
+    [ax, r, z, pvec, ap]: [&mut [f64]; 5],
+) -> Result<usize, KrylovError> {
+    let n = b.len();
+    let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
+    a(x, ax);
+    for i in 0..n {
+        r[i] = b[i] - ax[i];
+    }
+    precond(r, z);
+    pvec.copy_from_slice(z);
+    let mut rz = dot(r, z);
     for it in 0..max_iters {
-        let rn = dot(&r, &r).sqrt();
+        let rn = dot(r, r).sqrt();
         if !rn.is_finite() {
             return Err(KrylovError::NonFinite);
         }
         if rn <= tol * bnorm {
             return Ok(it);
         }
-        a(&pvec, &mut ap);
-        let pap = dot(&pvec, &ap);
+        a(pvec, ap);
+        let pap = dot(pvec, ap);
         if pap <= 0.0 {
             return Err(KrylovError::Breakdown {
                 iterations: it,
@@ -1214,15 +1325,15 @@ fn conjugate_gradient(
             x[i] += alpha * pvec[i];
             r[i] -= alpha * ap[i];
         }
-        precond(&r, &mut z);
-        let rz_new = dot(&r, &z);
+        precond(r, z);
+        let rz_new = dot(r, z);
         let beta = rz_new / rz;
         rz = rz_new;
         for i in 0..n {
             pvec[i] = z[i] + beta * pvec[i];
         }
     }
-    let rn = dot(&r, &r).sqrt();
+    let rn = dot(r, r).sqrt();
     Err(KrylovError::NoConvergence {
         iterations: max_iters,
         rel_residual: rn / bnorm,

@@ -20,6 +20,7 @@
 
 use super::grid::Grid;
 use rayon::prelude::*;
+use std::cell::RefCell;
 
 const PAR_MIN: usize = 1 << 14;
 const CHUNK: usize = 4096;
@@ -242,6 +243,9 @@ pub struct CoarseSpace {
     basis: Vec<f64>,
     n_coarse: usize,
     chol: crate::solvers::direct::Cholesky,
+    /// Scratch of [`CoarseSpace::cycle`] and [`CoarseSpace::correct`] (Qz, residual, coarse
+    /// vector), kept across applications.
+    scratch: RefCell<[Vec<f64>; 3]>,
 }
 
 impl CoarseSpace {
@@ -314,6 +318,7 @@ impl CoarseSpace {
             basis: near_null.to_vec(),
             n_coarse,
             chol,
+            scratch: RefCell::new([Vec::new(), Vec::new(), Vec::new()]),
         })
     }
 
@@ -426,13 +431,20 @@ impl CoarseSpace {
 
     /// z += P (PᵀQP)⁻¹ Pᵀ r.
     pub fn correct(&self, r: &[f64], z: &mut [f64]) {
-        let mut rc = vec![0.0; self.n_coarse];
+        let mut rc = std::mem::take(&mut self.scratch.borrow_mut()[2]);
+        self.correct_with(r, z, &mut rc);
+        self.scratch.borrow_mut()[2] = rc;
+    }
+
+    fn correct_with(&self, r: &[f64], z: &mut [f64], rc: &mut Vec<f64>) {
+        rc.clear();
+        rc.resize(self.n_coarse, 0.0);
         for (l, &a) in self.agg.iter().enumerate() {
             if a != u32::MAX {
                 rc[a as usize] += self.basis[l] * r[l];
             }
         }
-        if self.chol.solve_in_place(&mut rc).is_err() {
+        if self.chol.solve_in_place(rc).is_err() {
             return;
         }
         for (l, &a) in self.agg.iter().enumerate() {
@@ -457,14 +469,19 @@ impl CoarseSpace {
         for l in 0..n {
             z[l] = omega * inv_diag[l] * r[l];
         }
-        let mut qz = vec![0.0; n];
+        let [mut qz, mut res, mut rc] = std::mem::take(&mut *self.scratch.borrow_mut());
+        qz.resize(n, 0.0);
+        res.resize(n, 0.0);
         q_apply(z, &mut qz);
-        let res: Vec<f64> = (0..n).map(|l| r[l] - qz[l]).collect();
-        self.correct(&res, z);
+        for l in 0..n {
+            res[l] = r[l] - qz[l];
+        }
+        self.correct_with(&res, z, &mut rc);
         q_apply(z, &mut qz);
         for l in 0..n {
             z[l] += omega * inv_diag[l] * (r[l] - qz[l]);
         }
+        *self.scratch.borrow_mut() = [qz, res, rc];
     }
 }
 
