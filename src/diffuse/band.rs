@@ -33,16 +33,25 @@ pub struct Band {
 impl Band {
     /// The band of `e_full` (E on the grid, 0 outside the band).
     pub fn new(grid: &Grid, e_full: &[f64]) -> Self {
+        Self::new_in(grid, e_full, &mut Vec::new())
+    }
+
+    /// As [`Band::new`], with the grid-sized index map `local` kept by the caller between
+    /// builds (all `u32::MAX` between them, or empty).
+    pub fn new_in(grid: &Grid, e_full: &[f64], local: &mut Vec<u32>) -> Self {
         assert_eq!(e_full.len(), grid.len(), "band: E has the grid's length");
         let cells: Vec<usize> = (0..e_full.len()).filter(|&i| e_full[i] > 0.0).collect();
         assert!(
             cells.len() < u32::MAX as usize,
             "band: too many cells for u32 indices"
         );
-        let mut local = vec![u32::MAX; e_full.len()];
+        if local.len() != e_full.len() {
+            *local = vec![u32::MAX; e_full.len()];
+        }
         for (l, &c) in cells.iter().enumerate() {
             local[c] = l as u32;
         }
+        let local_map = &*local;
         let (nbr, coef): (Vec<[u32; 6]>, Vec<[f64; 6]>) = cells
             .par_iter()
             .enumerate()
@@ -52,8 +61,8 @@ impl Band {
                 let mut cf = [0.0; 6];
                 for (f, q) in candidates.iter().enumerate() {
                     if let Some(q) = *q {
-                        if local[q] != u32::MAX {
-                            nb[f] = local[q];
+                        if local_map[q] != u32::MAX {
+                            nb[f] = local_map[q];
                             cf[f] = FaceMean::Harmonic.eval(e_full[p], e_full[q]);
                         }
                     }
@@ -61,6 +70,9 @@ impl Band {
                 (nb, cf)
             })
             .unzip();
+        for &c in &cells {
+            local[c] = u32::MAX;
+        }
         let e = cells.iter().map(|&c| e_full[c]).collect();
         Band {
             cells,

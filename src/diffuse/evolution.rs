@@ -26,13 +26,13 @@
 use super::band::Band;
 use super::density_mg::Factored;
 use super::grid::{Grid, GridError};
-use super::phi_band::{CoarseSpace as PhiCoarse, FourthOrder, PhiBand};
+use super::phi_band::{CoarseSpace as PhiCoarse, FourthOrder, PhiBand, PhiBandMaps};
 use super::spectral::NeumannSpectral;
 use crate::solvers::krylov::{
     fgmres, gmres, FnOperator, FnPrecond, KrylovError, KrylovParams, LinearOperator, Preconditioner,
 };
 use rayon::prelude::*;
-use std::cell::Cell;
+use std::cell::{Cell, OnceCell};
 use std::sync::Mutex;
 
 /// G(r) = r²(1 − r)².
@@ -367,6 +367,9 @@ pub struct Morph {
     pub last_profile_margin: f64,
     /// Scratch vectors of the solves, kept across steps.
     pool: Pool,
+    /// Grid maps of the φ band and the density band builds, kept across steps.
+    phi_maps: Mutex<PhiBandMaps>,
+    band_local: Mutex<Vec<u32>>,
 }
 
 impl Morph {
@@ -410,6 +413,8 @@ impl Morph {
             },
             last_profile_margin: f64::INFINITY,
             pool: Pool::default(),
+            phi_maps: Mutex::default(),
+            band_local: Mutex::default(),
         };
         let e = m.e_kappa(&m.state.phi)?;
         m.a0 = m.grid.integrate(&e)?;
@@ -433,16 +438,30 @@ impl Morph {
 
     /// E = e_κ + ξ on the band, 0 outside.
     pub fn band(&self, e: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; e.len()];
+        self.band_into(e, &mut out);
+        out
+    }
+
+    fn band_into(&self, e: &[f64], out: &mut [f64]) {
         let emax = e.iter().cloned().fold(0.0, f64::max);
         let cut = self.p.band_cut * emax;
-        e.iter()
-            .map(|&v| if v > cut { v + self.p.xi } else { 0.0 })
-            .collect()
+        for (o, &v) in out.iter_mut().zip(e) {
+            *o = if v > cut { v + self.p.xi } else { 0.0 };
+        }
     }
 
     /// The band of `e` as a compact cell set with its face coefficients.
     pub fn band_set(&self, e: &[f64]) -> Band {
-        Band::new(&self.grid, &self.band(e))
+        let mut full = self.pool.zeros(e.len());
+        self.band_into(e, &mut full);
+        let band = Band::new_in(
+            &self.grid,
+            &full,
+            &mut self.band_local.lock().expect("lock"),
+        );
+        self.pool.put(full);
+        band
     }
 
     /// μ = (1 − ε)ρ + S(ρ − ρ_prev) + ρ_prev³ + 2ν + Δ_κν, ν = Δ_κρ, on band vectors.
@@ -552,8 +571,7 @@ impl Morph {
                     return Err(err);
                 }
             };
-            self.state.rho = rho;
-            self.state.mu = mu;
+            self.install_density(rho, mu);
             if spectral {
                 self.note_spectral_fallback();
             }
@@ -573,16 +591,16 @@ impl Morph {
 
     fn step_inner(&mut self, margin_out: &mut f64) -> Result<StepStats, MorphError> {
         let tau = self.p.tau;
-        let phi_m = self.state.phi.clone();
-        let mut phi = phi_m.clone();
+        let phi_m = &self.state.phi;
+        let mut phi = self.pool.copy(phi_m);
         // The cells the step changed (None: possibly all).
         let (stats, e_m, changed) = match self.p.phi_solver {
             PhiSolver::Full => {
-                let (stats, e_m) = self.phi_step_full(&phi_m, &mut phi, margin_out)?;
+                let (stats, e_m) = self.phi_step_full(phi_m, &mut phi, margin_out)?;
                 (stats, e_m, None)
             }
             PhiSolver::Band => {
-                let b = self.phi_step_band(&phi_m, &mut phi, margin_out)?;
+                let b = self.phi_step_band(phi_m, &mut phi, margin_out)?;
                 (b.stats, b.e_m, b.changed)
             }
         };
@@ -619,16 +637,17 @@ impl Morph {
             });
         }
         if self.p.couple_density {
-            let d = self.density_step(&phi_m, &phi, &e_m)?;
-            self.state.rho = d.rho;
-            self.state.mu = d.mu;
+            let d = self.density_step(&self.state.phi, &phi, &e_m)?;
+            self.install_density(d.rho, d.mu);
             if d.used_spectral {
                 self.note_spectral_fallback();
             }
             stats.rho_iterations = d.iterations;
             stats.band_cells = d.cells;
         }
-        self.state.phi = phi;
+        self.pool.put(e_m);
+        let old = std::mem::replace(&mut self.state.phi, phi);
+        self.pool.put(old);
         self.state.time += tau;
         self.state.step += 1;
         Ok(stats)
@@ -785,7 +804,13 @@ impl Morph {
         let (k, tau) = (p.kappa, p.tau);
         let kn = &self.kappa_n;
         let h3 = grid.cell_volume();
-        let mut band = PhiBand::new(grid, phi_m, p.phi_band_tol, PHI_BAND_PAD);
+        let mut band = PhiBand::new_in(
+            grid,
+            phi_m,
+            p.phi_band_tol,
+            PHI_BAND_PAD,
+            &mut self.phi_maps.lock().expect("lock"),
+        );
         let (nc, ne) = (band.n_core, band.len());
         let cells = &band.cells;
         let f_e = band.gather(phi_m);
@@ -836,7 +861,7 @@ impl Morph {
                 profile_margin(k, &kn_e, &sigma_all_e, &e_e, cut),
             )
         } else if e_out < cut {
-            let mut e = vec![0.0; n];
+            let mut e = self.pool.zeros(n);
             for (&c, &v) in cells.iter().zip(&e_e) {
                 e[c] = v;
             }
@@ -1058,6 +1083,14 @@ impl Morph {
         })
     }
 
+    /// ρ and μ of a density step into the state, the old vectors back to the pool.
+    fn install_density(&mut self, rho: Vec<f64>, mu: Vec<f64>) {
+        let old_rho = std::mem::replace(&mut self.state.rho, rho);
+        let old_mu = std::mem::replace(&mut self.state.mu, mu);
+        self.pool.put(old_rho);
+        self.pool.put(old_mu);
+    }
+
     fn note_spectral_fallback(&mut self) {
         let tau = self.p.tau;
         let t = self.state.density_spectral_tau.map_or(tau, |t| t.min(tau));
@@ -1082,12 +1115,16 @@ impl Morph {
         let rho_full = &self.state.rho;
         let rho_m = band.gather(rho_full);
         // src = (κ∇·(ρ_m∇φ_m) − κ⁻¹G'(φ_m)ρ_m) D_tφ on the band.
-        let mut div = vec![0.0; n];
-        grid.div_a_grad_with(super::grid::FaceMean::Arithmetic, rho_full, phi_m, &mut div)?;
-        let src: Vec<f64> = (0..nb)
-            .map(|l| {
-                let c = band.cells[l];
-                (k * div[c] - dg_dw(phi_m[c]) * rho_m[l] / k) * (phi[c] - phi_m[c]) / tau
+        grid.check("rho", rho_full)?;
+        grid.check("phi", phi_m)?;
+        let arith = super::grid::FaceMean::Arithmetic;
+        let src: Vec<f64> = band
+            .cells
+            .par_iter()
+            .zip(&rho_m)
+            .map(|(&c, &r)| {
+                let div = grid.div_a_grad_at(arith, rho_full, phi_m, c);
+                (k * div - dg_dw(phi_m[c]) * r / k) * (phi[c] - phi_m[c]) / tau
             })
             .collect();
         let s = 1.0 - p.epsilon + p.stabilization;
@@ -1129,15 +1166,19 @@ impl Morph {
                 .zip(r.iter().zip(&diag))
                 .for_each(|(z, (r, d))| *z = r / d);
         };
-        // E^{-½}F(−Δ_h)⁻¹E^{-½} on the zero-extended band vector (the scale is 0 off the band).
-        let isq = band.scatter_zero(&e.iter().map(|v| 1.0 / v.sqrt()).collect::<Vec<f64>>());
+        // E^{-½}F(−Δ_h)⁻¹E^{-½} on the zero-extended band vector (the scale is 0 off the band),
+        // its grid-sized scale made only when the spectral CG runs.
+        let isq = OnceCell::new();
         let symbol = |l: f64| 1.0 + tau * l * (s - 2.0 * l + l * l);
-        let spectral_full = SpectralPrecond {
-            sp: &self.spectral,
-            symbol: &symbol,
-            scale: Some(&isq),
-        };
         let spectral = |r: &[f64], z: &mut [f64]| {
+            let scale = isq.get_or_init(|| {
+                band.scatter_zero(&e.iter().map(|v| 1.0 / v.sqrt()).collect::<Vec<f64>>())
+            });
+            let spectral_full = SpectralPrecond {
+                sp: &self.spectral,
+                symbol: &symbol,
+                scale: Some(scale),
+            };
             let mut out = vec![0.0; n];
             spectral_full.apply(&band.scatter_zero(r), &mut out);
             z.copy_from_slice(&band.gather(&out));
@@ -1196,9 +1237,15 @@ impl Morph {
                 what: format!("density left [−{RHO_BOUND}, {RHO_BOUND}] (max |ρ| = {rmax:.3e})"),
             });
         }
+        let mut rho = self.pool.copy(rho_full);
+        let mut mu_full = self.pool.zeros(n);
+        for (l, &c) in band.cells.iter().enumerate() {
+            rho[c] = rho_b[l];
+            mu_full[c] = mu[l];
+        }
         Ok(DensityUpdate {
-            rho: band.scatter(&rho_b, rho_full),
-            mu: band.scatter_zero(&mu),
+            rho,
+            mu: mu_full,
             iterations: iters,
             cells: nb,
             used_spectral,

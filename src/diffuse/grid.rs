@@ -252,6 +252,18 @@ impl Grid {
         s * (0.5 / (self.h * self.h))
     }
 
+    /// `∇·(a∇u)` at cell `p` alone: bitwise the value of
+    /// [`div_a_grad_with`](Self::div_a_grad_with) there.
+    #[inline]
+    pub fn div_a_grad_at(&self, mean: FaceMean, a: &[f64], u: &[f64], p: usize) -> f64 {
+        let [i, j, k] = self.ijk(p);
+        let (up, ap) = (u[p], a[p]);
+        let mut s = 0.0;
+        self.faces(p, i, j, k)
+            .each(|q| s += mean.eval(ap, a[q]) * (u[q] - up));
+        s * (1.0 / (self.h * self.h))
+    }
+
     /// The faces of cell `p = (i, j, k)`.
     #[inline(always)]
     fn faces(&self, p: usize, i: usize, j: usize, k: usize) -> Faces {
@@ -699,11 +711,23 @@ mod tests {
     #[test]
     fn per_cell_operators_match_the_whole_grid_bitwise() {
         let g = Grid::new([6, 5, 7], 0.3, [1.0, 0.0, -1.0]).unwrap();
-        let (_, u, _) = random_fields(&g, 17);
+        let (a, u, _) = random_fields(&g, 17);
         let mut lap = vec![0.0; g.len()];
         g.laplacian(&u, &mut lap).unwrap();
         let gn = g.grad_norm_sq(&u).unwrap();
+        let mut div = [vec![0.0; g.len()], vec![0.0; g.len()]];
+        let means = [FaceMean::Harmonic, FaceMean::Arithmetic];
+        for (m, d) in means.iter().zip(&mut div) {
+            g.div_a_grad_with(*m, &a, &u, d).unwrap();
+        }
         for p in 0..g.len() {
+            for (m, d) in means.iter().zip(&div) {
+                assert_eq!(
+                    g.div_a_grad_at(*m, &a, &u, p).to_bits(),
+                    d[p].to_bits(),
+                    "cell {p}"
+                );
+            }
             assert_eq!(
                 g.laplacian_at(&u, p).to_bits(),
                 lap[p].to_bits(),

@@ -39,12 +39,29 @@ pub struct PhiBand {
     grid_len: usize,
 }
 
+/// Whole-grid maps used while building a [`PhiBand`], kept between builds so that a step does
+/// not allocate and zero two grid-sized arrays; all zero between builds.
+#[derive(Default)]
+pub struct PhiBandMaps {
+    mark: Vec<u8>,
+    local: Vec<u32>,
+}
+
 impl PhiBand {
     /// The band of `phi`: C = {min(|φ|, |1 − φ|) > tol} dilated by `pad` face layers, and its
     /// ghost ring.
     pub fn new(grid: &Grid, phi: &[f64], tol: f64, pad: usize) -> Self {
+        Self::new_in(grid, phi, tol, pad, &mut PhiBandMaps::default())
+    }
+
+    /// As [`PhiBand::new`], with the grid maps of `maps` (left zero again).
+    pub fn new_in(grid: &Grid, phi: &[f64], tol: f64, pad: usize, maps: &mut PhiBandMaps) -> Self {
         assert_eq!(phi.len(), grid.len(), "phi band: φ has the grid's length");
         let n = grid.len();
+        if maps.mark.len() != n {
+            maps.mark = vec![0; n];
+            maps.local = vec![0; n];
+        }
         let neighbours = |p: usize| grid.face_neighbours(p);
         // One pass over φ for the cells off bulk; the dilation, the ghost ring and the local
         // indices touch only the band and its neighbours (zeroed maps are allocated lazily).
@@ -55,7 +72,7 @@ impl PhiBand {
             .map(|(p, _)| p)
             .collect();
         // 0: outside, 1: core, 2: ghost.
-        let mut mark = vec![0u8; n];
+        let mark = &mut maps.mark;
         for &p in &seeds {
             mark[p] = 1;
         }
@@ -95,10 +112,11 @@ impl PhiBand {
         );
         let zero = cells.len() as u32;
         // Local index + 1, 0 off the band.
-        let mut local = vec![0u32; n];
+        let local = &mut maps.local;
         for (l, &c) in cells.iter().enumerate() {
             local[c] = l as u32 + 1;
         }
+        let local = &*local;
         let nbr: Vec<[u32; 6]> = cells
             .par_iter()
             .enumerate()
@@ -115,6 +133,11 @@ impl PhiBand {
         let faces = (0..n_core)
             .map(|l| nbr[l].iter().filter(|&&q| q as usize != l).count() as u8)
             .collect();
+        // Every cell marked or indexed is listed.
+        for &c in &cells {
+            maps.mark[c] = 0;
+            maps.local[c] = 0;
+        }
         PhiBand {
             cells,
             n_core,
