@@ -302,6 +302,41 @@ pub struct MorphState {
     pub density_spectral_tau: Option<f64>,
 }
 
+/// Per-cell coefficients of the linearised φ step ([`Morph::phi_coefs`]): G''(φ_m), the affine
+/// part r2 of w, b = κ⁻²G''κ_N + σ_imp, the explicit tension σ_exp and the whole tension σ.
+struct PhiCoefs {
+    ddg: Vec<f64>,
+    r2: Vec<f64>,
+    b: Vec<f64>,
+    sigma_exp: Vec<f64>,
+    sigma_all: Vec<f64>,
+}
+
+/// The φ step's right-hand side per cell,
+/// rhs = c₀φ_m + M_V V₀ − Δ(κ_N r2) + b r2 + σ_exp w_m + M_A h³⟨w_m, φ_m⟩ w_m.
+struct PhiRhs {
+    c0: f64,
+    vol: f64,
+    area: f64,
+}
+
+impl PhiRhs {
+    fn new(m: &Morph, wm_phim: f64) -> Self {
+        let p = &m.p;
+        let vol_sign = if p.printed_signs { -1.0 } else { 1.0 };
+        PhiRhs {
+            c0: p.gamma * p.kappa / p.tau,
+            vol: vol_sign * p.m_v * m.v0,
+            area: p.m_a * m.grid.cell_volume() * wm_phim,
+        }
+    }
+
+    /// At one cell: φ_m, Δ(κ_N r2), b, r2, σ_exp and w_m there.
+    fn at(&self, f: f64, lap_knr2: f64, b: f64, r2: f64, sigma_exp: f64, w_m: f64) -> f64 {
+        self.c0 * f + self.vol - lap_knr2 + b * r2 + sigma_exp * w_m + self.area * w_m
+    }
+}
+
 /// Result of the band φ step.
 struct BandStep {
     stats: StepStats,
@@ -653,6 +688,49 @@ impl Morph {
         Ok(stats)
     }
 
+    /// The per-cell coefficients of the linearised φ step (both φ solvers) at the cells
+    /// `cell(l)` with φ_m = `f[l]`, κ_N = `kn[l]`, at the area `a_m`.
+    fn phi_coefs(
+        &self,
+        a_m: f64,
+        f: &[f64],
+        kn: &[f64],
+        cell: impl Fn(usize) -> usize,
+    ) -> PhiCoefs {
+        let p = &self.p;
+        let k = p.kappa;
+        let sg = if p.printed_signs { -1.0 } else { 1.0 };
+        let n = f.len();
+        let mut c = PhiCoefs {
+            ddg: vec![0.0; n],
+            r2: vec![0.0; n],
+            b: vec![0.0; n],
+            sigma_exp: vec![0.0; n],
+            sigma_all: vec![0.0; n],
+        };
+        for l in 0..n {
+            let (fl, i) = (f[l], cell(l));
+            let ddg = ddg_dw(fl);
+            c.ddg[l] = ddg;
+            // Affine part of the linearised w: w(φ) = κΔφ − κ⁻¹G''_m φ + r2.
+            c.r2[l] = -(dg_dw(fl) - ddg * fl) / k;
+            // b = κ⁻²G''κ_N + σ (implicit part), σ_exp the explicit part of the tension.
+            let coupling = if p.couple_density {
+                self.state.rho[i] * self.state.mu[i]
+            } else {
+                0.0
+            };
+            let mut sigma = p.m_a * (a_m - self.a0) - coupling;
+            c.sigma_all[l] = sigma;
+            if p.tension == TensionScheme::Split && sigma < 0.0 {
+                c.sigma_exp[l] = sigma;
+                sigma = 0.0;
+            }
+            c.b[l] = sg * ddg * kn[l] / (k * k) + sigma;
+        }
+        c
+    }
+
     /// The whole-grid φ step (`PhiSolver::Full`, and the fallback of the band solve): every
     /// quantity on every cell, GMRES preconditioned by DCT. Writes φ; returns the step's
     /// statistics and e_κ(φ_m) on the grid.
@@ -668,33 +746,13 @@ impl Morph {
         let (k, tau) = (p.kappa, p.tau);
         let e_m = self.e_kappa(phi_m)?;
         let a_m = grid.integrate(&e_m)?;
-        let ddg: Vec<f64> = phi_m.iter().map(|f| ddg_dw(*f)).collect();
-        // Affine part of the linearised w: w(φ) = κΔφ − κ⁻¹G''_m φ + r2.
-        let r2: Vec<f64> = phi_m
-            .iter()
-            .zip(&ddg)
-            .map(|(f, d)| -(dg_dw(*f) - d * f) / k)
-            .collect();
-        // b = κ⁻²G''κ_N + σ (implicit part), σ_exp the explicit part of the tension.
-        let mut sigma_exp = vec![0.0; n];
-        let mut sigma_all = vec![0.0; n];
-        let b: Vec<f64> = (0..n)
-            .map(|i| {
-                let coupling = if p.couple_density {
-                    self.state.rho[i] * self.state.mu[i]
-                } else {
-                    0.0
-                };
-                let sg = if p.printed_signs { -1.0 } else { 1.0 };
-                let mut sigma = p.m_a * (a_m - self.a0) - coupling;
-                sigma_all[i] = sigma;
-                if p.tension == TensionScheme::Split && sigma < 0.0 {
-                    sigma_exp[i] = sigma;
-                    sigma = 0.0;
-                }
-                sg * ddg[i] * self.kappa_n[i] / (k * k) + sigma
-            })
-            .collect();
+        let PhiCoefs {
+            ddg,
+            r2,
+            b,
+            sigma_exp,
+            sigma_all,
+        } = self.phi_coefs(a_m, phi_m, &self.kappa_n, |i| i);
         let w_m = self.w_of(phi_m)?;
         // Implicit area penalty: A(φ) ≈ A_m − h³⟨w_m, φ − φ_m⟩ (δA/δφ = −w) in M_A(A − A₀)w adds
         // the symmetric rank-one term M_A h³ w_m⟨w_m, φ⟩. With A lagged alone, A oscillated with
@@ -725,13 +783,9 @@ impl Morph {
         let knr2: Vec<f64> = r2.iter().zip(kn).map(|(a, b)| a * b).collect();
         let mut lap_knr2 = vec![0.0; n];
         grid.laplacian(&knr2, &mut lap_knr2)?;
+        let rhs_at = PhiRhs::new(self, wm_phim);
         let rhs: Vec<f64> = (0..n)
-            .map(|i| {
-                c0 * phi_m[i] + vol_sign * p.m_v * self.v0 - lap_knr2[i]
-                    + b[i] * r2[i]
-                    + sigma_exp[i] * w_m[i]
-                    + area_rank_one * wm_phim * w_m[i]
-            })
+            .map(|i| rhs_at.at(phi_m[i], lap_knr2[i], b[i], r2[i], sigma_exp[i], w_m[i]))
             .collect();
         // Preconditioner: the constant-coefficient operator c0 + κ̄κ(λ + 2/κ²)², λ the eigenvalues
         // of −Δ_h, inverted exactly by DCT; κ̄ = mean of κ_N. It is the bulk (G'' = 2) part of the
@@ -824,32 +878,15 @@ impl Morph {
             .zip(&f_e)
             .map(|(&c, &f)| k * grid.laplacian_at(phi_m, c) - dg_dw(f) / k)
             .collect();
-        let ddg_e: Vec<f64> = f_e.iter().map(|&f| ddg_dw(f)).collect();
         let kn_e = band.gather(kn);
-        let r2_e: Vec<f64> = f_e
-            .iter()
-            .zip(&ddg_e)
-            .map(|(f, d)| -(dg_dw(*f) - d * f) / k)
-            .collect();
         let a_m = h3 * e_e.iter().sum::<f64>();
-        let sg = if p.printed_signs { -1.0 } else { 1.0 };
-        let (mut b_e, mut sigma_exp_e, mut sigma_all_e) =
-            (vec![0.0; ne], vec![0.0; ne], vec![0.0; ne]);
-        for l in 0..ne {
-            let c = cells[l];
-            let coupling = if p.couple_density {
-                self.state.rho[c] * self.state.mu[c]
-            } else {
-                0.0
-            };
-            let mut sigma = p.m_a * (a_m - self.a0) - coupling;
-            sigma_all_e[l] = sigma;
-            if p.tension == TensionScheme::Split && sigma < 0.0 {
-                sigma_exp_e[l] = sigma;
-                sigma = 0.0;
-            }
-            b_e[l] = sg * ddg_e[l] * kn_e[l] / (k * k) + sigma;
-        }
+        let PhiCoefs {
+            ddg: ddg_e,
+            r2: r2_e,
+            b: b_e,
+            sigma_exp: sigma_exp_e,
+            sigma_all: sigma_all_e,
+        } = self.phi_coefs(a_m, &f_e, &kn_e, |l| cells[l]);
         let emax = e_e.iter().cloned().fold(0.0, f64::max);
         let cut = p.band_cut * emax;
         let tol = p.phi_band_tol;
@@ -904,12 +941,10 @@ impl Morph {
         // approximation of the whole-grid criterion.
         let lap_knr2 = laplacian_core((0..ne).map(|l| r2_e[l] * kn_e[l]).collect());
         let wm_phim: f64 = w_e.iter().zip(&f_e).map(|(a, b)| a * b).sum();
+        let rhs_at = PhiRhs::new(self, wm_phim);
         let rhs_core = (0..nc)
             .map(|l| {
-                let r = c0 * f_e[l] + vol_sign * p.m_v * self.v0 - lap_knr2[l]
-                    + b_e[l] * r2_e[l]
-                    + sigma_exp_e[l] * w_e[l]
-                    + area_rank_one * wm_phim * w_e[l];
+                let r = rhs_at.at(f_e[l], lap_knr2[l], b_e[l], r2_e[l], sigma_exp_e[l], w_e[l]);
                 r * r
             })
             .sum::<f64>()
