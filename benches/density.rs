@@ -1,11 +1,12 @@
 //! `cargo bench --bench density`: the density preconditioners, back to back in one run. The
 //! Fig 7.1 scene (32 particles, τ = 0.001) at κ = h = 0.6 and at κ = h = 0.3 (the thin
-//! interface of issue 10), and the Fig 7.4 scene (VBS, 9 particles, τ = 0.1), each with the
+//! interface of issue 10), the Fig 7.4 and Fig 7.6 N = 9 scenes (VBS, 9 particles, τ = 0.1) and
+//! the first 5 steps of the Fig 7.6 N = 93 scene, each with the
 //! Jacobi and the factored multigrid preconditioner: s/step (wall), CPU s/step (set-up included,
 //! the column to compare on a loaded machine), GMRES and CG iterations per step,
 //! and the final asphericity and energies (equal to solver tolerance). `CAPSID_BENCH_STEPS`
-//! sets the steps per run (default 20); `cargo bench --bench density -- fig7_1` or `fig7_4`
-//! runs one section. Absolute times are noisy on shared machines; compare rows of one run.
+//! sets the steps per run (default 20); `cargo bench --bench density -- fig7_1` (or `fig7_4`,
+//! `fig7_6_n9`, `fig7_6_n93`) runs one section. Absolute times are noisy on shared machines; compare rows of one run.
 
 use capsid::diffuse::evolution::DensityPreconditioner;
 use capsid::scene::{self, PfcScene};
@@ -116,6 +117,26 @@ fn main() {
             sc.density_preconditioner = pc;
             let label = format!("fig7_4 (first {steps} steps)");
             run_row(&label, &sc, &from, &tmp.join("fig7_4"));
+        }
+    }
+    if wanted("fig7_6_n9") {
+        let from = artifact("stages/fig7_s1_n9.json", "s1_n9", &tmp);
+        let mut sc = first_steps("stages/fig7_6_n9.json", steps);
+        for pc in pcs {
+            sc.density_preconditioner = pc;
+            let label = format!("fig7_6_n9 (first {steps} steps)");
+            run_row(&label, &sc, &from, &tmp.join("fig7_6_n9"));
+        }
+    }
+    // The 93-particle scene: a few steps only (its stage one is computed when absent).
+    if wanted("fig7_6_n93") {
+        let from = artifact("stages/fig7_s1_n93.json", "s1_n93", &tmp);
+        let n = steps.min(5);
+        let mut sc = first_steps("stages/fig7_6_n93.json", n);
+        for pc in pcs {
+            sc.density_preconditioner = pc;
+            let label = format!("fig7_6_n93 (first {n} steps)");
+            run_row(&label, &sc, &from, &tmp.join("fig7_6_n93"));
         }
     }
     let _ = std::fs::remove_dir_all(&tmp);

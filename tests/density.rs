@@ -115,3 +115,39 @@ fn factored_density_solution_equals_the_jacobi_solution() {
         assert!(diff <= 1e-6 * scale, "max |Δρ| = {diff:e}");
     }
 }
+
+/// The stiffness rule (`DensityPreconditioner::by_stiffness`): factored where τ/h⁶ reaches
+/// `FACTORED_STIFFNESS`, Jacobi below, at the parameters of the Fig 7 scenes.
+#[test]
+fn stiffness_rule_picks_factored_where_tau_over_h6_is_large() {
+    use capsid::diffuse::evolution::FACTORED_STIFFNESS;
+    use DensityPreconditioner::{Factored, Jacobi};
+    // (scene, τ, h, the rule's choice).
+    let scenes = [
+        ("Fig 7.1, κ = h = 0.6", 1e-3, 0.6, Jacobi),
+        ("Fig 7.1, κ = h = 0.42", 1e-3, 0.42, Factored),
+        ("Fig 7.1, κ = h = 0.3", 1e-3, 0.3, Factored),
+        ("Fig 7.3", 1e-2, 0.6, Factored),
+        ("Figs 7.4-7.6", 0.1, 0.6, Factored),
+        ("relaxation, relax_tau = 1", 1.0, 0.6, Factored),
+    ];
+    for (name, tau, h, want) in scenes {
+        let stiff = tau / f64::powi(h, 6);
+        assert_eq!(stiff >= FACTORED_STIFFNESS, want == Factored, "{name}");
+        assert_eq!(
+            DensityPreconditioner::by_stiffness(tau, h),
+            want,
+            "{name}: τ/h⁶ = {stiff}"
+        );
+    }
+    // Either side of the threshold at h = 0.6.
+    let tau0 = FACTORED_STIFFNESS * f64::powi(0.6, 6);
+    assert_eq!(
+        DensityPreconditioner::by_stiffness(tau0 * 1.01, 0.6),
+        Factored
+    );
+    assert_eq!(
+        DensityPreconditioner::by_stiffness(tau0 * 0.99, 0.6),
+        Jacobi
+    );
+}

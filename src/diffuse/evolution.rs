@@ -199,7 +199,8 @@ pub enum PhiPreconditioner {
 /// E + aK (aggregation multigrid, a ≈ τ^⅓), so that P⁻¹B = q(Λ)/(1 + aΛ)³ for exact C: its
 /// cost follows the band and its count grows far slower than Jacobi's (one density step on a
 /// sphere, tests/density.rs: 12 → 22 iterations when κ = h is halved, Jacobi 35 → 323; 19 at
-/// τ × 10, Jacobi 119). Not part of `Auto`: on Fig 7.1 at κ = h = 0.6 Jacobi is cheaper.
+/// τ × 10, Jacobi 119). Not part of `Auto`: on Fig 7.1 at κ = h = 0.6 Jacobi is cheaper;
+/// [`DensityPreconditioner::by_stiffness`] states where each wins.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DensityPreconditioner {
@@ -208,6 +209,24 @@ pub enum DensityPreconditioner {
     Factored,
     #[default]
     Auto,
+}
+
+/// The factored density CG is the cheaper one where the stiffness τ/h⁶ of the density matrix
+/// (Jacobi's count grows like (τλ_max³)^½, λ_max = 12/h²) reaches this, Jacobi below: chosen
+/// from the measurements in docs/performance.md.
+pub const FACTORED_STIFFNESS: f64 = 0.1;
+
+impl DensityPreconditioner {
+    /// The rule of [`FACTORED_STIFFNESS`]: `Factored` where τ/h⁶ reaches it, else `Jacobi`.
+    /// Not yet what `Auto` runs (Jacobi first; tests/stage2.rs pins its spectral fallback at
+    /// τ = 0.1 and 1, h = 0.6, where the rule says `Factored`).
+    pub fn by_stiffness(tau: f64, h: f64) -> DensityPreconditioner {
+        if tau / h.powi(6) >= FACTORED_STIFFNESS {
+            DensityPreconditioner::Factored
+        } else {
+            DensityPreconditioner::Jacobi
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -1230,14 +1249,15 @@ impl Morph {
                 &self.pool,
             )
         };
+        let factored_cg = |x: &mut [f64]| {
+            let f = Factored::new(grid, &band, tau, s);
+            cg(&|r: &[f64], z: &mut [f64]| f.apply(r, z), x)
+        };
         let mut used_spectral = false;
         let solved = match p.density_preconditioner {
             DensityPreconditioner::Jacobi => cg(&jacobi, &mut x),
             DensityPreconditioner::Spectral => cg(&spectral, &mut x),
-            DensityPreconditioner::Factored => {
-                let f = Factored::new(grid, &band, tau, s);
-                cg(&|r: &[f64], z: &mut [f64]| f.apply(r, z), &mut x)
-            }
+            DensityPreconditioner::Factored => factored_cg(&mut x),
             DensityPreconditioner::Auto
                 if self.state.density_spectral_tau.is_some_and(|t| tau >= t) =>
             {

@@ -127,7 +127,9 @@ pub struct MorphScene {
     #[serde(default)]
     pub phi_preconditioner: PhiPreconditioner,
     /// Preconditioner of the density CG: "auto" (default: Jacobi, spectral if Jacobi stalls),
-    /// "jacobi", "spectral" or "factored" (multigrid on the band).
+    /// "jacobi", "spectral" or "factored" (multigrid on the band). "factored" is the cheaper
+    /// where τ/h⁶ ≥ 0.1 (`DensityPreconditioner::by_stiffness`: Fig 7.1 at κ = h ≤ 0.42,
+    /// Figs 7.3–7.6), Jacobi below (Fig 7.1 at κ = h = 0.6).
     #[serde(default)]
     pub density_preconditioner: DensityPreconditioner,
     /// Diffuse PFC alone (φ fixed) for this long before the coupled run.
