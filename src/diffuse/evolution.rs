@@ -26,13 +26,14 @@
 use super::band::Band;
 use super::density_mg::Factored;
 use super::grid::{Grid, GridError};
-use super::phi_band::{CoarseSpace as PhiCoarse, FourthOrder, PhiBand};
+use super::phi_band::{CoarseSpace as PhiCoarse, FourthOrder, PhiBand, PhiBandMaps};
 use super::spectral::NeumannSpectral;
 use crate::solvers::krylov::{
     fgmres, gmres, FnOperator, FnPrecond, KrylovError, KrylovParams, LinearOperator, Preconditioner,
 };
 use rayon::prelude::*;
-use std::cell::Cell;
+use std::cell::{Cell, OnceCell};
+use std::sync::Mutex;
 
 /// G(r) = r²(1 − r)².
 pub fn g_dw(r: f64) -> f64 {
@@ -198,7 +199,8 @@ pub enum PhiPreconditioner {
 /// E + aK (aggregation multigrid, a ≈ τ^⅓), so that P⁻¹B = q(Λ)/(1 + aΛ)³ for exact C: its
 /// cost follows the band and its count grows far slower than Jacobi's (one density step on a
 /// sphere, tests/density.rs: 12 → 22 iterations when κ = h is halved, Jacobi 35 → 323; 19 at
-/// τ × 10, Jacobi 119). Not part of `Auto`: on Fig 7.1 at κ = h = 0.6 Jacobi is cheaper.
+/// τ × 10, Jacobi 119). Not part of `Auto`: on Fig 7.1 at κ = h = 0.6 Jacobi is cheaper;
+/// [`DensityPreconditioner::by_stiffness`] states where each wins.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DensityPreconditioner {
@@ -207,6 +209,24 @@ pub enum DensityPreconditioner {
     Factored,
     #[default]
     Auto,
+}
+
+/// The factored density CG is the cheaper one where the stiffness τ/h⁶ of the density matrix
+/// (Jacobi's count grows like (τλ_max³)^½, λ_max = 12/h²) reaches this, Jacobi below: chosen
+/// from the measurements in docs/performance.md.
+pub const FACTORED_STIFFNESS: f64 = 0.1;
+
+impl DensityPreconditioner {
+    /// The rule of [`FACTORED_STIFFNESS`]: `Factored` where τ/h⁶ reaches it, else `Jacobi`.
+    /// Not yet what `Auto` runs (Jacobi first; tests/stage2.rs pins its spectral fallback at
+    /// τ = 0.1 and 1, h = 0.6, where the rule says `Factored`).
+    pub fn by_stiffness(tau: f64, h: f64) -> DensityPreconditioner {
+        if tau / h.powi(6) >= FACTORED_STIFFNESS {
+            DensityPreconditioner::Factored
+        } else {
+            DensityPreconditioner::Jacobi
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -301,6 +321,41 @@ pub struct MorphState {
     pub density_spectral_tau: Option<f64>,
 }
 
+/// Per-cell coefficients of the linearised φ step ([`Morph::phi_coefs`]): G''(φ_m), the affine
+/// part r2 of w, b = κ⁻²G''κ_N + σ_imp, the explicit tension σ_exp and the whole tension σ.
+struct PhiCoefs {
+    ddg: Vec<f64>,
+    r2: Vec<f64>,
+    b: Vec<f64>,
+    sigma_exp: Vec<f64>,
+    sigma_all: Vec<f64>,
+}
+
+/// The φ step's right-hand side per cell,
+/// rhs = c₀φ_m + M_V V₀ − Δ(κ_N r2) + b r2 + σ_exp w_m + M_A h³⟨w_m, φ_m⟩ w_m.
+struct PhiRhs {
+    c0: f64,
+    vol: f64,
+    area: f64,
+}
+
+impl PhiRhs {
+    fn new(m: &Morph, wm_phim: f64) -> Self {
+        let p = &m.p;
+        let vol_sign = if p.printed_signs { -1.0 } else { 1.0 };
+        PhiRhs {
+            c0: p.gamma * p.kappa / p.tau,
+            vol: vol_sign * p.m_v * m.v0,
+            area: p.m_a * m.grid.cell_volume() * wm_phim,
+        }
+    }
+
+    /// At one cell: φ_m, Δ(κ_N r2), b, r2, σ_exp and w_m there.
+    fn at(&self, f: f64, lap_knr2: f64, b: f64, r2: f64, sigma_exp: f64, w_m: f64) -> f64 {
+        self.c0 * f + self.vol - lap_knr2 + b * r2 + sigma_exp * w_m + self.area * w_m
+    }
+}
+
 /// Result of the band φ step.
 struct BandStep {
     stats: StepStats,
@@ -364,6 +419,11 @@ pub struct Morph {
     pub state: MorphState,
     /// [`profile_margin`] of the last step attempted (also of one that failed).
     pub last_profile_margin: f64,
+    /// Scratch vectors of the solves, kept across steps.
+    pool: Pool,
+    /// Grid maps of the φ band and the density band builds, kept across steps.
+    phi_maps: Mutex<PhiBandMaps>,
+    band_local: Mutex<Vec<u32>>,
 }
 
 impl Morph {
@@ -406,6 +466,9 @@ impl Morph {
                 density_spectral_tau: None,
             },
             last_profile_margin: f64::INFINITY,
+            pool: Pool::default(),
+            phi_maps: Mutex::default(),
+            band_local: Mutex::default(),
         };
         let e = m.e_kappa(&m.state.phi)?;
         m.a0 = m.grid.integrate(&e)?;
@@ -429,16 +492,30 @@ impl Morph {
 
     /// E = e_κ + ξ on the band, 0 outside.
     pub fn band(&self, e: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; e.len()];
+        self.band_into(e, &mut out);
+        out
+    }
+
+    fn band_into(&self, e: &[f64], out: &mut [f64]) {
         let emax = e.iter().cloned().fold(0.0, f64::max);
         let cut = self.p.band_cut * emax;
-        e.iter()
-            .map(|&v| if v > cut { v + self.p.xi } else { 0.0 })
-            .collect()
+        for (o, &v) in out.iter_mut().zip(e) {
+            *o = if v > cut { v + self.p.xi } else { 0.0 };
+        }
     }
 
     /// The band of `e` as a compact cell set with its face coefficients.
     pub fn band_set(&self, e: &[f64]) -> Band {
-        Band::new(&self.grid, &self.band(e))
+        let mut full = self.pool.zeros(e.len());
+        self.band_into(e, &mut full);
+        let band = Band::new_in(
+            &self.grid,
+            &full,
+            &mut self.band_local.lock().expect("lock"),
+        );
+        self.pool.put(full);
+        band
     }
 
     /// μ = (1 − ε)ρ + S(ρ − ρ_prev) + ρ_prev³ + 2ν + Δ_κν, ν = Δ_κρ, on band vectors.
@@ -548,8 +625,7 @@ impl Morph {
                     return Err(err);
                 }
             };
-            self.state.rho = rho;
-            self.state.mu = mu;
+            self.install_density(rho, mu);
             if spectral {
                 self.note_spectral_fallback();
             }
@@ -569,16 +645,16 @@ impl Morph {
 
     fn step_inner(&mut self, margin_out: &mut f64) -> Result<StepStats, MorphError> {
         let tau = self.p.tau;
-        let phi_m = self.state.phi.clone();
-        let mut phi = phi_m.clone();
+        let phi_m = &self.state.phi;
+        let mut phi = self.pool.copy(phi_m);
         // The cells the step changed (None: possibly all).
         let (stats, e_m, changed) = match self.p.phi_solver {
             PhiSolver::Full => {
-                let (stats, e_m) = self.phi_step_full(&phi_m, &mut phi, margin_out)?;
+                let (stats, e_m) = self.phi_step_full(phi_m, &mut phi, margin_out)?;
                 (stats, e_m, None)
             }
             PhiSolver::Band => {
-                let b = self.phi_step_band(&phi_m, &mut phi, margin_out)?;
+                let b = self.phi_step_band(phi_m, &mut phi, margin_out)?;
                 (b.stats, b.e_m, b.changed)
             }
         };
@@ -615,19 +691,63 @@ impl Morph {
             });
         }
         if self.p.couple_density {
-            let d = self.density_step(&phi_m, &phi, &e_m)?;
-            self.state.rho = d.rho;
-            self.state.mu = d.mu;
+            let d = self.density_step(&self.state.phi, &phi, &e_m)?;
+            self.install_density(d.rho, d.mu);
             if d.used_spectral {
                 self.note_spectral_fallback();
             }
             stats.rho_iterations = d.iterations;
             stats.band_cells = d.cells;
         }
-        self.state.phi = phi;
+        self.pool.put(e_m);
+        let old = std::mem::replace(&mut self.state.phi, phi);
+        self.pool.put(old);
         self.state.time += tau;
         self.state.step += 1;
         Ok(stats)
+    }
+
+    /// The per-cell coefficients of the linearised φ step (both φ solvers) at the cells
+    /// `cell(l)` with φ_m = `f[l]`, κ_N = `kn[l]`, at the area `a_m`.
+    fn phi_coefs(
+        &self,
+        a_m: f64,
+        f: &[f64],
+        kn: &[f64],
+        cell: impl Fn(usize) -> usize,
+    ) -> PhiCoefs {
+        let p = &self.p;
+        let k = p.kappa;
+        let sg = if p.printed_signs { -1.0 } else { 1.0 };
+        let n = f.len();
+        let mut c = PhiCoefs {
+            ddg: vec![0.0; n],
+            r2: vec![0.0; n],
+            b: vec![0.0; n],
+            sigma_exp: vec![0.0; n],
+            sigma_all: vec![0.0; n],
+        };
+        for l in 0..n {
+            let (fl, i) = (f[l], cell(l));
+            let ddg = ddg_dw(fl);
+            c.ddg[l] = ddg;
+            // Affine part of the linearised w: w(φ) = κΔφ − κ⁻¹G''_m φ + r2.
+            c.r2[l] = -(dg_dw(fl) - ddg * fl) / k;
+            // b = κ⁻²G''κ_N + σ (implicit part), σ_exp the explicit part of the tension.
+            let coupling = if p.couple_density {
+                self.state.rho[i] * self.state.mu[i]
+            } else {
+                0.0
+            };
+            let mut sigma = p.m_a * (a_m - self.a0) - coupling;
+            c.sigma_all[l] = sigma;
+            if p.tension == TensionScheme::Split && sigma < 0.0 {
+                c.sigma_exp[l] = sigma;
+                sigma = 0.0;
+            }
+            c.b[l] = sg * ddg * kn[l] / (k * k) + sigma;
+        }
+        c
     }
 
     /// The whole-grid φ step (`PhiSolver::Full`, and the fallback of the band solve): every
@@ -645,33 +765,13 @@ impl Morph {
         let (k, tau) = (p.kappa, p.tau);
         let e_m = self.e_kappa(phi_m)?;
         let a_m = grid.integrate(&e_m)?;
-        let ddg: Vec<f64> = phi_m.iter().map(|f| ddg_dw(*f)).collect();
-        // Affine part of the linearised w: w(φ) = κΔφ − κ⁻¹G''_m φ + r2.
-        let r2: Vec<f64> = phi_m
-            .iter()
-            .zip(&ddg)
-            .map(|(f, d)| -(dg_dw(*f) - d * f) / k)
-            .collect();
-        // b = κ⁻²G''κ_N + σ (implicit part), σ_exp the explicit part of the tension.
-        let mut sigma_exp = vec![0.0; n];
-        let mut sigma_all = vec![0.0; n];
-        let b: Vec<f64> = (0..n)
-            .map(|i| {
-                let coupling = if p.couple_density {
-                    self.state.rho[i] * self.state.mu[i]
-                } else {
-                    0.0
-                };
-                let sg = if p.printed_signs { -1.0 } else { 1.0 };
-                let mut sigma = p.m_a * (a_m - self.a0) - coupling;
-                sigma_all[i] = sigma;
-                if p.tension == TensionScheme::Split && sigma < 0.0 {
-                    sigma_exp[i] = sigma;
-                    sigma = 0.0;
-                }
-                sg * ddg[i] * self.kappa_n[i] / (k * k) + sigma
-            })
-            .collect();
+        let PhiCoefs {
+            ddg,
+            r2,
+            b,
+            sigma_exp,
+            sigma_all,
+        } = self.phi_coefs(a_m, phi_m, &self.kappa_n, |i| i);
         let w_m = self.w_of(phi_m)?;
         // Implicit area penalty: A(φ) ≈ A_m − h³⟨w_m, φ − φ_m⟩ (δA/δφ = −w) in M_A(A − A₀)w adds
         // the symmetric rank-one term M_A h³ w_m⟨w_m, φ⟩. With A lagged alone, A oscillated with
@@ -702,13 +802,9 @@ impl Morph {
         let knr2: Vec<f64> = r2.iter().zip(kn).map(|(a, b)| a * b).collect();
         let mut lap_knr2 = vec![0.0; n];
         grid.laplacian(&knr2, &mut lap_knr2)?;
+        let rhs_at = PhiRhs::new(self, wm_phim);
         let rhs: Vec<f64> = (0..n)
-            .map(|i| {
-                c0 * phi_m[i] + vol_sign * p.m_v * self.v0 - lap_knr2[i]
-                    + b[i] * r2[i]
-                    + sigma_exp[i] * w_m[i]
-                    + area_rank_one * wm_phim * w_m[i]
-            })
+            .map(|i| rhs_at.at(phi_m[i], lap_knr2[i], b[i], r2[i], sigma_exp[i], w_m[i]))
             .collect();
         // Preconditioner: the constant-coefficient operator c0 + κ̄κ(λ + 2/κ²)², λ the eigenvalues
         // of −Δ_h, inverted exactly by DCT; κ̄ = mean of κ_N. It is the bulk (G'' = 2) part of the
@@ -781,7 +877,13 @@ impl Morph {
         let (k, tau) = (p.kappa, p.tau);
         let kn = &self.kappa_n;
         let h3 = grid.cell_volume();
-        let mut band = PhiBand::new(grid, phi_m, p.phi_band_tol, PHI_BAND_PAD);
+        let mut band = PhiBand::new_in(
+            grid,
+            phi_m,
+            p.phi_band_tol,
+            PHI_BAND_PAD,
+            &mut self.phi_maps.lock().expect("lock"),
+        );
         let (nc, ne) = (band.n_core, band.len());
         let cells = &band.cells;
         let f_e = band.gather(phi_m);
@@ -795,32 +897,15 @@ impl Morph {
             .zip(&f_e)
             .map(|(&c, &f)| k * grid.laplacian_at(phi_m, c) - dg_dw(f) / k)
             .collect();
-        let ddg_e: Vec<f64> = f_e.iter().map(|&f| ddg_dw(f)).collect();
         let kn_e = band.gather(kn);
-        let r2_e: Vec<f64> = f_e
-            .iter()
-            .zip(&ddg_e)
-            .map(|(f, d)| -(dg_dw(*f) - d * f) / k)
-            .collect();
         let a_m = h3 * e_e.iter().sum::<f64>();
-        let sg = if p.printed_signs { -1.0 } else { 1.0 };
-        let (mut b_e, mut sigma_exp_e, mut sigma_all_e) =
-            (vec![0.0; ne], vec![0.0; ne], vec![0.0; ne]);
-        for l in 0..ne {
-            let c = cells[l];
-            let coupling = if p.couple_density {
-                self.state.rho[c] * self.state.mu[c]
-            } else {
-                0.0
-            };
-            let mut sigma = p.m_a * (a_m - self.a0) - coupling;
-            sigma_all_e[l] = sigma;
-            if p.tension == TensionScheme::Split && sigma < 0.0 {
-                sigma_exp_e[l] = sigma;
-                sigma = 0.0;
-            }
-            b_e[l] = sg * ddg_e[l] * kn_e[l] / (k * k) + sigma;
-        }
+        let PhiCoefs {
+            ddg: ddg_e,
+            r2: r2_e,
+            b: b_e,
+            sigma_exp: sigma_exp_e,
+            sigma_all: sigma_all_e,
+        } = self.phi_coefs(a_m, &f_e, &kn_e, |l| cells[l]);
         let emax = e_e.iter().cloned().fold(0.0, f64::max);
         let cut = p.band_cut * emax;
         let tol = p.phi_band_tol;
@@ -832,7 +917,7 @@ impl Morph {
                 profile_margin(k, &kn_e, &sigma_all_e, &e_e, cut),
             )
         } else if e_out < cut {
-            let mut e = vec![0.0; n];
+            let mut e = self.pool.zeros(n);
             for (&c, &v) in cells.iter().zip(&e_e) {
                 e[c] = v;
             }
@@ -875,34 +960,38 @@ impl Morph {
         // approximation of the whole-grid criterion.
         let lap_knr2 = laplacian_core((0..ne).map(|l| r2_e[l] * kn_e[l]).collect());
         let wm_phim: f64 = w_e.iter().zip(&f_e).map(|(a, b)| a * b).sum();
+        let rhs_at = PhiRhs::new(self, wm_phim);
         let rhs_core = (0..nc)
             .map(|l| {
-                let r = c0 * f_e[l] + vol_sign * p.m_v * self.v0 - lap_knr2[l]
-                    + b_e[l] * r2_e[l]
-                    + sigma_exp_e[l] * w_e[l]
-                    + area_rank_one * wm_phim * w_e[l];
+                let r = rhs_at.at(f_e[l], lap_knr2[l], b_e[l], r2_e[l], sigma_exp_e[l], w_e[l]);
                 r * r
             })
             .sum::<f64>()
             .sqrt();
         let wm_c = &w_e[..nc];
-        // w = κΔx − κ⁻¹G''x on core ∪ ghost of the zero-extended x.
-        let w_ext = |xe: &[f64]| -> Vec<f64> {
-            let mut lx = vec![0.0; ne];
-            band.laplacian(xe, &mut lx);
-            (0..ne).map(|l| k * lx[l] - ddg_e[l] * xe[l] / k).collect()
-        };
+        let pool = &self.pool;
         let op_band = FnOperator::new(nc, |x: &[f64], y: &mut [f64]| {
-            let mut xe = Vec::new();
+            let mut xe = pool.zeros(ne + 1);
             band.extend_core(x, &mut xe);
-            let w = w_ext(&xe);
-            let mut knw: Vec<f64> = (0..ne).map(|l| kn_e[l] * w[l]).collect();
-            knw.push(0.0);
+            // w = κΔx − κ⁻¹G''x on core ∪ ghost of the zero-extended x.
+            let mut w = pool.zeros(ne);
+            band.laplacian(&xe, &mut w);
+            for l in 0..ne {
+                w[l] = k * w[l] - ddg_e[l] * xe[l] / k;
+            }
+            // κ_N w, zero-extended.
+            let mut knw = pool.zeros(ne + 1);
+            for l in 0..ne {
+                knw[l] = kn_e[l] * w[l];
+            }
             band.laplacian(&knw, y);
             let vol = vol_sign * p.m_v * h3 * x.iter().sum::<f64>();
             let area = area_rank_one * wm_c.iter().zip(x).map(|(a, b)| a * b).sum::<f64>();
             for l in 0..nc {
                 y[l] += c0 * x[l] - b_e[l] * w[l] + vol + area * wm_c[l];
+            }
+            for v in [xe, w, knw] {
+                pool.put(v);
             }
         });
         // Two levels for A: the shape modes exactly in the coarse space (PᵀAP factorised),
@@ -964,33 +1053,44 @@ impl Morph {
             // breakdown (FGMRES takes any preconditioner; only the true residual decides).
             let q_solve = |r: &[f64], z: &mut [f64]| {
                 z.iter_mut().for_each(|v| *v = 0.0);
-                let its =
-                    conjugate_gradient(&q_apply, &q_precond, r, z, PHI_INNER_TOL, PHI_INNER_MAX)
-                        .unwrap_or_else(|e| {
-                            if matches!(e, KrylovError::Breakdown { .. }) {
-                                indefinite.set(true);
-                            }
-                            e.iterations()
-                        });
+                let its = conjugate_gradient(
+                    &q_apply,
+                    &q_precond,
+                    r,
+                    z,
+                    PHI_INNER_TOL,
+                    PHI_INNER_MAX,
+                    pool,
+                )
+                .unwrap_or_else(|e| {
+                    if matches!(e, KrylovError::Breakdown { .. }) {
+                        indefinite.set(true);
+                    }
+                    e.iterations()
+                });
                 inner.set(inner.get() + its);
             };
             let pre_band = FnPrecond(|r: &[f64], z: &mut [f64]| {
                 z.iter_mut().for_each(|v| *v = 0.0);
-                let mut r1 = r.to_vec();
+                let mut r1 = pool.copy(r);
                 if let Some(ca) = &coarse_a {
                     ca.correct(r, z);
-                    let mut az = vec![0.0; nc];
+                    let mut az = pool.zeros(nc);
                     op_band.apply(z, &mut az);
                     r1.iter_mut().zip(&az).for_each(|(a, b)| *a -= b);
+                    pool.put(az);
                 }
-                let mut t = vec![0.0; nc];
+                let mut t = pool.zeros(nc);
                 q_solve(&r1, &mut t);
                 for l in 0..nc {
                     t[l] /= kn_e[l];
                 }
-                let mut z2 = vec![0.0; nc];
+                let mut z2 = pool.zeros(nc);
                 q_solve(&t, &mut z2);
                 z.iter_mut().zip(&z2).for_each(|(a, b)| *a += b);
+                for v in [r1, t, z2] {
+                    pool.put(v);
+                }
             });
             let mut delta = vec![0.0; nc];
             match fgmres(&op_band, &pre_band, &res, &mut delta, &band_params) {
@@ -1037,6 +1137,14 @@ impl Morph {
         })
     }
 
+    /// ρ and μ of a density step into the state, the old vectors back to the pool.
+    fn install_density(&mut self, rho: Vec<f64>, mu: Vec<f64>) {
+        let old_rho = std::mem::replace(&mut self.state.rho, rho);
+        let old_mu = std::mem::replace(&mut self.state.mu, mu);
+        self.pool.put(old_rho);
+        self.pool.put(old_mu);
+    }
+
     fn note_spectral_fallback(&mut self) {
         let tau = self.p.tau;
         let t = self.state.density_spectral_tau.map_or(tau, |t| t.min(tau));
@@ -1061,23 +1169,36 @@ impl Morph {
         let rho_full = &self.state.rho;
         let rho_m = band.gather(rho_full);
         // src = (κ∇·(ρ_m∇φ_m) − κ⁻¹G'(φ_m)ρ_m) D_tφ on the band.
-        let mut div = vec![0.0; n];
-        grid.div_a_grad_with(super::grid::FaceMean::Arithmetic, rho_full, phi_m, &mut div)?;
-        let src: Vec<f64> = (0..nb)
-            .map(|l| {
-                let c = band.cells[l];
-                (k * div[c] - dg_dw(phi_m[c]) * rho_m[l] / k) * (phi[c] - phi_m[c]) / tau
+        grid.check("rho", rho_full)?;
+        grid.check("phi", phi_m)?;
+        let arith = super::grid::FaceMean::Arithmetic;
+        let src: Vec<f64> = band
+            .cells
+            .par_iter()
+            .zip(&rho_m)
+            .map(|(&c, &r)| {
+                let div = grid.div_a_grad_at(arith, rho_full, phi_m, c);
+                (k * div - dg_dw(phi_m[c]) * r / k) * (phi[c] - phi_m[c]) / tau
             })
             .collect();
         let s = 1.0 - p.epsilon + p.stabilization;
         // B ρ = Eρ + τK(sρ − 2Λρ + Λ²ρ), K u = −∇·(E∇u), Λ = E⁻¹K.
+        let pool = &self.pool;
         let apply_b = |x: &[f64], y: &mut [f64]| {
-            let lx = band.lambda(x);
-            let llx = band.lambda(&lx);
-            let q: Vec<f64> = (0..nb).map(|i| s * x[i] - 2.0 * lx[i] + llx[i]).collect();
+            let mut lx = pool.zeros(nb);
+            band.lambda_into(x, &mut lx);
+            let mut llx = pool.zeros(nb);
+            band.lambda_into(&lx, &mut llx);
+            let mut q = pool.zeros(nb);
+            for i in 0..nb {
+                q[i] = s * x[i] - 2.0 * lx[i] + llx[i];
+            }
             band.k_apply(&q, y);
             for i in 0..nb {
                 y[i] = e[i] * x[i] + tau * y[i];
+            }
+            for v in [lx, llx, q] {
+                pool.put(v);
             }
         };
         let g: Vec<f64> = rho_m
@@ -1099,31 +1220,44 @@ impl Morph {
                 .zip(r.iter().zip(&diag))
                 .for_each(|(z, (r, d))| *z = r / d);
         };
-        // E^{-½}F(−Δ_h)⁻¹E^{-½} on the zero-extended band vector (the scale is 0 off the band).
-        let isq = band.scatter_zero(&e.iter().map(|v| 1.0 / v.sqrt()).collect::<Vec<f64>>());
+        // E^{-½}F(−Δ_h)⁻¹E^{-½} on the zero-extended band vector (the scale is 0 off the band),
+        // its grid-sized scale made only when the spectral CG runs.
+        let isq = OnceCell::new();
         let symbol = |l: f64| 1.0 + tau * l * (s - 2.0 * l + l * l);
-        let spectral_full = SpectralPrecond {
-            sp: &self.spectral,
-            symbol: &symbol,
-            scale: Some(&isq),
-        };
         let spectral = |r: &[f64], z: &mut [f64]| {
+            let scale = isq.get_or_init(|| {
+                band.scatter_zero(&e.iter().map(|v| 1.0 / v.sqrt()).collect::<Vec<f64>>())
+            });
+            let spectral_full = SpectralPrecond {
+                sp: &self.spectral,
+                symbol: &symbol,
+                scale: Some(scale),
+            };
             let mut out = vec![0.0; n];
             spectral_full.apply(&band.scatter_zero(r), &mut out);
             z.copy_from_slice(&band.gather(&out));
         };
         let mut x = rho_m.clone();
         let cg = |pre: &dyn Fn(&[f64], &mut [f64]), x: &mut [f64]| {
-            conjugate_gradient(&apply_b, pre, &rhs, x, p.solver_tol, p.max_iters)
+            conjugate_gradient(
+                &apply_b,
+                pre,
+                &rhs,
+                x,
+                p.solver_tol,
+                p.max_iters,
+                &self.pool,
+            )
+        };
+        let factored_cg = |x: &mut [f64]| {
+            let f = Factored::new(grid, &band, tau, s);
+            cg(&|r: &[f64], z: &mut [f64]| f.apply(r, z), x)
         };
         let mut used_spectral = false;
         let solved = match p.density_preconditioner {
             DensityPreconditioner::Jacobi => cg(&jacobi, &mut x),
             DensityPreconditioner::Spectral => cg(&spectral, &mut x),
-            DensityPreconditioner::Factored => {
-                let f = Factored::new(grid, &band, tau, s);
-                cg(&|r: &[f64], z: &mut [f64]| f.apply(r, z), &mut x)
-            }
+            DensityPreconditioner::Factored => factored_cg(&mut x),
             DensityPreconditioner::Auto
                 if self.state.density_spectral_tau.is_some_and(|t| tau >= t) =>
             {
@@ -1158,9 +1292,15 @@ impl Morph {
                 what: format!("density left [−{RHO_BOUND}, {RHO_BOUND}] (max |ρ| = {rmax:.3e})"),
             });
         }
+        let mut rho = self.pool.copy(rho_full);
+        let mut mu_full = self.pool.zeros(n);
+        for (l, &c) in band.cells.iter().enumerate() {
+            rho[c] = rho_b[l];
+            mu_full[c] = mu[l];
+        }
         Ok(DensityUpdate {
-            rho: band.scatter(&rho_b, rho_full),
-            mu: band.scatter_zero(&mu),
+            rho,
+            mu: mu_full,
             iterations: iters,
             cells: nb,
             used_spectral,
@@ -1168,7 +1308,48 @@ impl Morph {
     }
 }
 
-/// Preconditioned conjugate gradients for the SPD density system (`precond` applies M⁻¹, SPD).
+/// Scratch vectors kept across applications and steps, so that the solves do not map (and
+/// page-fault) fresh memory each time: [`Pool::zeros`] hands out a zeroed vector, [`Pool::put`]
+/// returns it. Only allocation changes; the arithmetic is the same.
+#[derive(Default)]
+pub(crate) struct Pool(Mutex<Vec<Vec<f64>>>);
+
+impl Pool {
+    /// A vector of `n` zeros: the pooled one of least capacity ≥ n, else the largest.
+    pub(crate) fn zeros(&self, n: usize) -> Vec<f64> {
+        let mut v = self.take(n);
+        v.resize(n, 0.0);
+        v
+    }
+
+    /// A pooled copy of `src`.
+    pub(crate) fn copy(&self, src: &[f64]) -> Vec<f64> {
+        let mut v = self.take(src.len());
+        v.extend_from_slice(src);
+        v
+    }
+
+    fn take(&self, n: usize) -> Vec<f64> {
+        let mut pool = self.0.lock().expect("pool lock");
+        let pick = pool
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| v.capacity() >= n)
+            .min_by_key(|(_, v)| v.capacity())
+            .or_else(|| pool.iter().enumerate().max_by_key(|(_, v)| v.capacity()))
+            .map(|(i, _)| i);
+        let mut v = pick.map(|i| pool.swap_remove(i)).unwrap_or_default();
+        v.clear();
+        v
+    }
+
+    pub(crate) fn put(&self, v: Vec<f64>) {
+        self.0.lock().expect("pool lock").push(v);
+    }
+}
+
+/// Preconditioned conjugate gradients for the SPD density system (`precond` applies M⁻¹, SPD);
+/// its vectors come from `pool`.
 fn conjugate_gradient(
     a: &dyn Fn(&[f64], &mut [f64]),
     precond: &dyn Fn(&[f64], &mut [f64]),
@@ -1176,6 +1357,7 @@ fn conjugate_gradient(
     x: &mut [f64],
     tol: f64,
     max_iters: usize,
+    pool: &Pool,
 ) -> Result<usize, KrylovError> {
     let n = b.len();
     let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
@@ -1184,24 +1366,55 @@ fn conjugate_gradient(
         x.iter_mut().for_each(|v| *v = 0.0);
         return Ok(0);
     }
-    let mut ax = vec![0.0; n];
-    a(x, &mut ax);
-    let mut r: Vec<f64> = (0..n).map(|i| b[i] - ax[i]).collect();
-    let mut z = vec![0.0; n];
-    precond(&r, &mut z);
-    let mut pvec = z.clone();
-    let mut rz = dot(&r, &z);
-    let mut ap = vec![0.0; n];
+    let mut ax = pool.zeros(n);
+    let mut r = pool.zeros(n);
+    let mut z = pool.zeros(n);
+    let mut pvec = pool.zeros(n);
+    let mut ap = pool.zeros(n);
+    let bufs = [
+        &mut ax[..],
+        &mut r[..],
+        &mut z[..],
+        &mut pvec[..],
+        &mut ap[..],
+    ];
+    let res = cg_iterate(a, precond, b, x, tol, max_iters, bnorm, bufs);
+    for v in [ax, r, z, pvec, ap] {
+        pool.put(v);
+    }
+    res
+}
+
+#[allow(clippy::too_many_arguments)]
+fn cg_iterate(
+    a: &dyn Fn(&[f64], &mut [f64]),
+    precond: &dyn Fn(&[f64], &mut [f64]),
+    b: &[f64],
+    x: &mut [f64],
+    tol: f64,
+    max_iters: usize,
+    bnorm: f64,
+    [ax, r, z, pvec, ap]: [&mut [f64]; 5],
+) -> Result<usize, KrylovError> {
+    let n = b.len();
+    let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
+    a(x, ax);
+    for i in 0..n {
+        r[i] = b[i] - ax[i];
+    }
+    precond(r, z);
+    pvec.copy_from_slice(z);
+    let mut rz = dot(r, z);
     for it in 0..max_iters {
-        let rn = dot(&r, &r).sqrt();
+        let rn = dot(r, r).sqrt();
         if !rn.is_finite() {
             return Err(KrylovError::NonFinite);
         }
         if rn <= tol * bnorm {
             return Ok(it);
         }
-        a(&pvec, &mut ap);
-        let pap = dot(&pvec, &ap);
+        a(pvec, ap);
+        let pap = dot(pvec, ap);
         if pap <= 0.0 {
             return Err(KrylovError::Breakdown {
                 iterations: it,
@@ -1214,15 +1427,15 @@ fn conjugate_gradient(
             x[i] += alpha * pvec[i];
             r[i] -= alpha * ap[i];
         }
-        precond(&r, &mut z);
-        let rz_new = dot(&r, &z);
+        precond(r, z);
+        let rz_new = dot(r, z);
         let beta = rz_new / rz;
         rz = rz_new;
         for i in 0..n {
             pvec[i] = z[i] + beta * pvec[i];
         }
     }
-    let rn = dot(&r, &r).sqrt();
+    let rn = dot(r, r).sqrt();
     Err(KrylovError::NoConvergence {
         iterations: max_iters,
         rel_residual: rn / bnorm,

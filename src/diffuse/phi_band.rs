@@ -20,6 +20,7 @@
 
 use super::grid::Grid;
 use rayon::prelude::*;
+use std::cell::RefCell;
 
 const PAR_MIN: usize = 1 << 14;
 const CHUNK: usize = 4096;
@@ -38,12 +39,29 @@ pub struct PhiBand {
     grid_len: usize,
 }
 
+/// Whole-grid maps used while building a [`PhiBand`], kept between builds so that a step does
+/// not allocate and zero two grid-sized arrays; all zero between builds.
+#[derive(Default)]
+pub struct PhiBandMaps {
+    mark: Vec<u8>,
+    local: Vec<u32>,
+}
+
 impl PhiBand {
     /// The band of `phi`: C = {min(|φ|, |1 − φ|) > tol} dilated by `pad` face layers, and its
     /// ghost ring.
     pub fn new(grid: &Grid, phi: &[f64], tol: f64, pad: usize) -> Self {
+        Self::new_in(grid, phi, tol, pad, &mut PhiBandMaps::default())
+    }
+
+    /// As [`PhiBand::new`], with the grid maps of `maps` (left zero again).
+    pub fn new_in(grid: &Grid, phi: &[f64], tol: f64, pad: usize, maps: &mut PhiBandMaps) -> Self {
         assert_eq!(phi.len(), grid.len(), "phi band: φ has the grid's length");
         let n = grid.len();
+        if maps.mark.len() != n {
+            maps.mark = vec![0; n];
+            maps.local = vec![0; n];
+        }
         let neighbours = |p: usize| grid.face_neighbours(p);
         // One pass over φ for the cells off bulk; the dilation, the ghost ring and the local
         // indices touch only the band and its neighbours (zeroed maps are allocated lazily).
@@ -54,7 +72,7 @@ impl PhiBand {
             .map(|(p, _)| p)
             .collect();
         // 0: outside, 1: core, 2: ghost.
-        let mut mark = vec![0u8; n];
+        let mark = &mut maps.mark;
         for &p in &seeds {
             mark[p] = 1;
         }
@@ -94,10 +112,11 @@ impl PhiBand {
         );
         let zero = cells.len() as u32;
         // Local index + 1, 0 off the band.
-        let mut local = vec![0u32; n];
+        let local = &mut maps.local;
         for (l, &c) in cells.iter().enumerate() {
             local[c] = l as u32 + 1;
         }
+        let local = &*local;
         let nbr: Vec<[u32; 6]> = cells
             .par_iter()
             .enumerate()
@@ -114,6 +133,11 @@ impl PhiBand {
         let faces = (0..n_core)
             .map(|l| nbr[l].iter().filter(|&&q| q as usize != l).count() as u8)
             .collect();
+        // Every cell marked or indexed is listed.
+        for &c in &cells {
+            maps.mark[c] = 0;
+            maps.local[c] = 0;
+        }
         PhiBand {
             cells,
             n_core,
@@ -242,6 +266,9 @@ pub struct CoarseSpace {
     basis: Vec<f64>,
     n_coarse: usize,
     chol: crate::solvers::direct::Cholesky,
+    /// Scratch of [`CoarseSpace::cycle`] and [`CoarseSpace::correct`] (Qz, residual, coarse
+    /// vector), kept across applications.
+    scratch: RefCell<[Vec<f64>; 3]>,
 }
 
 impl CoarseSpace {
@@ -314,6 +341,7 @@ impl CoarseSpace {
             basis: near_null.to_vec(),
             n_coarse,
             chol,
+            scratch: RefCell::new([Vec::new(), Vec::new(), Vec::new()]),
         })
     }
 
@@ -426,13 +454,20 @@ impl CoarseSpace {
 
     /// z += P (PᵀQP)⁻¹ Pᵀ r.
     pub fn correct(&self, r: &[f64], z: &mut [f64]) {
-        let mut rc = vec![0.0; self.n_coarse];
+        let mut rc = std::mem::take(&mut self.scratch.borrow_mut()[2]);
+        self.correct_with(r, z, &mut rc);
+        self.scratch.borrow_mut()[2] = rc;
+    }
+
+    fn correct_with(&self, r: &[f64], z: &mut [f64], rc: &mut Vec<f64>) {
+        rc.clear();
+        rc.resize(self.n_coarse, 0.0);
         for (l, &a) in self.agg.iter().enumerate() {
             if a != u32::MAX {
                 rc[a as usize] += self.basis[l] * r[l];
             }
         }
-        if self.chol.solve_in_place(&mut rc).is_err() {
+        if self.chol.solve_in_place(rc).is_err() {
             return;
         }
         for (l, &a) in self.agg.iter().enumerate() {
@@ -457,14 +492,19 @@ impl CoarseSpace {
         for l in 0..n {
             z[l] = omega * inv_diag[l] * r[l];
         }
-        let mut qz = vec![0.0; n];
+        let [mut qz, mut res, mut rc] = std::mem::take(&mut *self.scratch.borrow_mut());
+        qz.resize(n, 0.0);
+        res.resize(n, 0.0);
         q_apply(z, &mut qz);
-        let res: Vec<f64> = (0..n).map(|l| r[l] - qz[l]).collect();
-        self.correct(&res, z);
+        for l in 0..n {
+            res[l] = r[l] - qz[l];
+        }
+        self.correct_with(&res, z, &mut rc);
         q_apply(z, &mut qz);
         for l in 0..n {
             z[l] += omega * inv_diag[l] * (r[l] - qz[l]);
         }
+        *self.scratch.borrow_mut() = [qz, res, rc];
     }
 }
 
