@@ -110,12 +110,12 @@ study-kappa: build $(KAPPA_S1)
 	  if [ ! -f $$o ] || [ $$sc -nt $$o ] || [ $$a -nt $$o ]; then \
 	    echo "stage two: $$run (from $$a)"; \
 	    c=$$d/checkpoint.bin; r=""; \
-	    if [ -f $$c ] && [ $$sc -nt $$c ]; then rm $$c; fi; \
+	    if [ -f $$c ] && { [ $$sc -nt $$c ] || [ $$a -nt $$c ]; }; then rm $$c; fi; \
 	    [ -f $$c ] && r=--resume; \
 	    if $(BIN) morph --scene $$sc --from $$a --out $$d $$r > $$d.log 2>&1; then \
 	      tail -n 2 $$d.log | head -n 1; \
 	    else \
-	      tail -n 1 $$d.log; failed="$$failed $$run"; \
+	      tail -n 1 $$d.log; failed="$$failed $$run"; rmdir $$d 2>/dev/null || true; \
 	    fi; \
 	  fi; \
 	done; \

@@ -309,6 +309,9 @@ fn run() -> Result<()> {
             if let Some(k) = &all.kappa {
                 print_kappa_study(k);
             }
+            if let Some(why) = &all.kappa_skipped {
+                eprintln!("κ study not drawn (`capsid study --kappa` shows why): {why}");
+            }
         }
     }
     Ok(())

@@ -617,6 +617,9 @@ pub fn study(data: &Path) -> Result<StudyReport> {
 pub struct StudyAll {
     pub size: Option<StudyReport>,
     pub kappa: Option<kappa::KappaReport>,
+    /// Why the κ study was not drawn beside a size study that was (a broken κ run must not fail
+    /// `make study`, which does not make those runs).
+    pub kappa_skipped: Option<String>,
 }
 
 /// `capsid study --data <data> [--kappa]`: the size study (skipped, when `<data>/kappa` has runs,
@@ -634,6 +637,7 @@ pub fn study_all(data: &Path, kappa_only: bool) -> Result<StudyAll> {
         return Ok(StudyAll {
             size: None,
             kappa: Some(k),
+            kappa_skipped: None,
         });
     }
     let has_kappa = kappa::has_runs(&kdir);
@@ -642,21 +646,29 @@ pub fn study_all(data: &Path, kappa_only: bool) -> Result<StudyAll> {
         Err(StudyError::NoRuns { .. }) if has_kappa => None,
         Err(e) => return Err(e),
     };
+    let mut kappa_skipped = None;
     let kappa = match has_kappa {
         true => match kappa::kappa_study(&kdir, data, &command) {
             Ok(k) => Some(k),
-            // Only unfinished runs: nothing to draw yet.
-            Err(StudyError::NoKappaRuns { .. }) if size.is_some() => None,
-            Err(StudyError::NoKappaRuns { .. }) => {
+            Err(StudyError::NoKappaRuns { .. }) if size.is_none() => {
                 return Err(StudyError::Nothing {
                     dir: data.display().to_string(),
                 })
+            }
+            // Only unfinished runs, or a broken one: the size study stands on its own.
+            Err(e) if size.is_some() => {
+                kappa_skipped = Some(e.to_string());
+                None
             }
             Err(e) => return Err(e),
         },
         false => None,
     };
-    Ok(StudyAll { size, kappa })
+    Ok(StudyAll {
+        size,
+        kappa,
+        kappa_skipped,
+    })
 }
 
 #[cfg(test)]

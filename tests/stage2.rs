@@ -6,7 +6,7 @@
 //! 4.2–5 cells) so the whole file runs in about 15 s on two cores (release build).
 
 use capsid::artifact::DefectsArtifact;
-use capsid::diffuse::evolution::{profile, Energies, Morph, MorphParams, TensionScheme};
+use capsid::diffuse::evolution::{profile, Energies, Morph, MorphParams, PhiSolver, TensionScheme};
 use capsid::diffuse::grid::Grid;
 use capsid::diffuse::init::DensityExtension;
 use capsid::diffuse::isosurface::extract_isosurface;
@@ -1652,4 +1652,29 @@ fn version_3_checkpoint_is_refused() {
     assert!(msg.contains("schema_version") && msg.contains('3'), "{msg}");
     assert!(!out.join("summary.json").exists());
     std::fs::remove_dir_all(out).unwrap();
+}
+
+/// The scratch pool of the step stays the same size from step to step, with either φ solver and
+/// with ρ coupled or frozen: every vector it hands out comes back, and no path adds one (a fresh
+/// e_κ put back each step grew it by a grid vector per step).
+#[test]
+fn scratch_pool_does_not_grow_from_step_to_step() {
+    for (solver, couple) in [
+        (PhiSolver::Band, true),
+        (PhiSolver::Band, false),
+        (PhiSolver::Full, true),
+    ] {
+        let mut p = params(15.0, 0.0, 0.01, couple);
+        p.phi_solver = solver;
+        let (mut m, _) = morph_from_artifact(p, 0.6);
+        let mut sizes = Vec::new();
+        for _ in 0..6 {
+            m.step().unwrap();
+            sizes.push(m.pooled_vectors());
+        }
+        assert!(
+            sizes[2..].iter().all(|&s| s == sizes[2]),
+            "{solver:?}, coupled {couple}: pool sizes {sizes:?}"
+        );
+    }
 }

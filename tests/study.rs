@@ -510,3 +510,31 @@ fn kappa_names_and_observed_order() {
     // Distances that grow as κ shrinks fit no positive rate.
     assert!(kappa::observed_order([0.6, 0.42, 0.3], 0.5).is_none());
 }
+
+/// `make study` runs `capsid study` without `--kappa`: a broken κ run beside a good size study
+/// is reported and skipped, not an error; with `--kappa` it is the error.
+#[test]
+fn a_broken_kappa_run_does_not_fail_the_size_study() {
+    let data = tmpdir("kappa-beside-size");
+    for (i, n) in [42usize, 162, 362].into_iter().enumerate() {
+        let x = n as f64;
+        let r = result(
+            n,
+            0.98 + 0.004 * i as f64,
+            (0.5 - 0.05 * x.ln(), -0.2 + 1e-4 * x),
+            None,
+            false,
+        );
+        write(&data, &format!("rstar_n{n}"), &r);
+    }
+    let bad = data.join("kappa/a_k0.6");
+    std::fs::create_dir_all(&bad).unwrap();
+    std::fs::write(bad.join("summary.json"), "{").unwrap();
+    let all = study::study_all(&data, false).unwrap();
+    assert!(all.size.is_some() && all.kappa.is_none());
+    let why = all.kappa_skipped.expect("the skipped κ study is reported");
+    assert!(why.contains("a_k0.6/summary.json"), "{why}");
+    let e = study::study_all(&data, true).unwrap_err().to_string();
+    assert!(e.contains("a_k0.6/summary.json"), "{e}");
+    let _ = std::fs::remove_dir_all(&data);
+}

@@ -361,6 +361,9 @@ struct BandStep {
     stats: StepStats,
     /// e_κ(φ_m), correct on the density band (empty when ρ is frozen).
     e_m: Vec<f64>,
+    /// Whether `e_m` was taken from the pool (then it goes back after the step; a fresh one
+    /// would grow the pool by a vector per step).
+    e_pooled: bool,
     /// The cells φ changed on (the core), `None` after the whole-grid fallback.
     changed: Option<Vec<usize>>,
 }
@@ -636,6 +639,12 @@ impl Morph {
     }
 
     /// One time step; returns the solver statistics.
+    /// How many scratch vectors the step keeps between steps (constant once the run is under
+    /// way: a test checks that the pool does not grow).
+    pub fn pooled_vectors(&self) -> usize {
+        self.pool.len()
+    }
+
     pub fn step(&mut self) -> Result<StepStats, MorphError> {
         let mut margin = f64::INFINITY;
         let res = self.step_inner(&mut margin);
@@ -648,14 +657,14 @@ impl Morph {
         let phi_m = &self.state.phi;
         let mut phi = self.pool.copy(phi_m);
         // The cells the step changed (None: possibly all).
-        let (stats, e_m, changed) = match self.p.phi_solver {
+        let (stats, e_m, e_pooled, changed) = match self.p.phi_solver {
             PhiSolver::Full => {
                 let (stats, e_m) = self.phi_step_full(phi_m, &mut phi, margin_out)?;
-                (stats, e_m, None)
+                (stats, e_m, false, None)
             }
             PhiSolver::Band => {
                 let b = self.phi_step_band(phi_m, &mut phi, margin_out)?;
-                (b.stats, b.e_m, b.changed)
+                (b.stats, b.e_m, b.e_pooled, b.changed)
             }
         };
         let margin = *margin_out;
@@ -699,7 +708,9 @@ impl Morph {
             stats.rho_iterations = d.iterations;
             stats.band_cells = d.cells;
         }
-        self.pool.put(e_m);
+        if e_pooled {
+            self.pool.put(e_m);
+        }
         let old = std::mem::replace(&mut self.state.phi, phi);
         self.pool.put(old);
         self.state.time += tau;
@@ -911,9 +922,10 @@ impl Morph {
         let tol = p.phi_band_tol;
         let e_out = 6.0 * k * tol * tol / (grid.h * grid.h) + (tol * (1.0 + tol)).powi(2) / k;
         // The density band {e > cut} inside C ∪ G: e_m off C ∪ G is then 0 to the density step.
-        let (e_m, margin) = if !p.couple_density {
+        let (e_m, e_pooled, margin) = if !p.couple_density {
             (
                 Vec::new(),
+                false,
                 profile_margin(k, &kn_e, &sigma_all_e, &e_e, cut),
             )
         } else if e_out < cut {
@@ -921,7 +933,7 @@ impl Morph {
             for (&c, &v) in cells.iter().zip(&e_e) {
                 e[c] = v;
             }
-            (e, profile_margin(k, &kn_e, &sigma_all_e, &e_e, cut))
+            (e, true, profile_margin(k, &kn_e, &sigma_all_e, &e_e, cut))
         } else {
             // The density band may reach off C ∪ G: the margin over the whole grid too (σ with
             // the band's A_m, as in the solve).
@@ -931,7 +943,7 @@ impl Morph {
                 .collect();
             let cut = p.band_cut * e.iter().cloned().fold(0.0, f64::max);
             let margin = profile_margin(k, kn, &sigma, &e, cut);
-            (e, margin)
+            (e, false, margin)
         };
         *margin_out = margin;
         let c0 = p.gamma * k / tau;
@@ -1120,6 +1132,7 @@ impl Morph {
             return Ok(BandStep {
                 stats,
                 e_m,
+                e_pooled: false,
                 changed: None,
             });
         }
@@ -1133,6 +1146,7 @@ impl Morph {
                 ..Default::default()
             },
             e_m,
+            e_pooled,
             changed: Some(band.cells),
         })
     }
@@ -1314,7 +1328,14 @@ impl Morph {
 #[derive(Default)]
 pub(crate) struct Pool(Mutex<Vec<Vec<f64>>>);
 
+/// The most vectors [`Pool`] keeps.
+const POOL_MAX: usize = 64;
+
 impl Pool {
+    fn len(&self) -> usize {
+        self.0.lock().expect("pool lock").len()
+    }
+
     /// A vector of `n` zeros: the pooled one of least capacity ≥ n, else the largest.
     pub(crate) fn zeros(&self, n: usize) -> Vec<f64> {
         let mut v = self.take(n);
@@ -1343,8 +1364,16 @@ impl Pool {
         v
     }
 
+    /// Back into the pool; an unallocated vector is dropped, and so is any vector once the pool
+    /// holds [`POOL_MAX`] (a bound, so that an unbalanced take/put cannot grow it without limit).
     pub(crate) fn put(&self, v: Vec<f64>) {
-        self.0.lock().expect("pool lock").push(v);
+        if v.capacity() == 0 {
+            return;
+        }
+        let mut pool = self.0.lock().expect("pool lock");
+        if pool.len() < POOL_MAX {
+            pool.push(v);
+        }
     }
 }
 

@@ -129,7 +129,7 @@ pub struct MorphScene {
     /// Preconditioner of the density CG: "auto" (default: Jacobi, spectral if Jacobi stalls),
     /// "jacobi", "spectral" or "factored" (multigrid on the band). "factored" is the cheaper
     /// where τ/h⁶ ≥ 0.1 (`DensityPreconditioner::by_stiffness`: Fig 7.1 at κ = h ≤ 0.42,
-    /// Figs 7.3–7.6), Jacobi below (Fig 7.1 at κ = h = 0.6).
+    /// Figs 7.4–7.6 measured, 7.3 predicted), Jacobi below (Fig 7.1 at κ = h = 0.6).
     #[serde(default)]
     pub density_preconditioner: DensityPreconditioner,
     /// Diffuse PFC alone (φ fixed) for this long before the coupled run.

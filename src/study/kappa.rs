@@ -189,6 +189,12 @@ pub fn load_run(dir: &Path) -> Result<KappaRun> {
             s.grid_spacing, s.radius, s.asphericity
         )));
     }
+    if (s.grid_spacing - kappa).abs() > 1e-9 * kappa {
+        return Err(invalid(format!(
+            "grid_spacing = {} but κ = {kappa}: the κ sequence keeps h = κ",
+            s.grid_spacing
+        )));
+    }
     let last = s
         .surfaces
         .last()
@@ -341,7 +347,15 @@ pub fn families(runs: Vec<KappaRun>) -> Result<Vec<KappaFamily>> {
                     })
                 }
             };
-            same("κ", (w[0].kappa - w[1].kappa).abs() > 1e-12 * w[0].kappa)?;
+            if (w[0].kappa - w[1].kappa).abs() <= 1e-12 * w[0].kappa {
+                return Err(StudyError::Invalid {
+                    path: w[1].summary.clone(),
+                    msg: format!(
+                        "κ = {} repeats {} (same family {name})",
+                        w[1].kappa, w[0].summary
+                    ),
+                });
+            }
             same(
                 "the stage-one artifact (from_sha256)",
                 w[0].from_sha256 == w[1].from_sha256,
