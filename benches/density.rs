@@ -110,33 +110,25 @@ fn main() {
             }
         }
     }
-    if wanted("fig7_4") {
-        let from = artifact("stages/fig7_s1_n9.json", "s1_n9", &tmp);
-        let mut sc = first_steps("stages/fig7_4.json", steps);
-        for pc in pcs {
-            sc.density_preconditioner = pc;
-            let label = format!("fig7_4 (first {steps} steps)");
-            run_row(&label, &sc, &from, &tmp.join("fig7_4"));
+    // The VBS scenes (the 93-particle one for a few steps; a stage one is computed when absent).
+    for (name, s1, cap) in [
+        ("fig7_4", "n9", steps),
+        ("fig7_6_n9", "n9", steps),
+        ("fig7_6_n93", "n93", steps.min(5)),
+    ] {
+        if !wanted(name) {
+            continue;
         }
-    }
-    if wanted("fig7_6_n9") {
-        let from = artifact("stages/fig7_s1_n9.json", "s1_n9", &tmp);
-        let mut sc = first_steps("stages/fig7_6_n9.json", steps);
+        let from = artifact(
+            &format!("stages/fig7_s1_{s1}.json"),
+            &format!("s1_{s1}"),
+            &tmp,
+        );
+        let mut sc = first_steps(&format!("stages/{name}.json"), cap);
         for pc in pcs {
             sc.density_preconditioner = pc;
-            let label = format!("fig7_6_n9 (first {steps} steps)");
-            run_row(&label, &sc, &from, &tmp.join("fig7_6_n9"));
-        }
-    }
-    // The 93-particle scene: a few steps only (its stage one is computed when absent).
-    if wanted("fig7_6_n93") {
-        let from = artifact("stages/fig7_s1_n93.json", "s1_n93", &tmp);
-        let n = steps.min(5);
-        let mut sc = first_steps("stages/fig7_6_n93.json", n);
-        for pc in pcs {
-            sc.density_preconditioner = pc;
-            let label = format!("fig7_6_n93 (first {n} steps)");
-            run_row(&label, &sc, &from, &tmp.join("fig7_6_n93"));
+            let label = format!("{name} (first {cap} steps)");
+            run_row(&label, &sc, &from, &tmp.join(name));
         }
     }
     let _ = std::fs::remove_dir_all(&tmp);

@@ -473,42 +473,38 @@ fn plots(fams: &[KappaFamily]) -> [LinePlot; 3] {
     } else {
         "Final shapes: Hausdorff distance between successive κ"
     };
+    // One panel of the figure: κ on x, the layout shared.
+    let panel = |title: &str, y_label: &str, series, log_y| LinePlot {
+        title: title.into(),
+        x_label: X_LABEL.into(),
+        y_label: y_label.into(),
+        series,
+        log_y,
+        x_range,
+        width: 980.0,
+        height: 420.0,
+        legend: LegendPos::Outside,
+        ..LinePlot::default()
+    };
     [
-        LinePlot {
-            title: "Final asphericity against the interface width".into(),
-            x_label: X_LABEL.into(),
-            y_label: "asphericity ⟨ΔR²⟩/R̄² (dimensionless)".into(),
-            series: asph,
-            log_y: true,
-            x_range,
-            width: 980.0,
-            height: 420.0,
-            legend: LegendPos::Outside,
-            ..LinePlot::default()
-        },
-        LinePlot {
-            title: haus_title.into(),
-            x_label: X_LABEL.into(),
-            y_label: "Hausdorff distance / stage-one radius R (dimensionless)".into(),
-            series: haus,
-            log_y: true,
-            x_range,
-            width: 980.0,
-            height: 420.0,
-            legend: LegendPos::Outside,
-            ..LinePlot::default()
-        },
-        LinePlot {
-            title: "Final asphericity relative to the smallest κ of each family".into(),
-            x_label: X_LABEL.into(),
-            y_label: "(a(κ) − a(κ_min)) / a(κ_min), a = ⟨ΔR²⟩/R̄² (dimensionless)".into(),
-            series: rel,
-            x_range,
-            width: 980.0,
-            height: 420.0,
-            legend: LegendPos::Outside,
-            ..LinePlot::default()
-        },
+        panel(
+            "Final asphericity against the interface width",
+            "asphericity ⟨ΔR²⟩/R̄² (dimensionless)",
+            asph,
+            true,
+        ),
+        panel(
+            haus_title,
+            "Hausdorff distance / stage-one radius R (dimensionless)",
+            haus,
+            true,
+        ),
+        panel(
+            "Final asphericity relative to the smallest κ of each family",
+            "(a(κ) − a(κ_min)) / a(κ_min), a = ⟨ΔR²⟩/R̄² (dimensionless)",
+            rel,
+            false,
+        ),
     ]
 }
 
