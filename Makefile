@@ -87,12 +87,13 @@ study: build
 	$(BIN) study --data data/study
 	cp $(addprefix data/study/,$(DOCS_STUDY)) docs/
 
-# The interface-width limit (opt-in, not part of `make study`: ≈ 1.5 h on 2 cores, the κ = 0.3
-# DDL run alone ≈ 1 h): the Fig 7.1 (DDL, N = 32) and Fig 7.6 N = 9 (VBS) scenes at κ = h = 0.6,
+# The interface-width limit (opt-in, not part of `make study`: 62 min of CPU, 1 h 35 min wall on
+# the shared 2-core machine, the κ = 0.3 DDL run 37 min of CPU of it; docs/study.md): the Fig 7.1 (DDL, N = 32) and Fig 7.6 N = 9 (VBS) scenes at κ = h = 0.6,
 # 0.42, 0.3 into data/study/kappa/<scene>, then study_kappa.{svg,png,json}. Keep/resume as in
 # `make fig7`: a run whose summary.json is newer than its scene and artifact is kept, a checkpoint
-# newer than its scene resumes. A failed run does not stop the others; the figure is drawn from
-# the finished ones (the failed are listed as unfinished) and the target then fails.
+# newer than its scene and artifact resumes. A failed run does not stop the others (an empty run
+# directory it leaves is removed); the figure is drawn from the finished ones (the failed are
+# listed as unfinished) and the target then fails.
 KAPPA_RUNS := $(foreach s,fig7_6_n9:n9 fig7_1:n32,$(foreach k,0.6 0.42 0.3,$(word 1,$(subst :, ,$(s)))_k$(k):$(word 2,$(subst :, ,$(s)))))
 KAPPA_S1 := data/fig7/s1_n9/defects.json data/fig7/s1_n32/defects.json
 
