@@ -331,10 +331,15 @@ struct PhiCoefs {
     sigma_all: Vec<f64>,
 }
 
-/// The φ step's right-hand side per cell,
+/// The constants of the linearised φ step (both φ solvers) and its right-hand side per cell,
 /// rhs = c₀φ_m + M_V V₀ − Δ(κ_N r2) + b r2 + σ_exp w_m + M_A h³⟨w_m, φ_m⟩ w_m.
 struct PhiRhs {
+    /// c₀ = γκ/τ.
     c0: f64,
+    /// The sign of the volume terms (−1 with the paper's printed signs).
+    vol_sign: f64,
+    /// M_A h³, the weight of the implicit area penalty's rank-one term.
+    area_rank_one: f64,
     vol: f64,
     area: f64,
 }
@@ -343,10 +348,13 @@ impl PhiRhs {
     fn new(m: &Morph, wm_phim: f64) -> Self {
         let p = &m.p;
         let vol_sign = if p.printed_signs { -1.0 } else { 1.0 };
+        let area_rank_one = p.m_a * m.grid.cell_volume();
         PhiRhs {
             c0: p.gamma * p.kappa / p.tau,
+            vol_sign,
+            area_rank_one,
             vol: vol_sign * p.m_v * m.v0,
-            area: p.m_a * m.grid.cell_volume() * wm_phim,
+            area: area_rank_one * wm_phim,
         }
     }
 
@@ -510,15 +518,13 @@ impl Morph {
 
     /// The band of `e` as a compact cell set with its face coefficients.
     pub fn band_set(&self, e: &[f64]) -> Band {
-        let mut full = self.pool.zeros(e.len());
+        let mut full = self.pool.scratch(e.len());
         self.band_into(e, &mut full);
-        let band = Band::new_in(
+        Band::new_in(
             &self.grid,
             &full,
             &mut self.band_local.lock().expect("lock"),
-        );
-        self.pool.put(full);
-        band
+        )
     }
 
     /// μ = (1 − ε)ρ + S(ρ − ρ_prev) + ρ_prev³ + 2ν + Δ_κν, ν = Δ_κρ, on band vectors.
@@ -638,13 +644,13 @@ impl Morph {
         Ok(iterations)
     }
 
-    /// One time step; returns the solver statistics.
     /// How many scratch vectors the step keeps between steps (constant once the run is under
     /// way: a test checks that the pool does not grow).
     pub fn pooled_vectors(&self) -> usize {
         self.pool.len()
     }
 
+    /// One time step; returns the solver statistics.
     pub fn step(&mut self) -> Result<StepStats, MorphError> {
         let mut margin = f64::INFINITY;
         let res = self.step_inner(&mut margin);
@@ -773,7 +779,7 @@ impl Morph {
         let grid = &self.grid;
         let n = grid.len();
         let p = &self.p;
-        let (k, tau) = (p.kappa, p.tau);
+        let k = p.kappa;
         let e_m = self.e_kappa(phi_m)?;
         let a_m = grid.integrate(&e_m)?;
         let PhiCoefs {
@@ -787,10 +793,9 @@ impl Morph {
         // Implicit area penalty: A(φ) ≈ A_m − h³⟨w_m, φ − φ_m⟩ (δA/δφ = −w) in M_A(A − A₀)w adds
         // the symmetric rank-one term M_A h³ w_m⟨w_m, φ⟩. With A lagged alone, A oscillated with
         // growing amplitude once τ M_A h³Σw_m²/(γκ) > 2 (VBS M_N = 300, τ = 0.1).
-        let area_rank_one = p.m_a * grid.cell_volume();
         let wm_phim: f64 = w_m.iter().zip(phi_m).map(|(a, b)| a * b).sum();
-        let c0 = p.gamma * k / tau;
-        let vol_sign = if p.printed_signs { -1.0 } else { 1.0 };
+        let rhs_at = PhiRhs::new(self, wm_phim);
+        let (c0, vol_sign, area_rank_one) = (rhs_at.c0, rhs_at.vol_sign, rhs_at.area_rank_one);
         let kn = &self.kappa_n;
         let lin_w = |x: &[f64]| -> Vec<f64> {
             let mut lap = vec![0.0; n];
@@ -813,7 +818,6 @@ impl Morph {
         let knr2: Vec<f64> = r2.iter().zip(kn).map(|(a, b)| a * b).collect();
         let mut lap_knr2 = vec![0.0; n];
         grid.laplacian(&knr2, &mut lap_knr2)?;
-        let rhs_at = PhiRhs::new(self, wm_phim);
         let rhs: Vec<f64> = (0..n)
             .map(|i| rhs_at.at(phi_m[i], lap_knr2[i], b[i], r2[i], sigma_exp[i], w_m[i]))
             .collect();
@@ -885,7 +889,7 @@ impl Morph {
         let grid = &self.grid;
         let n = grid.len();
         let p = &self.p;
-        let (k, tau) = (p.kappa, p.tau);
+        let k = p.kappa;
         let kn = &self.kappa_n;
         let h3 = grid.cell_volume();
         let mut band = PhiBand::new_in(
@@ -946,9 +950,9 @@ impl Morph {
             (e, false, margin)
         };
         *margin_out = margin;
-        let c0 = p.gamma * k / tau;
-        let vol_sign = if p.printed_signs { -1.0 } else { 1.0 };
-        let area_rank_one = p.m_a * h3;
+        let wm_phim: f64 = w_e.iter().zip(&f_e).map(|(a, b)| a * b).sum();
+        let rhs_at = PhiRhs::new(self, wm_phim);
+        let (c0, vol_sign, area_rank_one) = (rhs_at.c0, rhs_at.vol_sign, rhs_at.area_rank_one);
         let laplacian_core = |v: Vec<f64>| {
             let mut ext = v;
             ext.push(0.0);
@@ -971,8 +975,6 @@ impl Morph {
         // ‖rhs − Aφ‖ ≤ tol‖rhs‖ with both norms over the core and ⟨w_m, φ_m⟩ over C ∪ G: an
         // approximation of the whole-grid criterion.
         let lap_knr2 = laplacian_core((0..ne).map(|l| r2_e[l] * kn_e[l]).collect());
-        let wm_phim: f64 = w_e.iter().zip(&f_e).map(|(a, b)| a * b).sum();
-        let rhs_at = PhiRhs::new(self, wm_phim);
         let rhs_core = (0..nc)
             .map(|l| {
                 let r = rhs_at.at(f_e[l], lap_knr2[l], b_e[l], r2_e[l], sigma_exp_e[l], w_e[l]);
@@ -983,16 +985,16 @@ impl Morph {
         let wm_c = &w_e[..nc];
         let pool = &self.pool;
         let op_band = FnOperator::new(nc, |x: &[f64], y: &mut [f64]| {
-            let mut xe = pool.zeros(ne + 1);
+            let mut xe = pool.scratch(ne + 1);
             band.extend_core(x, &mut xe);
             // w = κΔx − κ⁻¹G''x on core ∪ ghost of the zero-extended x.
-            let mut w = pool.zeros(ne);
+            let mut w = pool.scratch(ne);
             band.laplacian(&xe, &mut w);
             for l in 0..ne {
                 w[l] = k * w[l] - ddg_e[l] * xe[l] / k;
             }
             // κ_N w, zero-extended.
-            let mut knw = pool.zeros(ne + 1);
+            let mut knw = pool.scratch(ne + 1);
             for l in 0..ne {
                 knw[l] = kn_e[l] * w[l];
             }
@@ -1001,9 +1003,6 @@ impl Morph {
             let area = area_rank_one * wm_c.iter().zip(x).map(|(a, b)| a * b).sum::<f64>();
             for l in 0..nc {
                 y[l] += c0 * x[l] - b_e[l] * w[l] + vol + area * wm_c[l];
-            }
-            for v in [xe, w, knw] {
-                pool.put(v);
             }
         });
         // Two levels for A: the shape modes exactly in the coarse space (PᵀAP factorised),
@@ -1084,25 +1083,21 @@ impl Morph {
             };
             let pre_band = FnPrecond(|r: &[f64], z: &mut [f64]| {
                 z.iter_mut().for_each(|v| *v = 0.0);
-                let mut r1 = pool.copy(r);
+                let mut r1 = pool.scratch_copy(r);
                 if let Some(ca) = &coarse_a {
                     ca.correct(r, z);
-                    let mut az = pool.zeros(nc);
+                    let mut az = pool.scratch(nc);
                     op_band.apply(z, &mut az);
-                    r1.iter_mut().zip(&az).for_each(|(a, b)| *a -= b);
-                    pool.put(az);
+                    r1.iter_mut().zip(az.iter()).for_each(|(a, b)| *a -= b);
                 }
-                let mut t = pool.zeros(nc);
+                let mut t = pool.scratch(nc);
                 q_solve(&r1, &mut t);
                 for l in 0..nc {
                     t[l] /= kn_e[l];
                 }
-                let mut z2 = pool.zeros(nc);
+                let mut z2 = pool.scratch(nc);
                 q_solve(&t, &mut z2);
-                z.iter_mut().zip(&z2).for_each(|(a, b)| *a += b);
-                for v in [r1, t, z2] {
-                    pool.put(v);
-                }
+                z.iter_mut().zip(z2.iter()).for_each(|(a, b)| *a += b);
             });
             let mut delta = vec![0.0; nc];
             match fgmres(&op_band, &pre_band, &res, &mut delta, &band_params) {
@@ -1199,20 +1194,17 @@ impl Morph {
         // B ρ = Eρ + τK(sρ − 2Λρ + Λ²ρ), K u = −∇·(E∇u), Λ = E⁻¹K.
         let pool = &self.pool;
         let apply_b = |x: &[f64], y: &mut [f64]| {
-            let mut lx = pool.zeros(nb);
+            let mut lx = pool.scratch(nb);
             band.lambda_into(x, &mut lx);
-            let mut llx = pool.zeros(nb);
+            let mut llx = pool.scratch(nb);
             band.lambda_into(&lx, &mut llx);
-            let mut q = pool.zeros(nb);
+            let mut q = pool.scratch(nb);
             for i in 0..nb {
                 q[i] = s * x[i] - 2.0 * lx[i] + llx[i];
             }
             band.k_apply(&q, y);
             for i in 0..nb {
                 y[i] = e[i] * x[i] + tau * y[i];
-            }
-            for v in [lx, llx, q] {
-                pool.put(v);
             }
         };
         let g: Vec<f64> = rho_m
@@ -1364,6 +1356,22 @@ impl Pool {
         v
     }
 
+    /// A zeroed scratch vector of length `n` that goes back into the pool when dropped.
+    pub(crate) fn scratch(&self, n: usize) -> Scratch<'_> {
+        Scratch {
+            pool: self,
+            v: self.zeros(n),
+        }
+    }
+
+    /// A scratch copy of `src` that goes back into the pool when dropped.
+    pub(crate) fn scratch_copy(&self, src: &[f64]) -> Scratch<'_> {
+        Scratch {
+            pool: self,
+            v: self.copy(src),
+        }
+    }
+
     /// Back into the pool; an unallocated vector is dropped, and so is any vector once the pool
     /// holds [`POOL_MAX`] (a bound, so that an unbalanced take/put cannot grow it without limit).
     pub(crate) fn put(&self, v: Vec<f64>) {
@@ -1374,6 +1382,31 @@ impl Pool {
         if pool.len() < POOL_MAX {
             pool.push(v);
         }
+    }
+}
+
+/// A pooled vector local to one computation: back into its [`Pool`] on every exit path.
+pub(crate) struct Scratch<'a> {
+    pool: &'a Pool,
+    v: Vec<f64>,
+}
+
+impl std::ops::Deref for Scratch<'_> {
+    type Target = Vec<f64>;
+    fn deref(&self) -> &Vec<f64> {
+        &self.v
+    }
+}
+
+impl std::ops::DerefMut for Scratch<'_> {
+    fn deref_mut(&mut self) -> &mut Vec<f64> {
+        &mut self.v
+    }
+}
+
+impl Drop for Scratch<'_> {
+    fn drop(&mut self) {
+        self.pool.put(std::mem::take(&mut self.v));
     }
 }
 
@@ -1395,55 +1428,28 @@ fn conjugate_gradient(
         x.iter_mut().for_each(|v| *v = 0.0);
         return Ok(0);
     }
-    let mut ax = pool.zeros(n);
-    let mut r = pool.zeros(n);
-    let mut z = pool.zeros(n);
-    let mut pvec = pool.zeros(n);
-    let mut ap = pool.zeros(n);
-    let bufs = [
-        &mut ax[..],
-        &mut r[..],
-        &mut z[..],
-        &mut pvec[..],
-        &mut ap[..],
-    ];
-    let res = cg_iterate(a, precond, b, x, tol, max_iters, bnorm, bufs);
-    for v in [ax, r, z, pvec, ap] {
-        pool.put(v);
-    }
-    res
-}
-
-#[allow(clippy::too_many_arguments)]
-fn cg_iterate(
-    a: &dyn Fn(&[f64], &mut [f64]),
-    precond: &dyn Fn(&[f64], &mut [f64]),
-    b: &[f64],
-    x: &mut [f64],
-    tol: f64,
-    max_iters: usize,
-    bnorm: f64,
-    [ax, r, z, pvec, ap]: [&mut [f64]; 5],
-) -> Result<usize, KrylovError> {
-    let n = b.len();
-    let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
-    a(x, ax);
+    let mut ax = pool.scratch(n);
+    let mut r = pool.scratch(n);
+    let mut z = pool.scratch(n);
+    let mut pvec = pool.scratch(n);
+    let mut ap = pool.scratch(n);
+    a(x, &mut ax);
     for i in 0..n {
         r[i] = b[i] - ax[i];
     }
-    precond(r, z);
-    pvec.copy_from_slice(z);
-    let mut rz = dot(r, z);
+    precond(&r, &mut z);
+    pvec.copy_from_slice(&z);
+    let mut rz = dot(&r, &z);
     for it in 0..max_iters {
-        let rn = dot(r, r).sqrt();
+        let rn = dot(&r, &r).sqrt();
         if !rn.is_finite() {
             return Err(KrylovError::NonFinite);
         }
         if rn <= tol * bnorm {
             return Ok(it);
         }
-        a(pvec, ap);
-        let pap = dot(pvec, ap);
+        a(&pvec, &mut ap);
+        let pap = dot(&pvec, &ap);
         if pap <= 0.0 {
             return Err(KrylovError::Breakdown {
                 iterations: it,
@@ -1456,15 +1462,15 @@ fn cg_iterate(
             x[i] += alpha * pvec[i];
             r[i] -= alpha * ap[i];
         }
-        precond(r, z);
-        let rz_new = dot(r, z);
+        precond(&r, &mut z);
+        let rz_new = dot(&r, &z);
         let beta = rz_new / rz;
         rz = rz_new;
         for i in 0..n {
             pvec[i] = z[i] + beta * pvec[i];
         }
     }
-    let rn = dot(r, r).sqrt();
+    let rn = dot(&r, &r).sqrt();
     Err(KrylovError::NoConvergence {
         iterations: max_iters,
         rel_residual: rn / bnorm,
