@@ -64,7 +64,8 @@ impl PhiBand {
         }
         let neighbours = |p: usize| grid.face_neighbours(p);
         // One pass over φ for the cells off bulk; the dilation, the ghost ring and the local
-        // indices touch only the band and its neighbours (the maps are kept across steps in `PhiBandMaps` and reset on the listed cells only).
+        // indices touch only the band and its neighbours (the maps are kept across steps in
+        // `PhiBandMaps` and reset on the listed cells only).
         let seeds: Vec<usize> = phi
             .par_iter()
             .enumerate()

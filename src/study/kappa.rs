@@ -20,8 +20,9 @@
 use super::{plot_json, Result, StudyError};
 use crate::figures::svg_to_png;
 use crate::io::{read_vtu, write_atomic, write_json, TriMeshData, LOCK_FILE};
+use crate::mesh::{norm, sub};
 use crate::plot::{grid_svg, line_plot_svg, palette, LegendPos, LinePlot, Series, Style};
-use crate::stage2::{MorphSummary, CHECKPOINT_FILE};
+use crate::stage2::{centroid, MorphSummary, CHECKPOINT_FILE};
 use serde::Serialize;
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
@@ -137,17 +138,6 @@ fn read_err(path: &Path, err: std::io::Error) -> StudyError {
     }
 }
 
-fn vertex_centroid(m: &TriMeshData) -> [f64; 3] {
-    let n = m.points.len().max(1) as f64;
-    let mut c = [0.0; 3];
-    for p in &m.points {
-        for k in 0..3 {
-            c[k] += p[k] / n;
-        }
-    }
-    c
-}
-
 /// Reads one run directory's summary.json and final surface.
 pub fn load_run(dir: &Path) -> Result<KappaRun> {
     let path = dir.join("summary.json");
@@ -234,7 +224,7 @@ pub fn load_run(dir: &Path) -> Result<KappaRun> {
         surface: last.file.clone(),
         surface_time: last.time,
         surface_vertices: mesh.points.len(),
-        surface_centroid: vertex_centroid(&mesh),
+        surface_centroid: centroid(mesh.points.iter().copied()),
         mesh,
         from_sha256: s.from_sha256,
     })
@@ -261,10 +251,6 @@ pub fn load_runs(dir: &Path) -> Result<(Vec<KappaRun>, Vec<String>)> {
     Ok((runs, unfinished))
 }
 
-fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
-    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
-}
-
 fn compare(a: &KappaRun, b: &KappaRun) -> Result<KappaStep> {
     let d =
         crate::stage2::outputs::hausdorff(&a.mesh, &b.mesh).map_err(|msg| StudyError::Invalid {
@@ -276,7 +262,7 @@ fn compare(a: &KappaRun, b: &KappaRun) -> Result<KappaStep> {
         kappa_fine: b.kappa,
         hausdorff: d,
         hausdorff_over_r: d / a.radius,
-        centroid_offset: dist(a.surface_centroid, b.surface_centroid),
+        centroid_offset: norm(sub(a.surface_centroid, b.surface_centroid)),
         asphericity_coarse: a.asphericity,
         asphericity_fine: b.asphericity,
         asphericity_rel_change: (b.asphericity - a.asphericity) / b.asphericity,
