@@ -1055,8 +1055,7 @@ fn scaled_preconditioner_needs_fewer_iterations() {
 }
 
 /// The spectral density preconditioner E^½F(−Δ_h)E^½ keeps the density CG convergent where the
-/// Jacobi one stalls: the diffuse-PFC relaxation step at τ = 1 (the scene default relax_tau);
-/// the default `Auto` switches to it there.
+/// Jacobi one stalls: the diffuse-PFC relaxation step at τ = 1 (the scene default relax_tau).
 /// Where both converge (τ = 0.01, solver tolerance 1e-12) they give the same ρ, and the spectral
 /// one in fewer iterations.
 #[test]
@@ -1086,15 +1085,6 @@ fn spectral_density_preconditioner_converges_where_jacobi_stalls() {
     }
     let its = spec.expect("spectral converges at τ = 1 within max_iters = 1000");
     println!("spectral at tau = 1: {} CG iterations", its[0]);
-    // Auto (the default) falls back to the spectral CG after Jacobi's 1000 iterations, and keeps
-    // it for the next step.
-    let mut p = params(15.0, 0.0, 0.001, true);
-    p.density_preconditioner = DensityPreconditioner::Auto;
-    let (mut m, _) = morph_from_artifact(p, 0.6);
-    let auto = m.relax_density(1.0, 2).expect("auto converges at τ = 1");
-    println!("auto at tau = 1, two steps: {auto:?} CG iterations");
-    assert!(auto[0] > 1000 && auto[1] < 1000, "{auto:?}");
-    assert_eq!(m.state.density_spectral_tau, Some(1.0));
     let (j, rho_j) = run(DensityPreconditioner::Jacobi, 0.01);
     let (s, rho_s) = run(DensityPreconditioner::Spectral, 0.01);
     let (j, s) = (j.unwrap()[0], s.unwrap()[0]);
@@ -1106,6 +1096,53 @@ fn spectral_density_preconditioner_converges_where_jacobi_stalls() {
     println!("tau = 0.01: jacobi {j} iterations, spectral {s}; max |Δρ| = {diff:.2e}");
     assert!(s < j, "spectral {s} vs jacobi {j}");
     assert!(diff < 1e-9, "{diff:e}");
+}
+
+/// `Auto` (the default) follows `DensityPreconditioner::by_stiffness`. Where τ/h⁶ reaches
+/// `FACTORED_STIFFNESS` (τ = 1 at h = 0.6, the relaxation step where Jacobi stalls) it runs the
+/// factored CG: it converges, in as many iterations as `Factored` itself and to the same ρ, and
+/// never switches to the spectral CG. Below (τ = 0.004, τ/h⁶ = 0.086) it starts with Jacobi and,
+/// when Jacobi stalls (here forced: `max_iters` between the spectral and the Jacobi count),
+/// continues with the spectral CG from Jacobi's last iterate and keeps the spectral CG for the
+/// next step at that τ.
+#[test]
+fn auto_density_preconditioner_follows_the_stiffness_rule() {
+    use capsid::diffuse::evolution::{DensityPreconditioner, FACTORED_STIFFNESS};
+    let h = 0.6;
+    let run = |pc: DensityPreconditioner, tau: f64, max_iters: usize, steps: usize| {
+        let mut p = params(15.0, 0.0, 0.001, true);
+        p.density_preconditioner = pc;
+        p.max_iters = max_iters;
+        let (mut m, _) = morph_from_artifact(p, h);
+        let res = m.relax_density(tau, steps);
+        (res, m.state.rho, m.state.density_spectral_tau)
+    };
+    assert!(1.0 / h.powi(6) >= FACTORED_STIFFNESS);
+    let (auto, rho_a, spec_a) = run(DensityPreconditioner::Auto, 1.0, 1000, 2);
+    let (fact, rho_f, _) = run(DensityPreconditioner::Factored, 1.0, 1000, 2);
+    let (auto, fact) = (
+        auto.expect("auto at τ = 1"),
+        fact.expect("factored at τ = 1"),
+    );
+    println!("tau = 1: auto {auto:?}, factored {fact:?} CG iterations");
+    assert_eq!(auto, fact);
+    assert!(auto.iter().all(|&i| i < 1000), "{auto:?}");
+    assert_eq!(spec_a, None);
+    assert_eq!(rho_a, rho_f);
+
+    let tau = 0.004;
+    assert!(tau / h.powi(6) < FACTORED_STIFFNESS);
+    let (j, _, _) = run(DensityPreconditioner::Jacobi, tau, 1000, 1);
+    let (s, _, _) = run(DensityPreconditioner::Spectral, tau, 1000, 1);
+    let (j, s) = (j.unwrap()[0], s.unwrap()[0]);
+    println!("tau = {tau}: jacobi {j}, spectral {s} CG iterations");
+    assert!(s < j, "spectral {s} vs jacobi {j}");
+    let cap = (s + j) / 2;
+    let (auto, _, spec) = run(DensityPreconditioner::Auto, tau, cap, 2);
+    let auto = auto.expect("auto converges with the spectral fallback");
+    println!("tau = {tau}, max_iters {cap}: auto {auto:?}");
+    assert!(auto[0] > cap && auto[1] <= cap, "{auto:?}");
+    assert_eq!(spec, Some(tau));
 }
 
 /// Iteration counts as h and τ shrink. One φ step (GMRES, DCT preconditioner, uniform κ_N, ρ
@@ -1165,13 +1202,18 @@ fn preconditioned_iteration_counts_as_h_and_tau_shrink() {
     }
 }
 
-/// A run in which the `auto` density CG falls back to the spectral preconditioner (τ = 0.1 with
-/// `max_iters` 200: Jacobi needs ≈ 380 iterations here, spectral ≈ 60) resumes bitwise: the
-/// fallback τ is part of the checkpointed state.
+/// A run in which the `auto` density CG falls back to the spectral preconditioner resumes
+/// bitwise: the fallback τ is part of the checkpointed state. τ = 2⁻⁸ keeps `auto` on Jacobi
+/// (τ/h⁶ = 0.084 below `FACTORED_STIFFNESS`); `max_iters` 40 makes Jacobi stall (it needs 75–81
+/// iterations per step here with `max_iters` 1000, spectral 16–19).
 #[test]
 fn resume_after_a_density_fallback_is_bitwise() {
+    use capsid::diffuse::evolution::FACTORED_STIFFNESS;
+    let tau = 0.00390625;
+    assert!(tau / 0.6f64.powi(6) < FACTORED_STIFFNESS);
     let sc = morph_scene(serde_json::json!({
-        "tau": 0.1, "t_end": 0.6, "output_times": [0.0, 0.6], "max_iters": 200, "rebuild_every": 0
+        "tau": tau, "t_end": 6.0 * tau, "output_times": [0.0, 6.0 * tau], "max_iters": 40,
+        "rebuild_every": 0
     }));
     let (sa, sb, _, _) = straight_and_resumed(&sc, ("fallback_straight", "fallback_split"), |b| {
         let (ck, _) = read_ckpt(b);
@@ -1180,7 +1222,7 @@ fn resume_after_a_density_fallback_is_bitwise() {
             "checkpoint density_spectral_tau = {}",
             st["density_spectral_tau"]
         );
-        assert_eq!(st["density_spectral_tau"].as_f64(), Some(0.1));
+        assert_eq!(st["density_spectral_tau"].as_f64(), Some(tau));
     });
     println!(
         "fallback run: CG {} per step straight, {} resumed",

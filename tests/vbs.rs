@@ -579,14 +579,16 @@ fn floor_is_a_no_op_at_delta_one() {
 }
 
 /// `capsid morph` itself: one step of the 9-particle scene at δκ_N = 1e-4 runs, and summary.json
-/// records the cells the floor raised (as many as `vbs_kappa` reports on the same start).
+/// records the cells the floor raised (as many as `vbs_kappa` reports on the same start: the
+/// unrelaxed one, so the scene turns the VBS default relaxation off).
 #[test]
 fn stage2_run_floors_vbs_and_records_the_cells() {
     let sc: MorphScene = serde_json::from_value(serde_json::json!({
         "name": "vbs_floor", "particles": 9,
         "stiffness": {"kind": "vbs", "m_n": 300.0, "beta": 0.03, "delta": 1e-4},
         "kappa": 0.6, "m_a": 1.0, "m_v": 0.0, "tau": 0.1, "t_end": 0.1, "h": 0.6,
-        "output_times": [0.1], "record_every": 1, "rebuild_every": 0, "box_half_width": 15.0
+        "output_times": [0.1], "record_every": 1, "rebuild_every": 0, "box_half_width": 15.0,
+        "relax_time": 0.0
     }))
     .unwrap();
     let out = Path::new(env!("CARGO_TARGET_TMPDIR"))

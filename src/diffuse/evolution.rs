@@ -189,18 +189,19 @@ pub enum PhiPreconditioner {
 /// Laplacian plus a bounded potential across the layer, so P = E^½ F(−Δ_h) E^½,
 /// F(λ) = 1 + τλp(λ), inverted by DCT on the whole grid (the band vector zero-extended), matches B
 /// at high wave numbers, where the τλ³ stiffness lives: 7× fewer iterations, but each costs a
-/// whole-grid DCT. `Auto` (default): Jacobi, then the spectral CG from Jacobi's last iterate when
-/// Jacobi does not converge, and the spectral CG alone for later steps at that τ or above
-/// ([`MorphState::density_spectral_tau`]). Measured on Fig 7.4 at τ = 0.1 (`make bench`, one
-/// run): Jacobi 351 it, 0.312 s/step; spectral 52 it, 0.451 s/step. Test
-/// `spectral_density_preconditioner_converges_where_jacobi_stalls`.
+/// whole-grid DCT. `Auto` (default): `Factored` where [`DensityPreconditioner::by_stiffness`]
+/// says so (τ/h⁶ ≥ [`FACTORED_STIFFNESS`]); below, Jacobi, then the spectral CG from Jacobi's
+/// last iterate when Jacobi does not converge, and the spectral CG alone for later steps at that
+/// τ or above ([`MorphState::density_spectral_tau`]). Tests
+/// `spectral_density_preconditioner_converges_where_jacobi_stalls`,
+/// `auto_density_preconditioner_follows_the_stiffness_rule`.
 ///
 /// `Factored` ([`super::density_mg`]): P⁻¹ = C E C E C, C one V-cycle on the band for
 /// E + aK (aggregation multigrid, a ≈ τ^⅓), so that P⁻¹B = q(Λ)/(1 + aΛ)³ for exact C: its
 /// cost follows the band and its count grows far slower than Jacobi's (one density step on a
 /// sphere, tests/density.rs: 12 → 22 iterations when κ = h is halved, Jacobi 35 → 323; 19 at
-/// τ × 10, Jacobi 119). Not part of `Auto`: on Fig 7.1 at κ = h = 0.6 Jacobi is cheaper;
-/// [`DensityPreconditioner::by_stiffness`] states where each wins.
+/// τ × 10, Jacobi 119). `Auto` runs it where [`DensityPreconditioner::by_stiffness`] says it
+/// wins (not on Fig 7.1 at κ = h = 0.6, where Jacobi is cheaper).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DensityPreconditioner {
@@ -217,9 +218,8 @@ pub enum DensityPreconditioner {
 pub const FACTORED_STIFFNESS: f64 = 0.1;
 
 impl DensityPreconditioner {
-    /// The rule of [`FACTORED_STIFFNESS`]: `Factored` where τ/h⁶ reaches it, else `Jacobi`.
-    /// Not yet what `Auto` runs (Jacobi first; tests/stage2.rs pins its spectral fallback at
-    /// τ = 0.1 and 1, h = 0.6, where the rule says `Factored`).
+    /// The rule of [`FACTORED_STIFFNESS`]: `Factored` where τ/h⁶ reaches it, else `Jacobi`
+    /// (what `Auto` starts with).
     pub fn by_stiffness(tau: f64, h: f64) -> DensityPreconditioner {
         if tau / h.powi(6) >= FACTORED_STIFFNESS {
             DensityPreconditioner::Factored
@@ -1264,6 +1264,12 @@ impl Morph {
             DensityPreconditioner::Jacobi => cg(&jacobi, &mut x),
             DensityPreconditioner::Spectral => cg(&spectral, &mut x),
             DensityPreconditioner::Factored => factored_cg(&mut x),
+            DensityPreconditioner::Auto
+                if DensityPreconditioner::by_stiffness(tau, grid.h)
+                    == DensityPreconditioner::Factored =>
+            {
+                factored_cg(&mut x)
+            }
             DensityPreconditioner::Auto
                 if self.state.density_spectral_tau.is_some_and(|t| tau >= t) =>
             {

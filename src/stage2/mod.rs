@@ -6,7 +6,8 @@
 //!   φ = ½(1 + tanh(d/(√2κ))), d = R − |x|.
 //! - ρ: the stage-one density extended constant along the normal (closest point on the stage-one
 //!   mesh, barycentric interpolation), on the band where e_κ > band_cut · max e_κ.
-//! - Optional first step of the paper (`relax_time` > 0): the diffuse PFC alone, φ fixed.
+//! - Optional first step of the paper ([`MorphScene::relaxation`]; by default one step for VBS,
+//!   none for DDL): the diffuse PFC alone, φ fixed.
 //! - Particles in 3-D: cells where ρ̃ = e_κρ > 0 is a maximum over its 26 neighbours, refined by a
 //!   parabola per axis; coordination from the convex hull of their directions from the centroid.
 //! - κ_N (DDL or VBS) is built from the 3-D particles at the start and rebuilt every
@@ -175,7 +176,7 @@ impl Setup {
             }
         }
         let from_sha256 = sha256_file(from)?;
-        let scene_json = serde_json::to_value(scene).expect("scene serialises");
+        let scene_json = serde_json::to_value(scene.with_defaults()).expect("scene serialises");
         let r = art.resolved.radius;
         let l = scene.box_half_width.unwrap_or(scene.box_scale * r);
         if l - r < layer_width(scene.kappa) {
@@ -271,12 +272,8 @@ fn fresh_start(
     if scene.couple_density {
         m.refresh_mu().map_err(&evo)?;
     }
-    if scene.relax_time > 0.0 {
-        m.relax_density(
-            scene.relax_tau,
-            (scene.relax_time / scene.relax_tau).ceil() as usize,
-        )
-        .map_err(&evo)?;
+    if let Some((tau, steps)) = scene.relaxation() {
+        m.relax_density(tau, steps).map_err(&evo)?;
     }
     let parts = particles_3d(m).map_err(&evo)?;
     if parts.len() < 4 || parts.iter().any(|p| p.coordination == 0) {

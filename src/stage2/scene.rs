@@ -62,9 +62,13 @@ fn d_true() -> bool {
 fn d_phi_band_tol() -> f64 {
     crate::diffuse::evolution::DEFAULT_PHI_BAND_TOL
 }
-fn d_relax_tau() -> f64 {
-    1.0
-}
+/// The VBS default of `relax_time` and `relax_tau`: one density step of τ = 0.01 before κ_N is
+/// built, so that the particles' g are read off a relaxed density and not off the stage-one P1
+/// field extended into the box, whose kinks a fine grid's derivatives pick up (test
+/// `vbs_g_on_a_fine_grid_needs_the_density_relaxed`, docs/study.md).
+pub const VBS_RELAX: f64 = 0.01;
+/// `relax_tau` where `relax_time` is given and `relax_tau` is not.
+pub const RELAX_TAU: f64 = 1.0;
 
 /// Stage two scene.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -126,23 +130,51 @@ pub struct MorphScene {
     /// Preconditioner of the full-grid φ solve: "scaled" (default) or "mean".
     #[serde(default)]
     pub phi_preconditioner: PhiPreconditioner,
-    /// Preconditioner of the density CG: "auto" (default: Jacobi, spectral if Jacobi stalls),
+    /// Preconditioner of the density CG: "auto" (default: "factored" where τ/h⁶ ≥ 0.1, as
+    /// `DensityPreconditioner::by_stiffness` says, else Jacobi, spectral if Jacobi stalls),
     /// "jacobi", "spectral" or "factored" (multigrid on the band). "factored" is the cheaper
-    /// where τ/h⁶ ≥ 0.1 (`DensityPreconditioner::by_stiffness`: Fig 7.1 at κ = h ≤ 0.42,
-    /// Figs 7.4–7.6 measured, 7.3 predicted), Jacobi below (Fig 7.1 at κ = h = 0.6).
+    /// where τ/h⁶ ≥ 0.1 (Fig 7.1 at κ = h ≤ 0.42, Figs 7.3–7.6), Jacobi below (Fig 7.1 at
+    /// κ = h = 0.6).
     #[serde(default)]
     pub density_preconditioner: DensityPreconditioner,
-    /// Diffuse PFC alone (φ fixed) for this long before the coupled run.
+    /// Diffuse PFC alone (φ fixed) for this long before the coupled run (0: none). Absent:
+    /// [`VBS_RELAX`] for VBS, 0 for DDL ([`MorphScene::relaxation`]).
     #[serde(default)]
-    pub relax_time: f64,
-    #[serde(default = "d_relax_tau")]
-    pub relax_tau: f64,
+    pub relax_time: Option<f64>,
+    /// Its time step. Absent: [`VBS_RELAX`] where `relax_time` takes the VBS default, else
+    /// [`RELAX_TAU`].
+    #[serde(default)]
+    pub relax_tau: Option<f64>,
     /// Particle count the scene is meant for (checked against the artifact when given).
     #[serde(default)]
     pub particles: Option<usize>,
     /// Stop at a steady state ([`Steady`]); absent: run to `t_end`. With it `t_end` is a limit.
     #[serde(default)]
     pub steady: Option<Steady>,
+}
+
+impl MorphScene {
+    /// The density relaxation before the coupled run, as (τ, steps); `None` for none. The
+    /// defaults of `relax_time` and `relax_tau` depend on the stiffness model (see the fields).
+    pub fn relaxation(&self) -> Option<(f64, usize)> {
+        let (time, tau) = match (self.relax_time, &self.stiffness) {
+            (Some(t), _) => (t, self.relax_tau.unwrap_or(RELAX_TAU)),
+            (None, StiffnessModel::Vbs { .. }) => (VBS_RELAX, self.relax_tau.unwrap_or(VBS_RELAX)),
+            (None, StiffnessModel::Ddl { .. }) => (0.0, self.relax_tau.unwrap_or(RELAX_TAU)),
+        };
+        (time > 0.0).then(|| (tau, (time / tau).ceil() as usize))
+    }
+
+    /// The scene with `relax_time` and `relax_tau` set to the values the run uses, for the
+    /// summary and the checkpoint (a VBS scene written before the default changed does not
+    /// resume from a checkpoint made without it).
+    pub fn with_defaults(&self) -> MorphScene {
+        let mut s = self.clone();
+        let (tau, steps) = self.relaxation().unwrap_or((RELAX_TAU, 0));
+        s.relax_time = Some(self.relax_time.unwrap_or(tau * steps as f64));
+        s.relax_tau = Some(tau);
+        s
+    }
 }
 
 impl Validate for MorphScene {
@@ -239,11 +271,13 @@ impl Validate for MorphScene {
                 ));
             }
         }
-        if self.relax_time < 0.0 {
-            return Err(SceneError::field(file, "relax_time", "must be ≥ 0"));
+        if let Some(t) = self.relax_time {
+            if !(t >= 0.0 && t.is_finite()) {
+                return Err(SceneError::field(file, "relax_time", "must be ≥ 0"));
+            }
         }
-        if self.relax_time > 0.0 {
-            pos(file, "relax_tau", self.relax_tau)?;
+        if let Some(t) = self.relax_tau {
+            pos(file, "relax_tau", t)?;
         }
         match self.stiffness {
             StiffnessModel::Ddl { m_n, delta } => {
@@ -267,5 +301,72 @@ impl Validate for MorphScene {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scene(stiffness: serde_json::Value, extra: serde_json::Value) -> MorphScene {
+        let mut v = serde_json::json!({
+            "name": "s", "stiffness": stiffness, "m_a": 1.0, "tau": 0.1, "t_end": 1.0, "h": 0.6,
+            "output_times": []
+        });
+        for (k, x) in extra.as_object().unwrap() {
+            v[k] = x.clone();
+        }
+        serde_json::from_value(v).unwrap()
+    }
+
+    /// VBS relaxes the density one step of τ = 0.01 unless told otherwise, DDL not at all; given
+    /// values win; the summary's scene states what ran.
+    #[test]
+    fn relaxation_defaults_follow_the_stiffness_model() {
+        let vbs = serde_json::json!({"kind": "vbs", "m_n": 3.0, "beta": 0.06});
+        let ddl = serde_json::json!({"kind": "ddl", "m_n": 120.0});
+        let none = serde_json::json!({});
+        assert_eq!(
+            scene(vbs.clone(), none.clone()).relaxation(),
+            Some((VBS_RELAX, 1))
+        );
+        assert_eq!(scene(ddl.clone(), none.clone()).relaxation(), None);
+        let off = serde_json::json!({"relax_time": 0.0});
+        assert_eq!(scene(vbs.clone(), off).relaxation(), None);
+        let long = serde_json::json!({"relax_time": 2.5});
+        assert_eq!(
+            scene(ddl.clone(), long.clone()).relaxation(),
+            Some((1.0, 3))
+        );
+        assert_eq!(scene(vbs.clone(), long).relaxation(), Some((1.0, 3)));
+        let tau = serde_json::json!({"relax_tau": 0.005});
+        assert_eq!(
+            scene(vbs.clone(), tau.clone()).relaxation(),
+            Some((0.005, 2))
+        );
+        assert_eq!(scene(ddl.clone(), tau).relaxation(), None);
+        let d = scene(vbs, none.clone()).with_defaults();
+        assert_eq!(
+            (d.relax_time, d.relax_tau),
+            (Some(VBS_RELAX), Some(VBS_RELAX))
+        );
+        let d = scene(ddl, none).with_defaults();
+        assert_eq!((d.relax_time, d.relax_tau), (Some(0.0), Some(RELAX_TAU)));
+    }
+
+    #[test]
+    fn bad_relaxation_fields_are_refused_by_name() {
+        let ddl = serde_json::json!({"kind": "ddl", "m_n": 120.0});
+        for (field, v) in [
+            ("relax_time", -1.0),
+            ("relax_tau", 0.0),
+            ("relax_tau", -0.1),
+        ] {
+            let mut extra = serde_json::json!({});
+            extra[field] = serde_json::json!(v);
+            let err = scene(ddl.clone(), extra).validate("x.json").unwrap_err();
+            assert!(err.to_string().contains(field), "{err}");
+            assert!(err.to_string().contains("x.json"), "{err}");
+        }
     }
 }
