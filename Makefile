@@ -17,7 +17,7 @@ DOCS_FIG7 := fig7_1.png fig7_2.png fig7_3.png fig7_4.png fig7_5.svg fig7_6.png
 # particles, ~25 min) is last, so an interrupted run has the small figures done.
 FIG7_RUNS := fig7_1:n32 fig7_2_n6:n6 fig7_2_n9:n9 fig7_2_n12:n12 fig7_4:n9 fig7_6_n9:n9 fig7_6_n12:n12 fig7_6_n32:n32 fig7_6_n93:n93 fig7_3:n344
 
-.PHONY: all build fig5 fig7 fig7-large chart study study-kappa test test-rust test-verify verify bench lint clean-data
+.PHONY: all build fig5 fig7 fig7-large chart study study-kappa study-shape test test-rust test-verify verify bench lint clean-data
 
 all: build
 
@@ -122,6 +122,54 @@ study-kappa: build $(KAPPA_S1)
 	done; \
 	$(BIN) study --data data/study --kappa && cp data/study/study_kappa.svg docs/ || exit 1; \
 	if [ -n "$$failed" ]; then echo "study-kappa: failed:$$failed (see data/study/kappa/<run>.log)"; exit 1; fi
+
+# Asphericity against N, both stiffness models (opt-in, not part of `make study`): each scene
+# stages/study/shape/<model>_n<N>[_<suffix>].json runs from the stage-one state at R*(N), the
+# artifact of the R* search data/study/rstar_n<N> or data/study/rstar_fig5_n<N> (the search is
+# run first, from stages/study/rstar_n<N>.json or stages/fig5_n<N>.json, when neither exists),
+# into data/study/shape/<scene> (log data/study/shape/<scene>.log); then study_shape*.{svg,png},
+# study_shapes.{svg,png} and study_shape.json. SHAPE_SCENES picks scenes (paths or names; default
+# all but those named *_large*). Keep/resume as in `make study-kappa`; a failed run does not stop
+# the others, the figure is drawn from the finished ones and the target then fails naming it.
+SHAPE_SCENES ?= $(foreach s,$(wildcard stages/study/shape/*.json),$(if $(findstring _large,$(notdir $(s))),,$(s)))
+DOCS_SHAPE := study_shape.svg study_shapes.png study_shape_delta.svg
+
+study-shape: build
+	@mkdir -p data/study/shape
+	@[ -n "$(strip $(SHAPE_SCENES))" ] || { echo "study-shape: no scenes (stages/study/shape/*.json, or SHAPE_SCENES=...)"; exit 1; }
+	@failed=""; for s in $(SHAPE_SCENES); do \
+	  case $$s in */*) sc=$$s;; *) sc=stages/study/shape/$${s%.json}.json;; esac; \
+	  run=$$(basename $$sc .json); rest=$${run#*_n}; n=$${rest%%_*}; model=$${run%%_n*}; \
+	  if [ ! -f $$sc ]; then echo "study-shape: $$run: no scene $$sc"; failed="$$failed $$run"; continue; fi; \
+	  case "$$model:$$n" in ddl:*|vbs:*) ;; *) echo "study-shape: $$sc: not named <ddl|vbs>_n<N>[_<suffix>].json"; failed="$$failed $$run"; continue;; esac; \
+	  case $$n in ''|*[!0-9]*) echo "study-shape: $$sc: not named <ddl|vbs>_n<N>[_<suffix>].json"; failed="$$failed $$run"; continue;; esac; \
+	  rs=""; for d in data/study/rstar_n$$n data/study/rstar_fig5_n$$n; do [ -f $$d/rstar.json ] && { rs=$$d; break; }; done; \
+	  if [ -z "$$rs" ]; then \
+	    if [ -f stages/study/rstar_n$$n.json ]; then ss=stages/study/rstar_n$$n.json; rs=data/study/rstar_n$$n; \
+	    elif [ -f stages/fig5_n$$n.json ]; then ss=stages/fig5_n$$n.json; rs=data/study/rstar_fig5_n$$n; \
+	    else echo "study-shape: $$run: no R* search for N = $$n (no data/study/rstar_n$$n, data/study/rstar_fig5_n$$n, stages/study/rstar_n$$n.json or stages/fig5_n$$n.json)"; failed="$$failed $$run"; continue; fi; \
+	    echo "R* search: $$ss"; \
+	    $(BIN) rstar --scene $$ss --out $$rs > $$rs.log 2>&1 || { tail -n 1 $$rs.log; failed="$$failed $$run"; continue; }; \
+	    head -n 1 $$rs.log; \
+	  fi; \
+	  a=$$($(BIN) study --artifact-of $$rs) || { failed="$$failed $$run"; continue; }; \
+	  d=data/study/shape/$$run; o=$$d/summary.json; \
+	  if [ ! -f $$o ] || [ $$sc -nt $$o ] || [ $$a -nt $$o ]; then \
+	    echo "stage two: $$run (from $$a)"; \
+	    c=$$d/checkpoint.bin; r=""; \
+	    if [ -f $$c ] && { [ $$sc -nt $$c ] || [ $$a -nt $$c ]; }; then rm $$c; fi; \
+	    [ -f $$c ] && r=--resume; \
+	    if $(BIN) morph --scene $$sc --from $$a --out $$d $$r > $$d.log 2>&1; then \
+	      tail -n 2 $$d.log | head -n 1; \
+	    else \
+	      tail -n 1 $$d.log; failed="$$failed $$run"; rmdir $$d 2>/dev/null || true; \
+	    fi; \
+	  fi; \
+	done; \
+	if $(BIN) study --data data/study --shape; then \
+	  for f in $(DOCS_SHAPE); do [ ! -f data/study/$$f ] || cp data/study/$$f docs/; done; \
+	else failed="$$failed (capsid study --shape)"; fi; \
+	if [ -n "$$failed" ]; then echo "study-shape: failed:$$failed (see data/study/shape/<run>.log)"; exit 1; fi
 
 $(VENV)/.installed: verify/requirements.txt
 	python3 -m venv $(VENV)

@@ -501,6 +501,35 @@ fn surface_view(
     ))
 }
 
+/// Size of a final-shape panel ([`final_shape_panel`]), as Figs 7.1–7.6 draw them.
+pub const SHAPE_PANEL: (f64, f64) = (520.0, 480.0);
+
+/// A final stage-two surface as the Fig 7 final-shape panels draw it (coloured by the radius
+/// deviation, seen from the default view, the defects among `particles` marked), so that other
+/// figures (the shape study) show shapes the same way.
+pub fn final_shape_panel(
+    mesh: &TriMeshData,
+    particles: &[crate::stage2::particles::Particle3],
+    title: &str,
+) -> String {
+    let marks: Vec<Mark> = particles
+        .iter()
+        .map(|p| (p.position, p.coordination))
+        .collect();
+    mesh_panel(
+        mesh,
+        Colour::Radius,
+        title,
+        &marks,
+        &[],
+        &Look {
+            view: normalize(DEFAULT_VIEW),
+            radius_px: 4.0,
+            size: SHAPE_PANEL,
+        },
+    )
+}
+
 /// How a surface panel is drawn: from where, marker radius and panel size in pixels.
 #[derive(Clone, Copy)]
 struct Look {

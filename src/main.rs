@@ -110,13 +110,21 @@ enum Command {
     },
     /// Size study: Δe, Δg and R*/R(N) against N with fits, from the rstar.json under a directory
     /// (default data/study); writes study_*.svg/png and study.json there. When <data>/kappa holds
-    /// stage-two runs named <family>_k<κ>, also the interface-width limit (study_kappa.*).
+    /// stage-two runs named <family>_k<κ>, also the interface-width limit (study_kappa.*); when
+    /// <data>/shape holds stage-two runs, also the asphericity against N (study_shape*.*).
     Study {
         #[arg(long, default_value = "data/study")]
         data: PathBuf,
         /// Only the interface-width limit, from <data>/kappa.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "shape")]
         kappa: bool,
+        /// Only the asphericity against N of both stiffness models, from <data>/shape.
+        #[arg(long)]
+        shape: bool,
+        /// Print the stage-one artifact at R* of the R* search in this directory (its
+        /// rstar.json's at_r_star.defects, as a path from where the directory is given) and exit.
+        #[arg(long, value_name = "DIR", conflicts_with_all = ["kappa", "shape"])]
+        artifact_of: Option<PathBuf>,
     },
 }
 
@@ -300,8 +308,24 @@ fn run() -> Result<()> {
                 println!("wrote {}", w.display());
             }
         }
-        Command::Study { data, kappa } => {
-            let all = capsid::study::study_all(&data, kappa)
+        Command::Study {
+            artifact_of: Some(dir),
+            ..
+        } => {
+            let a = capsid::study::shape::artifact_of(&dir)
+                .with_context(|| format!("capsid study --artifact-of {}", dir.display()))?;
+            println!("{}", a.display());
+        }
+        Command::Study {
+            data, kappa, shape, ..
+        } => {
+            use capsid::study::Only;
+            let only = match (kappa, shape) {
+                (true, _) => Only::Kappa,
+                (_, true) => Only::Shape,
+                _ => Only::All,
+            };
+            let all = capsid::study::study_only(&data, only)
                 .with_context(|| format!("capsid study --data {}", data.display()))?;
             if let Some(r) = &all.size {
                 print_size_study(r);
@@ -311,6 +335,12 @@ fn run() -> Result<()> {
             }
             if let Some(why) = &all.kappa_skipped {
                 eprintln!("κ study not drawn (`capsid study --kappa` shows why): {why}");
+            }
+            if let Some(s) = &all.shape {
+                print_shape_study(s);
+            }
+            if let Some(why) = &all.shape_skipped {
+                eprintln!("shape study not drawn (`capsid study --shape` shows why): {why}");
             }
         }
     }
@@ -383,6 +413,44 @@ fn print_kappa_study(k: &capsid::study::kappa::KappaReport) {
         println!("unfinished (not used): {u}");
     }
     for w in &k.files {
+        println!("wrote {}", w.display());
+    }
+}
+
+fn print_shape_study(s: &capsid::study::shape::ShapeReport) {
+    println!(
+        "{:<28} {:>6} {:>12} {:>7} {:>10}",
+        "series", "N", "asphericity", "steady", "t"
+    );
+    for ser in &s.series {
+        for p in &ser.points {
+            println!(
+                "{:<28} {:>6} {:>12.4e} {:>7} {:>10}",
+                ser.label,
+                p.n,
+                p.asphericity,
+                if p.steady { "yes" } else { "t_end" },
+                p.simulated_time
+            );
+        }
+        if let Some(f) = &ser.fit {
+            println!(
+                "{}: asphericity ~ N^{:.3} (R² = {:.3}, {} steady points, N = {}-{})",
+                ser.label, f.slope, f.r2, f.points, f.n_min, f.n_max
+            );
+        }
+    }
+    println!("regular icosahedron: {:.4e}", s.icosahedron);
+    for r in s.runs.iter().filter(|r| r.lost_particles) {
+        println!(
+            "lost particles (not plotted): {} ({} -> {})",
+            r.summary, r.particles_initial, r.particles_final
+        );
+    }
+    for k in &s.skipped {
+        println!("skipped: {}: {}", k.dir, k.reason);
+    }
+    for w in &s.files {
         println!("wrote {}", w.display());
     }
 }

@@ -673,6 +673,9 @@ struct Entry {
     label: String,
     color: String,
     swatch: Swatch,
+    /// Hollow marker and dashed line, as the series draws them.
+    open: bool,
+    dashed: bool,
 }
 
 const LEG_ROW: f64 = 17.0;
@@ -780,6 +783,22 @@ fn marker_path(d: &mut String, shape: usize, x: f64, y: f64, r: f64) {
 }
 
 const MARKER_R: f64 = 3.2;
+const DASH: &str = " stroke-dasharray=\"6 4\"";
+
+/// The `<path>` of a series' markers: filled, or hollow (white inside, outlined in the colour).
+fn marker_fill(out: &mut String, d: &str, col: &str, open: bool) {
+    if open {
+        put!(
+            out,
+            "<path d=\"{d}\" fill=\"#fff\" stroke=\"{col}\" stroke-width=\"1.4\"/>\n"
+        );
+    } else {
+        put!(
+            out,
+            "<path d=\"{d}\" fill=\"{col}\" stroke=\"#fff\" stroke-width=\"0.5\"/>\n"
+        );
+    }
+}
 
 fn draw_legend(out: &mut String, x: f64, y: f64, size: (f64, f64), entries: &[Entry]) {
     put!(
@@ -800,10 +819,11 @@ fn draw_legend(out: &mut String, x: f64, y: f64, size: (f64, f64), entries: &[En
             Swatch::Line(m) => {
                 put!(
                     out,
-                    "<path d=\"M{} {}H{}\" stroke=\"{col}\" stroke-width=\"1.8\"/>\n",
+                    "<path d=\"M{} {}H{}\" stroke=\"{col}\" stroke-width=\"1.8\"{}/>\n",
                     px(sx0),
                     px(cy),
-                    px(sx1)
+                    px(sx1),
+                    if e.dashed { DASH } else { "" }
                 );
                 shape = m;
             }
@@ -819,10 +839,7 @@ fn draw_legend(out: &mut String, x: f64, y: f64, size: (f64, f64), entries: &[En
         if let Some(m) = shape {
             let mut d = String::new();
             marker_path(&mut d, m, (sx0 + sx1) / 2.0, cy, MARKER_R);
-            put!(
-                out,
-                "<path d=\"{d}\" fill=\"{col}\" stroke=\"#fff\" stroke-width=\"0.5\"/>\n"
-            );
+            marker_fill(out, &d, &col, e.open);
         }
         text(
             out,
@@ -886,6 +903,13 @@ pub struct Series {
     pub points: Vec<(f64, f64)>,
     pub style: Style,
     pub color: Option<String>,
+    /// Marker shape (cycled like the series index); `None`: the series index, so that an
+    /// overlay series can repeat another's shape.
+    pub shape: Option<usize>,
+    /// Hollow markers: white inside, outlined in the colour (e.g. a point that is not final).
+    pub open: bool,
+    /// Dashed line (e.g. a reference value).
+    pub dashed: bool,
 }
 
 impl Series {
@@ -895,7 +919,7 @@ impl Series {
             label: label.into(),
             points,
             style,
-            color: None,
+            ..Series::default()
         }
     }
 }
@@ -978,9 +1002,11 @@ pub fn line_plot_svg(p: &LinePlot) -> String {
             color: series_color(s, i),
             swatch: match s.style {
                 Style::Line => Swatch::Line(None),
-                Style::Markers => Swatch::Marker(i),
-                Style::LineMarkers => Swatch::Line(Some(i)),
+                Style::Markers => Swatch::Marker(s.shape.unwrap_or(i)),
+                Style::LineMarkers => Swatch::Line(Some(s.shape.unwrap_or(i))),
             },
+            open: s.open,
+            dashed: s.dashed,
         })
         .collect();
     let size = legend_size(&entries);
@@ -1048,20 +1074,18 @@ pub fn line_plot_svg(p: &LinePlot) -> String {
             if !d.is_empty() {
                 put!(
                     out,
-                    "<path d=\"{d}\" fill=\"none\" stroke=\"{col}\" stroke-width=\"1.6\" stroke-linejoin=\"round\" stroke-linecap=\"round\"/>\n"
+                    "<path d=\"{d}\" fill=\"none\" stroke=\"{col}\" stroke-width=\"1.6\" stroke-linejoin=\"round\" stroke-linecap=\"round\"{}/>\n",
+                    if s.dashed { DASH } else { "" }
                 );
             }
         }
         if s.style != Style::Line {
             let mut d = String::new();
             for &(x, y) in m.iter().flatten() {
-                marker_path(&mut d, i, x, y, MARKER_R);
+                marker_path(&mut d, s.shape.unwrap_or(i), x, y, MARKER_R);
             }
             if !d.is_empty() {
-                put!(
-                    out,
-                    "<path d=\"{d}\" fill=\"{col}\" stroke=\"#fff\" stroke-width=\"0.5\"/>\n"
-                );
+                marker_fill(&mut out, &d, &col, s.open);
             }
         }
     }
@@ -1208,6 +1232,8 @@ pub fn histogram_svg(hg: &Histogram) -> String {
             label: g.0.clone(),
             color: color(i),
             swatch: Swatch::Block,
+            open: false,
+            dashed: false,
         })
         .collect();
     let size = legend_size(&entries);
@@ -2221,6 +2247,7 @@ mod tests {
                 color: Some("rgb(10,20,30)".into()),
                 points: vec![(0.0, 0.0), (4.0, -1.0)],
                 style: Style::Line,
+                ..Series::default()
             },
         ];
         let p = LinePlot {
@@ -2626,5 +2653,55 @@ mod tests {
             }
             std::fs::write(dir.join("grid.svg"), grid).unwrap();
         }
+    }
+
+    /// Hollow markers are white inside and outlined in the series colour, with the shape asked
+    /// for; a dashed series is dashed in the plot and in its legend; the default is neither.
+    #[test]
+    fn open_markers_and_dashed_lines() {
+        let plot = |s: Series| {
+            line_plot_svg(&LinePlot {
+                series: vec![s],
+                legend: LegendPos::Outside,
+                ..LinePlot::default()
+            })
+        };
+        let plain = plot(Series {
+            label: "a".into(),
+            points: vec![(1.0, 1.0), (2.0, 2.0)],
+            style: Style::LineMarkers,
+            color: Some("#123456".into()),
+            ..Series::default()
+        });
+        assert!(!plain.contains("stroke-dasharray"));
+        assert!(plain.contains("fill=\"#123456\" stroke=\"#fff\""));
+        let open = plot(Series {
+            label: "a".into(),
+            points: vec![(1.0, 1.0)],
+            style: Style::Markers,
+            color: Some("#123456".into()),
+            shape: Some(1),
+            open: true,
+            ..Series::default()
+        });
+        // Plot and legend: two hollow squares (shape 1 is a square: "H…V…H…Z").
+        let hollow = open.matches("fill=\"#fff\" stroke=\"#123456\"").count();
+        assert_eq!(hollow, 2, "{open}");
+        assert!(!open.contains("fill=\"#123456\""));
+        let d = open
+            .lines()
+            .find(|l| l.contains("fill=\"#fff\" stroke=\"#123456\""))
+            .unwrap();
+        assert!(
+            d.contains('V') && !d.contains('A'),
+            "a square, not a circle: {d}"
+        );
+        let dashed = plot(Series {
+            label: "ref".into(),
+            points: vec![(1.0, 1.0), (2.0, 1.0)],
+            dashed: true,
+            ..Series::default()
+        });
+        assert_eq!(dashed.matches("stroke-dasharray").count(), 2, "{dashed}");
     }
 }

@@ -12,9 +12,11 @@
 //! which is R(N) for a scene with `particles`). A search whose scene gives another radius (N = 812,
 //! whose R(N) loses the state) has no such point: it is reported as missing, never interpolated.
 //!
-//! The interface-width limit of stage two (`<data>/kappa/`, `study_kappa.*`) is [`kappa`].
+//! The interface-width limit of stage two (`<data>/kappa/`, `study_kappa.*`) is [`kappa`]; the
+//! asphericity against N of both stiffness models (`<data>/shape/`, `study_shape*.*`) is [`shape`].
 
 pub mod kappa;
+pub mod shape;
 
 use crate::figures::svg_to_png;
 use crate::io::{write_atomic, write_json, IoError};
@@ -45,7 +47,13 @@ pub enum StudyError {
     Invalid { path: String, msg: String },
     #[error("{dir}: no finished stage-two run in its subdirectories ({unfinished} unfinished; run `make study-kappa`)")]
     NoKappaRuns { dir: String, unfinished: usize },
-    #[error("{dir}: nothing to study: no rstar.json in it or its subdirectories, and no runs in {dir}/kappa")]
+    #[error("{dir}: no finished stage-two run that kept its particles in its subdirectories ({skipped} skipped, {lost} lost particles; run `make study-shape`)")]
+    NoShapeRuns {
+        dir: String,
+        skipped: usize,
+        lost: usize,
+    },
+    #[error("{dir}: nothing to study: no rstar.json in it or its subdirectories, and no finished runs in {dir}/kappa or {dir}/shape")]
     Nothing { dir: String },
     #[error("two R* searches for N = {n}: {first} and {second}")]
     Duplicate {
@@ -612,63 +620,106 @@ pub fn study(data: &Path) -> Result<StudyReport> {
     Ok(StudyReport { rows, fits, files })
 }
 
-/// What [`study_all`] drew: the size study, the κ study, either or both.
+/// What [`study_all`] drew: the size study, the κ study, the shape study, any of them.
 #[derive(Clone, Debug)]
 pub struct StudyAll {
     pub size: Option<StudyReport>,
     pub kappa: Option<kappa::KappaReport>,
-    /// Why the κ study was not drawn beside a size study that was (a broken κ run must not fail
+    /// Why the κ study was not drawn beside a study that was (a broken κ run must not fail
     /// `make study`, which does not make those runs).
     pub kappa_skipped: Option<String>,
+    pub shape: Option<shape::ShapeReport>,
+    /// Why the shape study was not drawn beside a study that was (as for the κ study).
+    pub shape_skipped: Option<String>,
 }
 
-/// `capsid study --data <data> [--kappa]`: the size study (skipped, when `<data>/kappa` has runs,
-/// if there is no rstar.json) and the κ study when `<data>/kappa` has run directories; with
-/// `kappa_only`, the κ study alone.
+/// Which studies `capsid study` draws.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Only {
+    /// The size study, and the κ and shape studies where their directories hold runs.
+    #[default]
+    All,
+    /// `--kappa`: the κ study alone.
+    Kappa,
+    /// `--shape`: the shape study alone.
+    Shape,
+}
+
+/// `capsid study --data <data> [--kappa]`: [`study_only`] with [`Only::All`] or [`Only::Kappa`].
 pub fn study_all(data: &Path, kappa_only: bool) -> Result<StudyAll> {
-    let kdir = data.join("kappa");
+    study_only(data, if kappa_only { Only::Kappa } else { Only::All })
+}
+
+/// `capsid study --data <data> [--kappa | --shape]`. With [`Only::All`]: the size study (skipped,
+/// when `<data>/kappa` or `<data>/shape` has runs, if there is no rstar.json), the κ study when
+/// `<data>/kappa` has run directories and the shape study when `<data>/shape` has. A κ or shape
+/// study that fails beside a study that was drawn is reported and skipped; when none is drawn,
+/// the first real error is returned (or [`StudyError::Nothing`] when there are only unfinished
+/// runs).
+pub fn study_only(data: &Path, only: Only) -> Result<StudyAll> {
+    let (kdir, sdir) = (data.join("kappa"), data.join("shape"));
     let command = format!(
         "capsid study --data {}{}",
         data.display(),
-        if kappa_only { " --kappa" } else { "" }
+        match only {
+            Only::All => "",
+            Only::Kappa => " --kappa",
+            Only::Shape => " --shape",
+        }
     );
-    if kappa_only {
-        let k = kappa::kappa_study(&kdir, data, &command)?;
-        return Ok(StudyAll {
-            size: None,
-            kappa: Some(k),
-            kappa_skipped: None,
-        });
+    let mut all = StudyAll {
+        size: None,
+        kappa: None,
+        kappa_skipped: None,
+        shape: None,
+        shape_skipped: None,
+    };
+    match only {
+        Only::Kappa => {
+            all.kappa = Some(kappa::kappa_study(&kdir, data, &command)?);
+            return Ok(all);
+        }
+        Only::Shape => {
+            all.shape = Some(shape::shape_study(&sdir, data, &command)?);
+            return Ok(all);
+        }
+        Only::All => {}
     }
-    let has_kappa = kappa::has_runs(&kdir);
-    let size = match study(data) {
+    let (has_kappa, has_shape) = (kappa::has_runs(&kdir), kappa::has_runs(&sdir));
+    all.size = match study(data) {
         Ok(r) => Some(r),
-        Err(StudyError::NoRuns { .. }) if has_kappa => None,
+        Err(StudyError::NoRuns { .. }) if has_kappa || has_shape => None,
         Err(e) => return Err(e),
     };
-    let mut kappa_skipped = None;
-    let kappa = match has_kappa {
-        true => match kappa::kappa_study(&kdir, data, &command) {
-            Ok(k) => Some(k),
-            Err(StudyError::NoKappaRuns { .. }) if size.is_none() => {
-                return Err(StudyError::Nothing {
-                    dir: data.display().to_string(),
-                })
+    let k = has_kappa.then(|| kappa::kappa_study(&kdir, data, &command));
+    let s = has_shape.then(|| shape::shape_study(&sdir, data, &command));
+    let drawn = all.size.is_some() || matches!(k, Some(Ok(_))) || matches!(s, Some(Ok(_)));
+    if !drawn {
+        // Only unfinished runs are "nothing"; a broken run is the error.
+        let errors = [k.and_then(|r| r.err()), s.and_then(|r| r.err())];
+        for e in errors.into_iter().flatten() {
+            if !matches!(
+                e,
+                StudyError::NoKappaRuns { .. } | StudyError::NoShapeRuns { .. }
+            ) {
+                return Err(e);
             }
-            // Only unfinished runs, or a broken one: the size study stands on its own.
-            Err(e) if size.is_some() => {
-                kappa_skipped = Some(e.to_string());
-                None
-            }
-            Err(e) => return Err(e),
-        },
-        false => None,
-    };
-    Ok(StudyAll {
-        size,
-        kappa,
-        kappa_skipped,
-    })
+        }
+        return Err(StudyError::Nothing {
+            dir: data.display().to_string(),
+        });
+    }
+    match k {
+        Some(Ok(r)) => all.kappa = Some(r),
+        Some(Err(e)) => all.kappa_skipped = Some(e.to_string()),
+        None => {}
+    }
+    match s {
+        Some(Ok(r)) => all.shape = Some(r),
+        Some(Err(e)) => all.shape_skipped = Some(e.to_string()),
+        None => {}
+    }
+    Ok(all)
 }
 
 #[cfg(test)]

@@ -538,3 +538,386 @@ fn a_broken_kappa_run_does_not_fail_the_size_study() {
     assert!(e.contains("a_k0.6/summary.json"), "{e}");
     let _ = std::fs::remove_dir_all(&data);
 }
+
+// ---------------------------------------------------------------------------------------------
+// Asphericity against N (`capsid study --shape`): fake run directories under <data>/shape whose
+// summaries carry chosen asphericities; the final surfaces are small spheres (only drawn).
+
+use capsid::study::shape;
+
+/// A finished shape run `<data>/shape/<name>` of `model` (δκ_N for VBS) at τ with N particles
+/// (`lost` of them gone by the end), final asphericity `asph`, stopped steady or at t_end.
+#[allow(clippy::too_many_arguments)]
+fn shape_run(
+    data: &Path,
+    name: &str,
+    model: &str,
+    delta: f64,
+    tau: f64,
+    n: usize,
+    lost: usize,
+    asph: f64,
+    steady: bool,
+) -> PathBuf {
+    let d = data.join("shape").join(name);
+    std::fs::create_dir_all(&d).unwrap();
+    let mut s = summary(name, 0.6, asph, "abc");
+    let stiffness = match model {
+        "vbs" => serde_json::json!({"kind": "vbs", "m_n": 300.0, "beta": 0.03, "delta": delta}),
+        _ => serde_json::json!({"kind": model, "m_n": 1.0, "delta": 1e-4}),
+    };
+    s.scene = serde_json::json!({
+        "name": name, "kappa": 0.6, "h": 0.6, "tau": tau, "t_end": 30.0,
+        "stiffness": stiffness,
+        "steady": {"window": 5.0, "asphericity_rate": 1e-3, "energy_rate": 1e-3},
+    });
+    s.particles_stage1 = n;
+    s.particles_initial = n;
+    s.particles_final = n - lost;
+    let t = if steady { 17.5 } else { 30.0 };
+    s.simulated_time = t;
+    s.surfaces[1].time = t;
+    s.stop = Some(StopInfo {
+        reason: if steady { "steady" } else { "t_end" }.into(),
+        time: t,
+        asphericity_rate: Some(1e-4),
+        energy_rate: Some(1e-4),
+    });
+    for (f, radius) in [("surface_0000.vtu", 1.0), ("surface_0001.vtu", 4.0)] {
+        let m = capsid::mesh::SphereMesh::geodesic(3, radius);
+        let m = capsid::io::TriMeshData {
+            points: m.vertices,
+            triangles: m.triangles,
+            point_data: vec![],
+        };
+        std::fs::write(d.join(f), capsid::io::vtu_string(&m)).unwrap();
+    }
+    capsid::io::write_json(&d.join("summary.json"), &s).unwrap();
+    d.join("summary.json")
+}
+
+fn read_json(p: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+#[test]
+fn shape_study_recovers_each_series_and_the_power_law() {
+    let data = tmpdir("shape-ok");
+    // DDL at τ = 0.1: a = 1e-3 (N/12)^0.5 exactly, all steady; the fit must give slope 0.5.
+    let ddl_ns = [12usize, 32, 72, 122];
+    let power = |n: usize| 1e-3 * (n as f64 / 12.0).sqrt();
+    for &n in &ddl_ns {
+        shape_run(
+            &data,
+            &format!("ddl_n{n}"),
+            "ddl",
+            0.0,
+            0.1,
+            n,
+            0,
+            power(n),
+            true,
+        );
+    }
+    // A τ check run at N = 32: its own series, and DDL labels then name τ.
+    shape_run(
+        &data,
+        "ddl_n32_tau0.001",
+        "ddl",
+        0.0,
+        0.001,
+        32,
+        0,
+        0.0021,
+        true,
+    );
+    // VBS δκ_N = 0.1 at N = 12, 32 (two points: no fit), and a sweep at N = 32 over δ = 1,
+    // 0.1, 0.01; δ = 1 reached t_end without a steady state.
+    shape_run(&data, "vbs_n12_d0.1", "vbs", 0.1, 0.1, 12, 0, 4e-3, true);
+    shape_run(&data, "vbs_n32_d0.1", "vbs", 0.1, 0.1, 32, 0, 5e-3, true);
+    shape_run(&data, "vbs_n32_d1", "vbs", 1.0, 0.1, 32, 0, 2e-3, false);
+    shape_run(&data, "vbs_n32_d0.01", "vbs", 0.01, 0.1, 32, 0, 8e-3, true);
+    // Lost particles: listed, not plotted (and not fitted: the DDL slope stays exact).
+    shape_run(&data, "ddl_n200", "ddl", 0.0, 0.1, 200, 3, 0.5, true);
+    // Unfinished (checkpoint only) and never run (empty): skipped with the reason.
+    std::fs::create_dir_all(data.join("shape/vbs_n72_d0.1")).unwrap();
+    std::fs::write(data.join("shape/vbs_n72_d0.1/checkpoint.bin"), b"x").unwrap();
+    std::fs::create_dir_all(data.join("shape/ddl_n252")).unwrap();
+    std::fs::write(data.join("shape/ddl_n12.log"), b"log").unwrap();
+
+    let all = study::study_all(&data, false).unwrap();
+    assert!(all.size.is_none() && all.kappa.is_none());
+    let rep = all
+        .shape
+        .expect("the shape study is drawn beside no size study");
+    let labels: Vec<&str> = rep.series.iter().map(|s| s.label.as_str()).collect();
+    assert_eq!(
+        labels,
+        [
+            "DDL, τ = 0.001",
+            "DDL, τ = 0.1",
+            "VBS δκ_N = 1",
+            "VBS δκ_N = 0.1",
+            "VBS δκ_N = 0.01"
+        ]
+    );
+    let ddl = &rep.series[1];
+    let ns: Vec<usize> = ddl.points.iter().map(|p| p.n).collect();
+    assert_eq!(ns, ddl_ns);
+    for p in &ddl.points {
+        assert_eq!(p.asphericity, power(p.n));
+    }
+    let f = ddl.fit.as_ref().expect("four steady points are fitted");
+    assert!((f.slope - 0.5).abs() < 1e-12, "{f:?}");
+    assert!((f.intercept - (1e-3f64.ln() - 0.5 * 12f64.ln())).abs() < 1e-12);
+    assert!((f.r2 - 1.0).abs() < 1e-12 && f.points == 4, "{f:?}");
+    assert_eq!((f.n_min, f.n_max), (12, 122));
+    assert!(rep.series[0].fit.is_none() && rep.series[3].fit.is_none());
+    assert_eq!(rep.series[3].points.len(), 2);
+    assert!(!rep.series[2].points[0].steady);
+    assert_eq!(rep.skipped.len(), 2);
+    assert!(
+        rep.skipped[0].dir.ends_with("ddl_n252"),
+        "{:?}",
+        rep.skipped
+    );
+    assert!(rep.skipped[0].reason.contains("no summary.json"));
+    assert!(rep.skipped[1].reason.contains("checkpoint.bin"));
+
+    for f in [
+        "study_shape.svg",
+        "study_shape.png",
+        "study_shape_delta.svg",
+        "study_shape_delta.png",
+        "study_shapes.svg",
+        "study_shapes.png",
+        "study_shape.json",
+    ] {
+        assert!(std::fs::metadata(data.join(f)).unwrap().len() > 500, "{f}");
+    }
+    let svg = std::fs::read_to_string(data.join("study_shape.svg")).unwrap();
+    for label in [
+        "particles N",
+        "asphericity ⟨ΔR²⟩/R̄² (dimensionless)",
+        "regular icosahedron",
+        "DDL, τ = 0.1: slope 0.500",
+        "open marker: reached t_end without a steady state",
+        "stroke-dasharray",
+    ] {
+        assert!(svg.contains(label), "{label}");
+    }
+    let svg = std::fs::read_to_string(data.join("study_shapes.svg")).unwrap();
+    assert!(
+        svg.contains("DDL, τ = 0.1, N = 72, asphericity"),
+        "panel title"
+    );
+
+    let js = read_json(&data.join("study_shape.json"));
+    let ico = js["icosahedron"]["asphericity"].as_f64().unwrap();
+    assert_eq!(ico, shape::icosahedron_asphericity());
+    assert!((ico - 2.3e-3).abs() < 1e-4, "{ico}");
+    let runs = js["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 10);
+    let run = |name: &str| runs.iter().find(|r| r["name"] == name).unwrap().clone();
+    let d1 = run("vbs_n32_d1");
+    assert_eq!(d1["steady"], false);
+    assert_eq!(d1["stop_reason"], "t_end");
+    assert_eq!(d1["delta"], 1.0);
+    assert_eq!(d1["surface"], "surface_0001.vtu");
+    assert_eq!(run("ddl_n32")["delta"], serde_json::Value::Null);
+    assert_eq!(run("ddl_n32")["steady"], true);
+    assert_eq!(run("ddl_n200")["lost_particles"], true);
+    let lost = js["lost_particles"].as_array().unwrap();
+    assert_eq!(lost.len(), 1);
+    assert_eq!(lost[0]["run"], "ddl_n200");
+    assert_eq!(lost[0]["particles_final"], 197);
+    assert_eq!(js["skipped"].as_array().unwrap().len(), 2);
+    // Every plotted point: the N figure has each series (line) then its hollow overlay.
+    let fig = &js["figures"][0];
+    assert_eq!(fig["image"], "study_shape.svg");
+    assert_eq!(fig["series"][2]["points"].as_array().unwrap().len(), 4);
+    assert_eq!(
+        fig["series"][2]["points"][3],
+        serde_json::json!([122.0, power(122)])
+    );
+    assert_eq!(
+        fig["series"][5]["points"],
+        serde_json::json!([[32.0, 2e-3]]),
+        "the unsteady point, hollow"
+    );
+    // The δκ_N sweep at N = 32: δ increasing.
+    let sw = js["delta_sweeps"].as_array().unwrap();
+    assert_eq!(sw.len(), 1);
+    assert_eq!(sw[0]["n"], 32);
+    assert_eq!(
+        sw[0]["points"],
+        serde_json::json!([[0.01, 8e-3, true], [0.1, 5e-3, true], [1.0, 2e-3, false]])
+    );
+    assert_eq!(js["figures"][1]["image"], "study_shape_delta.svg");
+
+    // Without a sweep the stale sweep figure goes.
+    std::fs::remove_dir_all(data.join("shape/vbs_n32_d1")).unwrap();
+    std::fs::remove_dir_all(data.join("shape/vbs_n32_d0.01")).unwrap();
+    let rep = study::study_only(&data, study::Only::Shape)
+        .unwrap()
+        .shape
+        .unwrap();
+    assert!(!data.join("study_shape_delta.svg").exists());
+    assert_eq!(rep.series.len(), 3);
+    let _ = std::fs::remove_dir_all(&data);
+}
+
+#[test]
+fn shape_study_refuses_duplicates_and_malformed_summaries() {
+    let data = tmpdir("shape-bad");
+    shape_run(&data, "ddl_n32", "ddl", 0.0, 0.1, 32, 0, 1e-3, true);
+    let first = data.join("shape/ddl_n32/summary.json");
+    let second = shape_run(&data, "ddl_n32_again", "ddl", 0.0, 0.1, 32, 0, 2e-3, true);
+    let e = study::study_only(&data, study::Only::Shape)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains(&first.display().to_string()) && e.contains(&second.display().to_string()),
+        "{e}"
+    );
+    // Same N at another τ, or another δκ_N of VBS, is not a duplicate.
+    shape_run(&data, "ddl_n32_again", "ddl", 0.0, 0.01, 32, 0, 2e-3, true);
+    assert!(study::study_only(&data, study::Only::Shape).is_ok());
+
+    // Malformed JSON, a missing field, a bad model: the file (and field) are named.
+    std::fs::write(&second, "{\"schema\":").unwrap();
+    let e = study::study_only(&data, study::Only::Shape)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("ddl_n32_again/summary.json") && e.contains("not a valid stage-two summary"),
+        "{e}"
+    );
+    shape_run(&data, "ddl_n32_again", "ddl", 0.0, 0.01, 32, 0, 2e-3, true);
+    let mut v = read_json(&second);
+    v.as_object_mut().unwrap().remove("particles_final");
+    capsid::io::write_json(&second, &v).unwrap();
+    let e = study::study_only(&data, study::Only::Shape)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("ddl_n32_again/summary.json") && e.contains("particles_final"),
+        "{e}"
+    );
+    let mut v = read_json(&first);
+    v["scene"]["stiffness"]["kind"] = "xyz".into();
+    shape_run(&data, "ddl_n32_again", "ddl", 0.0, 0.01, 32, 0, 2e-3, true);
+    capsid::io::write_json(&first, &v).unwrap();
+    let e = study::study_only(&data, study::Only::Shape)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("ddl_n32/summary.json") && e.contains("scene.stiffness.kind"),
+        "{e}"
+    );
+    v["scene"]["stiffness"] = serde_json::json!({"kind": "vbs", "m_n": 300.0, "beta": 0.03});
+    capsid::io::write_json(&first, &v).unwrap();
+    let e = study::study_only(&data, study::Only::Shape)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("scene.stiffness.delta"), "{e}");
+    // A summary without a stop record is skipped, not used; with nothing else left to draw the
+    // study says so.
+    v["scene"]["stiffness"]["delta"] = 0.1.into();
+    v.as_object_mut().unwrap().remove("stop");
+    capsid::io::write_json(&first, &v).unwrap();
+    let rep = study::study_only(&data, study::Only::Shape)
+        .unwrap()
+        .shape
+        .unwrap();
+    assert_eq!(rep.skipped.len(), 1);
+    assert!(rep.skipped[0].reason.contains("stop"), "{:?}", rep.skipped);
+    std::fs::remove_dir_all(data.join("shape/ddl_n32_again")).unwrap();
+    let e = study::study_only(&data, study::Only::Shape)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("no finished stage-two run") && e.contains("1 skipped"),
+        "{e}"
+    );
+    let e = study::study_all(&data, false).unwrap_err().to_string();
+    assert!(e.contains("nothing to study"), "{e}");
+    let _ = std::fs::remove_dir_all(&data);
+}
+
+/// `make study` draws the shape study beside the size study; a broken shape run is reported
+/// and skipped there, and is the error of `--shape`.
+#[test]
+fn a_broken_shape_run_does_not_fail_the_size_study() {
+    let data = tmpdir("shape-beside-size");
+    for (i, n) in [42usize, 162, 362].into_iter().enumerate() {
+        let r = result(n, 0.98 + 0.004 * i as f64, (0.1, 0.1), None, false);
+        write(&data, &format!("rstar_n{n}"), &r);
+    }
+    let p = shape_run(&data, "ddl_n42", "ddl", 0.0, 0.1, 42, 0, 1e-3, true);
+    let all = study::study_all(&data, false).unwrap();
+    assert!(all.size.is_some() && all.shape.is_some() && all.shape_skipped.is_none());
+    std::fs::write(&p, "{").unwrap();
+    let all = study::study_all(&data, false).unwrap();
+    assert!(all.size.is_some() && all.shape.is_none());
+    let why = all
+        .shape_skipped
+        .expect("the skipped shape study is reported");
+    assert!(why.contains("ddl_n42/summary.json"), "{why}");
+    let e = study::study_only(&data, study::Only::Shape)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("ddl_n42/summary.json"), "{e}");
+    let _ = std::fs::remove_dir_all(&data);
+}
+
+#[test]
+fn artifact_of_names_the_r_star_artifact() {
+    let data = tmpdir("artifact-of");
+    let dir = data.join("rstar_n42");
+    let mut r = result(42, 0.99, (0.1, -0.1), Some((0.2, -0.1)), false);
+    r.at_r_star.defects = "points/r003_5.9/defects.json".into();
+    write(&data, "rstar_n42", &r);
+    // The named artifact must exist.
+    let e = shape::artifact_of(&dir).unwrap_err().to_string();
+    assert!(
+        e.contains("points/r003_5.9/defects.json") && e.contains("does not exist"),
+        "{e}"
+    );
+    std::fs::create_dir_all(dir.join("points/r003_5.9")).unwrap();
+    std::fs::write(dir.join("points/r003_5.9/defects.json"), "{}").unwrap();
+    let want = dir.join("points/r003_5.9/defects.json");
+    assert_eq!(shape::artifact_of(&dir).unwrap(), want);
+    assert_eq!(shape::artifact_of(&dir.join("rstar.json")).unwrap(), want);
+    // The command line prints it, and fails with the reason where there is no R*.
+    let bin = env!("CARGO_BIN_EXE_capsid");
+    let out = std::process::Command::new(bin)
+        .args(["study", "--artifact-of"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    assert_eq!(
+        String::from_utf8(out.stdout).unwrap().trim(),
+        want.display().to_string()
+    );
+    r.at_r_star.keeps_state = false;
+    write(&data, "rstar_n42", &r);
+    let e = shape::artifact_of(&dir).unwrap_err().to_string();
+    assert!(
+        e.contains("rstar_n42/rstar.json") && e.contains("no R* that keeps"),
+        "{e}"
+    );
+    let out = std::process::Command::new(bin)
+        .args(["study", "--artifact-of"])
+        .arg(data.join("rstar_n92"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8(out.stderr).unwrap();
+    assert!(
+        err.contains("rstar_n92/rstar.json") && err.contains("no such file"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&data);
+}
