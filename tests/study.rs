@@ -780,6 +780,7 @@ fn shape_study_refuses_duplicates_and_malformed_summaries() {
         e.contains(&first.display().to_string()) && e.contains(&second.display().to_string()),
         "{e}"
     );
+    assert!(e.contains("a second run of DDL, τ = 0.1, N = 32"), "{e}");
     // Same N at another τ, or another δκ_N of VBS, is not a duplicate.
     shape_run(&data, "ddl_n32_again", "ddl", 0.0, 0.01, 32, 0, 2e-3, true);
     assert!(study::study_only(&data, study::Only::Shape).is_ok());

@@ -354,10 +354,8 @@ pub fn group(runs: &mut [ShapeRun]) -> Result<Vec<ShapeSeries>> {
                 return Err(StudyError::Invalid {
                     path: b.summary.clone(),
                     msg: format!(
-                        "a second run of {} with δκ_N = {:?}, τ = {}, N = {}: {} is the first (one run per (model, δκ_N, τ, N))",
-                        a.model.to_uppercase(),
-                        a.delta,
-                        a.tau,
+                        "a second run of {}, N = {}: {} is the first (one run per model, δκ_N, τ and N)",
+                        label(&a.model, a.delta, a.tau, true),
                         a.particles_initial,
                         a.summary
                     ),
