@@ -69,9 +69,11 @@ chart: build
 	cp data/chart/*.svg docs/chart/
 	cp data/chart/README.md docs/chart.md
 
-# Size study, stage one (docs/study.md states the cost: 14.4 min on 2 cores, N = 812 alone
-# 7.8 min): the R* search of each scene, then the figures. A search whose rstar.json is newer than
-# its scene is kept, so an interrupted `make study` continues where it stopped.
+# Size study (docs/study.md states the costs): stage one, the R* search of each scene (14.4 min on
+# 2 cores, N = 812 alone 7.8 min); then stage two on those states, `make study-shape` with its
+# default scenes (asphericity against N); then the figures. A search whose rstar.json is newer than
+# its scene is kept, and so is a finished stage-two run, so an interrupted `make study` continues
+# where it stopped.
 STUDY_SCENES := stages/study/rstar_n32.json $(foreach n,42 92 162 252 362,stages/fig5_n$(n).json) stages/study/rstar_n812.json
 DOCS_STUDY := study_de.svg study_dg.svg study_rstar.svg
 study: build
@@ -84,8 +86,9 @@ study: build
 	    head -n 1 $$o.log; \
 	  fi; \
 	done
-	$(BIN) study --data data/study
-	cp $(addprefix data/study/,$(DOCS_STUDY)) docs/
+	@sf=0; $(MAKE) --no-print-directory study-shape || sf=1; \
+	$(BIN) study --data data/study && cp $(addprefix data/study/,$(DOCS_STUDY)) docs/ || exit 1; \
+	if [ $$sf = 1 ]; then echo "study: the shape study failed (above); the size study is drawn"; exit 1; fi
 
 # The interface-width limit (opt-in, not part of `make study`: 62 min of CPU, 1 h 35 min wall on
 # the shared 2-core machine, the κ = 0.3 DDL run 37 min of CPU of it; docs/study.md): the Fig 7.1 (DDL, N = 32) and Fig 7.6 N = 9 (VBS) scenes at κ = h = 0.6,
@@ -123,7 +126,8 @@ study-kappa: build $(KAPPA_S1)
 	$(BIN) study --data data/study --kappa && cp data/study/study_kappa.svg docs/ || exit 1; \
 	if [ -n "$$failed" ]; then echo "study-kappa: failed:$$failed (see data/study/kappa/<run>.log)"; exit 1; fi
 
-# Asphericity against N, both stiffness models (opt-in, not part of `make study`): each scene
+# Asphericity against N, both stiffness models (its default scenes are part of `make study`; the
+# *_large* ones are opt-in: SHAPE_SCENES="vbs_n162_large ..."): each scene
 # stages/study/shape/<model>_n<N>[_<suffix>].json runs from the stage-one state at R*(N), the
 # artifact of the R* search data/study/rstar_n<N> or data/study/rstar_fig5_n<N> (the search is
 # run first, from stages/study/rstar_n<N>.json or stages/fig5_n<N>.json, when neither exists),

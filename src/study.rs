@@ -257,7 +257,9 @@ pub fn load_row(path: &Path) -> Result<StudyRow> {
     })
 }
 
-/// The rows of every `rstar.json` in `dir` and its direct subdirectories, sorted by N.
+/// The rows of every `rstar.json` in `dir` and its direct subdirectories, sorted by N. A search
+/// of N = 12 (all twelve particles pentamers, made for the shape study's stage-one state) has no
+/// hexamers, so no Δe or Δg: it is left out.
 pub fn load_rows(dir: &Path) -> Result<Vec<StudyRow>> {
     let read_dir = |d: &Path| {
         std::fs::read_dir(d).map_err(|err| StudyError::Read {
@@ -280,6 +282,19 @@ pub fn load_rows(dir: &Path) -> Result<Vec<StudyRow>> {
         }
     }
     files.sort();
+    if files.is_empty() {
+        return Err(StudyError::NoRuns {
+            dir: dir.display().to_string(),
+        });
+    }
+    let no_hexamers = |f: &Path| {
+        std::fs::read_to_string(f)
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|v| v["particles"].as_u64())
+            == Some(12)
+    };
+    files.retain(|f| !no_hexamers(f));
     if files.is_empty() {
         return Err(StudyError::NoRuns {
             dir: dir.display().to_string(),

@@ -1205,7 +1205,8 @@ fn preconditioned_iteration_counts_as_h_and_tau_shrink() {
 /// A run in which the `auto` density CG falls back to the spectral preconditioner resumes
 /// bitwise: the fallback τ is part of the checkpointed state. τ = 2⁻⁸ keeps `auto` on Jacobi
 /// (τ/h⁶ = 0.084 below `FACTORED_STIFFNESS`); `max_iters` 40 makes Jacobi stall (it needs 75–81
-/// iterations per step here with `max_iters` 1000, spectral 16–19).
+/// iterations per step here with `max_iters` 1000, spectral 16–19; the φ solve, which the same cap
+/// limits, needs fewer).
 #[test]
 fn resume_after_a_density_fallback_is_bitwise() {
     use capsid::diffuse::evolution::FACTORED_STIFFNESS;

@@ -183,6 +183,29 @@ fn study_writes_images_and_every_point_with_the_fits() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The N = 12 search the shape study makes (twelve pentamers, no hexamer, so no Δe or Δg) sits
+/// beside the size study's searches without breaking it, and gives it no row.
+#[test]
+fn a_twelve_particle_search_is_left_out_of_the_size_study() {
+    let dir = tmpdir("twelve");
+    for n in [42usize, 162, 362] {
+        write(
+            &dir,
+            &format!("rstar_n{n}"),
+            &result(n, 0.99, (0.1, -0.1), Some((0.1, -0.1)), false),
+        );
+    }
+    let mut twelve = result(12, 0.99, (0.1, -0.1), Some((0.1, -0.1)), false);
+    for p in [&mut twelve.at_r_star, &mut twelve.at_rule] {
+        p.e_hexamer = None;
+        p.g_hexamer = None;
+    }
+    write(&dir, "rstar_n12", &twelve);
+    let rep = study::study(&dir).unwrap();
+    let ns: Vec<usize> = rep.rows.iter().map(|r| r.n).collect();
+    assert_eq!(ns, [42, 162, 362]);
+}
+
 #[test]
 fn malformed_or_missing_rstar_json_is_named() {
     let dir = tmpdir("bad");
@@ -639,11 +662,30 @@ fn shape_study_recovers_each_series_and_the_power_law() {
     shape_run(&data, "vbs_n32_d0.01", "vbs", 0.01, 0.1, 32, 0, 8e-3, true);
     // Lost particles: listed, not plotted (and not fitted: the DDL slope stays exact).
     shape_run(&data, "ddl_n200", "ddl", 0.0, 0.1, 200, 3, 0.5, true);
+    // Stage two found another particle count than stage one: listed, not plotted.
+    let p = shape_run(&data, "ddl_n150", "ddl", 0.0, 0.1, 150, 0, 0.5, true);
+    let mut v = read_json(&p);
+    v["particles_stage1"] = serde_json::json!(151);
+    capsid::io::write_json(&p, &v).unwrap();
+    // A t_end run whose only surface is the t = 0 one (a build that wrote none at t_end): no
+    // final shape, skipped with the reason.
+    let p = shape_run(&data, "vbs_n42_d0.1", "vbs", 0.1, 0.1, 42, 0, 6e-3, false);
+    let mut v = read_json(&p);
+    v["surfaces"].as_array_mut().unwrap().truncate(1);
+    capsid::io::write_json(&p, &v).unwrap();
     // Unfinished (checkpoint only) and never run (empty): skipped with the reason.
     std::fs::create_dir_all(data.join("shape/vbs_n72_d0.1")).unwrap();
     std::fs::write(data.join("shape/vbs_n72_d0.1/checkpoint.bin"), b"x").unwrap();
     std::fs::create_dir_all(data.join("shape/ddl_n252")).unwrap();
     std::fs::write(data.join("shape/ddl_n12.log"), b"log").unwrap();
+    // Failed (its log, where `make study-shape` writes it, has the error): the error is the reason.
+    std::fs::create_dir_all(data.join("shape/vbs_n80_d0.1")).unwrap();
+    std::fs::write(data.join("shape/vbs_n80_d0.1/checkpoint.bin"), b"x").unwrap();
+    std::fs::write(
+        data.join("shape/vbs_n80_d0.1.log"),
+        "Error: running scene s.json: blow-up at step 37 (t = 3.7)\n\tExit status: 1\n",
+    )
+    .unwrap();
 
     let all = study::study_all(&data, false).unwrap();
     assert!(all.size.is_none() && all.kappa.is_none());
@@ -675,14 +717,22 @@ fn shape_study_recovers_each_series_and_the_power_law() {
     assert!(rep.series[0].fit.is_none() && rep.series[3].fit.is_none());
     assert_eq!(rep.series[3].points.len(), 2);
     assert!(!rep.series[2].points[0].steady);
-    assert_eq!(rep.skipped.len(), 2);
     assert!(
         rep.skipped[0].dir.ends_with("ddl_n252"),
         "{:?}",
         rep.skipped
     );
     assert!(rep.skipped[0].reason.contains("no summary.json"));
-    assert!(rep.skipped[1].reason.contains("checkpoint.bin"));
+    assert!(rep.skipped[1].dir.ends_with("vbs_n42_d0.1"));
+    assert!(rep.skipped[1].reason.contains("no final shape"));
+    assert!(rep.skipped[2].reason.contains("checkpoint.bin"));
+    assert_eq!(rep.skipped.len(), 4);
+    assert!(
+        rep.skipped[3].reason.contains("failed")
+            && rep.skipped[3].reason.contains("blow-up at step 37"),
+        "{:?}",
+        rep.skipped[3]
+    );
 
     for f in [
         "study_shape.svg",
@@ -717,7 +767,7 @@ fn shape_study_recovers_each_series_and_the_power_law() {
     assert_eq!(ico, shape::icosahedron_asphericity());
     assert!((ico - 2.3e-3).abs() < 1e-4, "{ico}");
     let runs = js["runs"].as_array().unwrap();
-    assert_eq!(runs.len(), 10);
+    assert_eq!(runs.len(), 11);
     let run = |name: &str| runs.iter().find(|r| r["name"] == name).unwrap().clone();
     let d1 = run("vbs_n32_d1");
     assert_eq!(d1["steady"], false);
@@ -728,10 +778,12 @@ fn shape_study_recovers_each_series_and_the_power_law() {
     assert_eq!(run("ddl_n32")["steady"], true);
     assert_eq!(run("ddl_n200")["lost_particles"], true);
     let lost = js["lost_particles"].as_array().unwrap();
-    assert_eq!(lost.len(), 1);
-    assert_eq!(lost[0]["run"], "ddl_n200");
-    assert_eq!(lost[0]["particles_final"], 197);
-    assert_eq!(js["skipped"].as_array().unwrap().len(), 2);
+    assert_eq!(lost.len(), 2);
+    assert_eq!(lost[0]["run"], "ddl_n150");
+    assert_eq!(lost[0]["particles_stage1"], 151);
+    assert_eq!(lost[1]["run"], "ddl_n200");
+    assert_eq!(lost[1]["particles_final"], 197);
+    assert_eq!(js["skipped"].as_array().unwrap().len(), 4);
     // Every plotted point: the N figure has each series (line) then its hollow overlay.
     let fig = &js["figures"][0];
     assert_eq!(fig["image"], "study_shape.svg");

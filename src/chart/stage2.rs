@@ -332,7 +332,9 @@ fn failure_charts(
         "name": "chart_vbs9", "particles": 9,
         "stiffness": {"kind": "vbs", "m_n": 3.0, "beta": 0.06},
         "m_a": 1.0, "tau": 0.1, "t_end": 1.0, "h": 0.6, "box_half_width": 9.0,
-        "output_times": [], "record_every": 1
+        "output_times": [], "record_every": 1,
+        // As charted in docs/chart.md: without the VBS default density relaxation.
+        "relax_time": 0.0
     }))?;
 
     // 1. Stability map: 10 steps at τ, stable = the run finishes (solves converge, φ and ρ

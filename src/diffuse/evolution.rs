@@ -313,10 +313,10 @@ pub struct MorphState {
     pub time: f64,
     pub step: usize,
     /// The smallest τ at which the `auto` density CG had to fall back to the spectral
-    /// preconditioner: later steps at that τ or above start with it instead of first spending
-    /// `max_iters` Jacobi iterations (Jacobi's condition number grows with τ, so it stalls again).
-    /// A relaxation at τ = 1 does not switch a run at τ = 0.1. Part of the state so that a resumed
-    /// run repeats the straight one.
+    /// preconditioner: later steps at that τ or above (and below the factored rule's τ, where
+    /// `auto` runs the factored CG) start with it instead of first spending `max_iters` Jacobi
+    /// iterations (Jacobi's condition number grows with τ, so it stalls again). Part of the state
+    /// so that a resumed run repeats the straight one.
     #[serde(default)]
     pub density_spectral_tau: Option<f64>,
 }

@@ -376,14 +376,16 @@ fn is_steady(scene: &MorphScene, series: &TimeSeries) -> bool {
 }
 
 /// One time-series row at the current state: energies, isosurface, particles, the last step's
-/// solver statistics; the surface where the row is an output time (or the steady stop); the
-/// energy checks.
+/// solver statistics; the surface where the row is an output time, the steady stop or the last
+/// step; the energy checks.
+#[allow(clippy::too_many_arguments)]
 fn record_row(
     scene: &MorphScene,
     m: &Morph,
     rec: &mut Record,
     outputs: &[f64],
     is_output: bool,
+    is_last: bool,
     wall_s: f64,
     evo: impl Fn(MorphError) -> Stage2Error,
 ) -> Result<Option<RowFailure>, Stage2Error> {
@@ -435,8 +437,9 @@ fn record_row(
         }
         rec.last_total = Some(total);
     }
-    // A steady stop writes its surface as the last one, output time or not.
-    if is_output || is_steady(scene, &rec.series) {
+    // A steady stop and the step at t_end write their surface as the last one, output time or
+    // not, so that every finished run has its final shape.
+    if is_output || is_last || is_steady(scene, &rec.series) {
         push_surface(rec, &surf, t);
     }
     if is_output {
@@ -535,6 +538,7 @@ pub fn run(
                 &mut rec,
                 &outputs,
                 is_output,
+                m.state.step >= steps_total,
                 wall(&start),
                 unsaved,
             ) {

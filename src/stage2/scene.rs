@@ -67,7 +67,7 @@ fn d_phi_band_tol() -> f64 {
 /// field extended into the box, whose kinks a fine grid's derivatives pick up (test
 /// `vbs_g_on_a_fine_grid_needs_the_density_relaxed`, docs/study.md).
 pub const VBS_RELAX: f64 = 0.01;
-/// `relax_tau` where `relax_time` is given and `relax_tau` is not.
+/// The DDL default of `relax_tau` (DDL does not relax unless `relax_time` is given).
 pub const RELAX_TAU: f64 = 1.0;
 
 /// Stage two scene.
@@ -141,8 +141,7 @@ pub struct MorphScene {
     /// [`VBS_RELAX`] for VBS, 0 for DDL ([`MorphScene::relaxation`]).
     #[serde(default)]
     pub relax_time: Option<f64>,
-    /// Its time step. Absent: [`VBS_RELAX`] where `relax_time` takes the VBS default, else
-    /// [`RELAX_TAU`].
+    /// Its time step. Absent: [`VBS_RELAX`] for VBS, [`RELAX_TAU`] for DDL.
     #[serde(default)]
     pub relax_tau: Option<f64>,
     /// Particle count the scene is meant for (checked against the artifact when given).
@@ -157,11 +156,11 @@ impl MorphScene {
     /// The density relaxation before the coupled run, as (τ, steps); `None` for none. The
     /// defaults of `relax_time` and `relax_tau` depend on the stiffness model (see the fields).
     pub fn relaxation(&self) -> Option<(f64, usize)> {
-        let (time, tau) = match (self.relax_time, &self.stiffness) {
-            (Some(t), _) => (t, self.relax_tau.unwrap_or(RELAX_TAU)),
-            (None, StiffnessModel::Vbs { .. }) => (VBS_RELAX, self.relax_tau.unwrap_or(VBS_RELAX)),
-            (None, StiffnessModel::Ddl { .. }) => (0.0, self.relax_tau.unwrap_or(RELAX_TAU)),
-        };
+        let d = self.with_defaults();
+        let (time, tau) = (
+            d.relax_time.unwrap_or(0.0),
+            d.relax_tau.unwrap_or(RELAX_TAU),
+        );
         (time > 0.0).then(|| (tau, (time / tau).ceil() as usize))
     }
 
@@ -169,10 +168,13 @@ impl MorphScene {
     /// summary and the checkpoint (a VBS scene written before the default changed does not
     /// resume from a checkpoint made without it).
     pub fn with_defaults(&self) -> MorphScene {
+        let (time, tau) = match self.stiffness {
+            StiffnessModel::Vbs { .. } => (VBS_RELAX, VBS_RELAX),
+            StiffnessModel::Ddl { .. } => (0.0, RELAX_TAU),
+        };
         let mut s = self.clone();
-        let (tau, steps) = self.relaxation().unwrap_or((RELAX_TAU, 0));
-        s.relax_time = Some(self.relax_time.unwrap_or(tau * steps as f64));
-        s.relax_tau = Some(tau);
+        s.relax_time = Some(self.relax_time.unwrap_or(time));
+        s.relax_tau = Some(self.relax_tau.unwrap_or(tau));
         s
     }
 }
@@ -273,7 +275,11 @@ impl Validate for MorphScene {
         }
         if let Some(t) = self.relax_time {
             if !(t >= 0.0 && t.is_finite()) {
-                return Err(SceneError::field(file, "relax_time", "must be ≥ 0"));
+                return Err(SceneError::field(
+                    file,
+                    "relax_time",
+                    format!("must be finite and ≥ 0 (got {t})"),
+                ));
             }
         }
         if let Some(t) = self.relax_tau {
@@ -338,7 +344,10 @@ mod tests {
             scene(ddl.clone(), long.clone()).relaxation(),
             Some((1.0, 3))
         );
-        assert_eq!(scene(vbs.clone(), long).relaxation(), Some((1.0, 3)));
+        assert_eq!(
+            scene(vbs.clone(), long).relaxation(),
+            Some((VBS_RELAX, 250))
+        );
         let tau = serde_json::json!({"relax_tau": 0.005});
         assert_eq!(
             scene(vbs.clone(), tau.clone()).relaxation(),
@@ -350,8 +359,11 @@ mod tests {
             (d.relax_time, d.relax_tau),
             (Some(VBS_RELAX), Some(VBS_RELAX))
         );
-        let d = scene(ddl, none).with_defaults();
+        let d = scene(ddl.clone(), none).with_defaults();
         assert_eq!((d.relax_time, d.relax_tau), (Some(0.0), Some(RELAX_TAU)));
+        // A given relax_tau is kept where there is no relaxation.
+        let d = scene(ddl, serde_json::json!({"relax_tau": 0.5})).with_defaults();
+        assert_eq!((d.relax_time, d.relax_tau), (Some(0.0), Some(0.5)));
     }
 
     #[test]

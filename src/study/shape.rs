@@ -6,8 +6,9 @@
 //! asphericity ⟨ΔR²⟩/R̄², how it stopped (a steady state, or `t_end` without one), and its last
 //! surface. Runs are grouped into series by (model, δκ_N, τ); τ is named in the label only where
 //! a model has runs at more than one τ. A directory without `summary.json`, or whose summary has
-//! no stop record, is skipped and listed with the reason; a run that lost particles
-//! (particles_final ≠ particles_initial) is listed and left out of the curves. A summary that does
+//! no stop record or no final surface, is skipped and listed with the reason; a run that lost or
+//! gained particles (stage one, the start of stage two and its end do not agree) is listed and
+//! left out of the curves. A summary that does
 //! not parse, or two runs of one (model, δκ_N, τ, N), is an error naming the files.
 //!
 //! The reference is the flat regular icosahedron, its faces subdivided flat (not projected), under
@@ -91,9 +92,11 @@ pub struct ShapeRun {
     pub series: String,
     /// particles_final (the N of the curves).
     pub n: usize,
+    /// Particles of the stage-one artifact.
+    pub particles_stage1: usize,
     pub particles_initial: usize,
     pub particles_final: usize,
-    /// particles_final ≠ particles_initial: left out of the curves.
+    /// particles_stage1, particles_initial and particles_final differ: left out of the curves.
     pub lost_particles: bool,
     pub defects_final: usize,
     pub asphericity: f64,
@@ -178,7 +181,16 @@ fn read_err(path: &Path, err: std::io::Error) -> StudyError {
 
 /// Why `dir` (with no summary.json) is not a finished run.
 fn unfinished_reason(dir: &Path) -> String {
-    if dir.join(CHECKPOINT_FILE).exists() {
+    // `make study-shape` logs a run to <dir>.log: a failed run's error line says why.
+    let log = PathBuf::from(format!("{}.log", dir.display()));
+    let failed = std::fs::read_to_string(&log).ok().and_then(|t| {
+        t.lines()
+            .find(|l| l.starts_with("Error:"))
+            .map(|l| l.trim_start_matches("Error:").trim().to_string())
+    });
+    if let Some(why) = failed {
+        format!("no summary.json; failed ({}): {why}", log.display())
+    } else if dir.join(CHECKPOINT_FILE).exists() {
         format!("no summary.json, a {CHECKPOINT_FILE}: unfinished (resume it)")
     } else if dir.join(LOCK_FILE).exists() {
         format!("no summary.json, a lock file {LOCK_FILE}: running, or stopped before its first checkpoint")
@@ -252,13 +264,16 @@ pub fn load_run(dir: &Path) -> Result<std::result::Result<ShapeRun, String>> {
     let tau = num(&s.scene["tau"], "scene.tau", |x| x > 0.0)?;
     num(&json!(s.asphericity), "asphericity", |x| x >= 0.0)?;
     num(&json!(s.radius), "radius", |x| x > 0.0)?;
-    let last = s
-        .surfaces
-        .last()
-        .ok_or_else(|| invalid("field `surfaces` is empty: no final shape".into()))?;
+    // Runs from a build that wrote no surface at t_end (unless it was an output time) have no
+    // final shape: skipped, not refused, so that one such run does not stop the study.
+    let Some(last) = s.surfaces.last() else {
+        return Ok(Err(
+            "field `surfaces` is empty: no final shape (rerun it)".into()
+        ));
+    };
     if (last.time - s.simulated_time).abs() > 1e-9 * s.simulated_time.abs().max(1.0) {
-        return Err(invalid(format!(
-            "the last surface ({}) is at t = {}, the run ended at t = {}: no final shape",
+        return Ok(Err(format!(
+            "the last surface ({}) is at t = {}, the run ended at t = {}: no final shape (rerun it)",
             last.file, last.time, s.simulated_time
         )));
     }
@@ -277,7 +292,9 @@ pub fn load_run(dir: &Path) -> Result<std::result::Result<ShapeRun, String>> {
         n: s.particles_final,
         particles_initial: s.particles_initial,
         particles_final: s.particles_final,
-        lost_particles: s.particles_final != s.particles_initial,
+        lost_particles: s.particles_final != s.particles_initial
+            || s.particles_initial != s.particles_stage1,
+        particles_stage1: s.particles_stage1,
         defects_final: s.defects_final,
         asphericity: s.asphericity,
         steady,
@@ -732,9 +749,10 @@ pub fn shape_study(shape_dir: &Path, out: &Path, command: &str) -> Result<ShapeR
             "lost_particles": lost.iter().map(|r| json!({
                 "run": r.name,
                 "summary": r.summary,
+                "particles_stage1": r.particles_stage1,
                 "particles_initial": r.particles_initial,
                 "particles_final": r.particles_final,
-                "reason": format!("lost particles ({} -> {}): left out of the curves", r.particles_initial, r.particles_final),
+                "reason": format!("particles not kept (stage one {}, start {}, end {}): left out of the curves", r.particles_stage1, r.particles_initial, r.particles_final),
             })).collect::<Vec<_>>(),
             "skipped": skipped,
             "figures": figures,
