@@ -35,7 +35,8 @@ fig5: build
 	cp $(addprefix data/fig5/,$(DOCS_FIG5)) docs/
 
 # Stage one then stage two for the Fig 7 scenes; a run whose output is newer than its scene (and
-# artifact) is kept, so an interrupted `make fig7` continues where it stopped.
+# artifact) and was made by this build's numerics (`capsid check-run`) is kept, so an interrupted
+# `make fig7` continues where it stopped.
 fig7: build
 	@mkdir -p data/fig7
 	@for pair in $(FIG7_RUNS); do \
@@ -45,7 +46,7 @@ fig7: build
 	    $(BIN) pfc --scene stages/fig7_s1_$$s1.json --out data/fig7/s1_$$s1 > data/fig7/s1_$$s1.log 2>&1 || { cat data/fig7/s1_$$s1.log; exit 1; }; \
 	  fi; \
 	  o=data/fig7/$$run/summary.json; \
-	  if [ ! -f $$o ] || [ stages/$$run.json -nt $$o ] || [ $$a -nt $$o ]; then \
+	  if [ ! -f $$o ] || [ stages/$$run.json -nt $$o ] || [ $$a -nt $$o ] || ! $(BIN) check-run $$o > /dev/null 2>&1; then \
 	    echo "stage two: $$run (from $$a)"; \
 	    c=data/fig7/$$run/checkpoint.bin; r=""; \
 	    if [ -f $$c ] && [ stages/$$run.json -nt $$c ]; then rm $$c; fi; \
@@ -111,7 +112,7 @@ study-kappa: build $(KAPPA_S1)
 	  run=$${pair%%:*}; s1=$${pair##*:}; \
 	  a=data/fig7/s1_$$s1/defects.json; sc=stages/study/kappa/$$run.json; d=data/study/kappa/$$run; \
 	  o=$$d/summary.json; \
-	  if [ ! -f $$o ] || [ $$sc -nt $$o ] || [ $$a -nt $$o ]; then \
+	  if [ ! -f $$o ] || [ $$sc -nt $$o ] || [ $$a -nt $$o ] || ! $(BIN) check-run $$o > /dev/null 2>&1; then \
 	    echo "stage two: $$run (from $$a)"; \
 	    c=$$d/checkpoint.bin; r=""; \
 	    if [ -f $$c ] && { [ $$sc -nt $$c ] || [ $$a -nt $$c ]; }; then rm $$c; fi; \
@@ -158,7 +159,7 @@ study-shape: build
 	  fi; \
 	  a=$$($(BIN) study --artifact-of $$rs) || { failed="$$failed $$run"; continue; }; \
 	  d=data/study/shape/$$run; o=$$d/summary.json; \
-	  if [ ! -f $$o ] || [ $$sc -nt $$o ] || [ $$a -nt $$o ]; then \
+	  if [ ! -f $$o ] || [ $$sc -nt $$o ] || [ $$a -nt $$o ] || ! $(BIN) check-run $$o > /dev/null 2>&1; then \
 	    echo "stage two: $$run (from $$a)"; \
 	    c=$$d/checkpoint.bin; r=""; \
 	    if [ -f $$c ] && { [ $$sc -nt $$c ] || [ $$a -nt $$c ]; }; then rm $$c; fi; \

@@ -80,6 +80,12 @@ enum Command {
         /// defects.json of a stage-one run.
         defects: PathBuf,
     },
+    /// Whether a finished stage-two run was made by this build's numerics (exit 0) or by an
+    /// older one whose results differ, so that it must be rerun (exit 1); `make` uses it.
+    CheckRun {
+        /// summary.json of a stage-two run.
+        summary: PathBuf,
+    },
     /// Grain-boundary scars of a stage-two run: its final defects grouped into chains along the
     /// Delaunay neighbours, as JSON on stdout.
     Scars {
@@ -270,6 +276,21 @@ fn run() -> Result<()> {
         Command::Inspect { defects } => {
             let (art, _) = DefectsArtifact::load_checked(&defects)?;
             println!("{}", stage1::describe(&art));
+        }
+        Command::CheckRun { summary } => {
+            let text = std::fs::read_to_string(&summary)
+                .with_context(|| format!("reading {}", summary.display()))?;
+            let s: capsid::stage2::MorphSummary = serde_json::from_str(&text)
+                .with_context(|| format!("{}: not a stage-two summary", summary.display()))?;
+            let current = capsid::stage2::NUMERICS_VERSION;
+            if s.numerics_version != current {
+                anyhow::bail!(
+                    "{}: made by numerics version {} (field `numerics_version`), this build is {current}: rerun it",
+                    summary.display(),
+                    s.numerics_version
+                );
+            }
+            println!("{}: numerics version {current}, current", summary.display());
         }
         Command::Scars { summary } => {
             let r = capsid::figures::run_scars(&summary)?;

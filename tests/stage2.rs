@@ -1721,3 +1721,42 @@ fn scratch_pool_does_not_grow_from_step_to_step() {
         );
     }
 }
+
+/// A run's summary carries this build's numerics version, and `capsid check-run` accepts it; a
+/// summary of an older build (the field lower, or absent: version 1) is refused, naming the field,
+/// so that `make` reruns it.
+#[test]
+fn check_run_refuses_results_of_older_numerics() {
+    use capsid::stage2::NUMERICS_VERSION;
+    let sc = morph_scene(serde_json::json!({}));
+    let d = tmpdir("numerics");
+    let s = finished(stage2::run(&sc, stage_one(), &d, &quiet()).unwrap());
+    assert_eq!(s.numerics_version, NUMERICS_VERSION);
+    let check = |p: &Path| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_capsid"))
+            .args(["check-run", p.to_str().unwrap()])
+            .output()
+            .unwrap();
+        (
+            o.status.success(),
+            String::from_utf8_lossy(&o.stderr).to_string(),
+        )
+    };
+    let f = d.join("summary.json");
+    assert!(check(&f).0);
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&f).unwrap()).unwrap();
+    v["numerics_version"] = serde_json::json!(NUMERICS_VERSION - 1);
+    let old = d.join("older.json");
+    std::fs::write(&old, serde_json::to_string(&v).unwrap()).unwrap();
+    let (ok, err) = check(&old);
+    assert!(
+        !ok && err.contains("numerics_version") && err.contains("older.json"),
+        "{err}"
+    );
+    v.as_object_mut().unwrap().remove("numerics_version");
+    std::fs::write(&old, serde_json::to_string(&v).unwrap()).unwrap();
+    let (ok, err) = check(&old);
+    assert!(!ok && err.contains("version 1"), "{err}");
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -266,6 +266,7 @@ fn summary(name: &str, k: f64, asph: f64, sha: &str) -> MorphSummary {
     MorphSummary {
         schema: "capsid-morph".into(),
         schema_version: 1,
+        numerics_version: capsid::stage2::NUMERICS_VERSION,
         scene_name: name.into(),
         scene: serde_json::json!({"name": name, "kappa": k, "h": k, "stiffness": {"kind": "vbs"}}),
         from: "data/fig7/s1_n9/defects.json".into(),
@@ -683,7 +684,7 @@ fn shape_study_recovers_each_series_and_the_power_law() {
     std::fs::write(data.join("shape/vbs_n80_d0.1/checkpoint.bin"), b"x").unwrap();
     std::fs::write(
         data.join("shape/vbs_n80_d0.1.log"),
-        "Error: running scene s.json: blow-up at step 37 (t = 3.7)\n\tExit status: 1\n",
+        "error: running scene s.json: blow-up at step 37 (t = 3.7)\n\tExit status: 1\n",
     )
     .unwrap();
 

@@ -40,7 +40,9 @@ pub mod steady;
 
 pub use checkpoint::{read_checkpoint, CHECKPOINT_FILE, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION};
 pub use kappa::vbs_kappa;
-pub use outputs::{asphericity, peak_memory_mb, MorphSummary, SurfaceRef, TimeSeries};
+pub use outputs::{
+    asphericity, peak_memory_mb, MorphSummary, SurfaceRef, TimeSeries, NUMERICS_VERSION,
+};
 pub use particles::{centroid, particles_3d, Particle3};
 pub use scene::{MorphScene, StiffnessModel};
 pub use steady::{steady_rates, Steady, StopInfo};
@@ -662,6 +664,7 @@ fn summarise(
     Ok(MorphSummary {
         schema: "capsid-morph".into(),
         schema_version: 1,
+        numerics_version: outputs::NUMERICS_VERSION,
         scene_name: scene.name.clone(),
         scene: setup.scene_json.clone(),
         from: from.display().to_string(),

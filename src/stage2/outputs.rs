@@ -114,10 +114,23 @@ pub struct SurfaceRef {
     pub time: f64,
 }
 
+/// Version of what a stage-two run computes from an unchanged scene and artifact, bumped when a
+/// change of the code changes its results beyond the solver tolerance, so that `make` reruns
+/// results an older build made (`capsid check-run`). 1: summaries without the field; 2: the VBS
+/// density relaxation by default and `auto`'s factored density CG (18 Dec 2026).
+pub const NUMERICS_VERSION: u32 = 2;
+
+fn numerics_v1() -> u32 {
+    1
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct MorphSummary {
     pub schema: String,
     pub schema_version: u32,
+    /// [`NUMERICS_VERSION`] of the build that made the run.
+    #[serde(default = "numerics_v1")]
+    pub numerics_version: u32,
     pub scene_name: String,
     pub scene: serde_json::Value,
     pub from: String,

@@ -185,8 +185,11 @@ fn unfinished_reason(dir: &Path) -> String {
     let log = PathBuf::from(format!("{}.log", dir.display()));
     let failed = std::fs::read_to_string(&log).ok().and_then(|t| {
         t.lines()
-            .find(|l| l.starts_with("Error:"))
-            .map(|l| l.trim_start_matches("Error:").trim().to_string())
+            .find_map(|l| {
+                l.strip_prefix("error:")
+                    .or_else(|| l.strip_prefix("Error:"))
+            })
+            .map(|l| l.trim().to_string())
     });
     if let Some(why) = failed {
         format!("no summary.json; failed ({}): {why}", log.display())
