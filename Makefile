@@ -46,10 +46,10 @@ fig7: build
 	    $(BIN) pfc --scene stages/fig7_s1_$$s1.json --out data/fig7/s1_$$s1 > data/fig7/s1_$$s1.log 2>&1 || { cat data/fig7/s1_$$s1.log; exit 1; }; \
 	  fi; \
 	  o=data/fig7/$$run/summary.json; \
-	  if [ ! -f $$o ] || [ stages/$$run.json -nt $$o ] || [ $$a -nt $$o ] || ! $(BIN) check-run $$o > /dev/null 2>&1; then \
+	  if [ ! -f $$o ] || [ stages/$$run.json -nt $$o ] || [ $$a -nt $$o ] || ! $(BIN) check-run $$o > /dev/null; then \
 	    echo "stage two: $$run (from $$a)"; \
 	    c=data/fig7/$$run/checkpoint.bin; r=""; \
-	    if [ -f $$c ] && [ stages/$$run.json -nt $$c ]; then rm $$c; fi; \
+	    if [ -f $$c ] && { [ stages/$$run.json -nt $$c ] || ! $(BIN) check-run $$c > /dev/null; }; then rm $$c; fi; \
 	    [ -f $$c ] && r=--resume; \
 	    $(BIN) morph --scene stages/$$run.json --from $$a --out data/fig7/$$run $$r > data/fig7/$$run.log 2>&1 || { cat data/fig7/$$run.log; exit 1; }; \
 	    tail -n 2 data/fig7/$$run.log | head -n 1; \
@@ -94,8 +94,8 @@ study: build
 # The interface-width limit (opt-in, not part of `make study`: 62 min of CPU, 1 h 35 min wall on
 # the shared 2-core machine, the κ = 0.3 DDL run 37 min of CPU of it; docs/study.md): the Fig 7.1 (DDL, N = 32) and Fig 7.6 N = 9 (VBS) scenes at κ = h = 0.6,
 # 0.42, 0.3 into data/study/kappa/<scene>, then study_kappa.{svg,png,json}. Keep/resume as in
-# `make fig7`: a run whose summary.json is newer than its scene and artifact is kept, a checkpoint
-# newer than its scene and artifact resumes. A failed run does not stop the others (an empty run
+# `make fig7`: a run whose summary.json is newer than its scene and artifact and made by this
+# build's numerics (`capsid check-run`) is kept, such a checkpoint resumes. A failed run does not stop the others (an empty run
 # directory it leaves is removed); the figure is drawn from the finished ones (the failed are
 # listed as unfinished) and the target then fails.
 KAPPA_RUNS := $(foreach s,fig7_6_n9:n9 fig7_1:n32,$(foreach k,0.6 0.42 0.3,$(word 1,$(subst :, ,$(s)))_k$(k):$(word 2,$(subst :, ,$(s)))))
@@ -112,10 +112,10 @@ study-kappa: build $(KAPPA_S1)
 	  run=$${pair%%:*}; s1=$${pair##*:}; \
 	  a=data/fig7/s1_$$s1/defects.json; sc=stages/study/kappa/$$run.json; d=data/study/kappa/$$run; \
 	  o=$$d/summary.json; \
-	  if [ ! -f $$o ] || [ $$sc -nt $$o ] || [ $$a -nt $$o ] || ! $(BIN) check-run $$o > /dev/null 2>&1; then \
+	  if [ ! -f $$o ] || [ $$sc -nt $$o ] || [ $$a -nt $$o ] || ! $(BIN) check-run $$o > /dev/null; then \
 	    echo "stage two: $$run (from $$a)"; \
 	    c=$$d/checkpoint.bin; r=""; \
-	    if [ -f $$c ] && { [ $$sc -nt $$c ] || [ $$a -nt $$c ]; }; then rm $$c; fi; \
+	    if [ -f $$c ] && { [ $$sc -nt $$c ] || [ $$a -nt $$c ] || ! $(BIN) check-run $$c > /dev/null; }; then rm $$c; fi; \
 	    [ -f $$c ] && r=--resume; \
 	    if $(BIN) morph --scene $$sc --from $$a --out $$d $$r > $$d.log 2>&1; then \
 	      tail -n 2 $$d.log | head -n 1; \
@@ -159,10 +159,10 @@ study-shape: build
 	  fi; \
 	  a=$$($(BIN) study --artifact-of $$rs) || { failed="$$failed $$run"; continue; }; \
 	  d=data/study/shape/$$run; o=$$d/summary.json; \
-	  if [ ! -f $$o ] || [ $$sc -nt $$o ] || [ $$a -nt $$o ] || ! $(BIN) check-run $$o > /dev/null 2>&1; then \
+	  if [ ! -f $$o ] || [ $$sc -nt $$o ] || [ $$a -nt $$o ] || ! $(BIN) check-run $$o > /dev/null; then \
 	    echo "stage two: $$run (from $$a)"; \
 	    c=$$d/checkpoint.bin; r=""; \
-	    if [ -f $$c ] && { [ $$sc -nt $$c ] || [ $$a -nt $$c ]; }; then rm $$c; fi; \
+	    if [ -f $$c ] && { [ $$sc -nt $$c ] || [ $$a -nt $$c ] || ! $(BIN) check-run $$c > /dev/null; }; then rm $$c; fi; \
 	    [ -f $$c ] && r=--resume; \
 	    if $(BIN) morph --scene $$sc --from $$a --out $$d $$r > $$d.log 2>&1; then \
 	      tail -n 2 $$d.log | head -n 1; \

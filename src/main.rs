@@ -80,10 +80,11 @@ enum Command {
         /// defects.json of a stage-one run.
         defects: PathBuf,
     },
-    /// Whether a finished stage-two run was made by this build's numerics (exit 0) or by an
-    /// older one whose results differ, so that it must be rerun (exit 1); `make` uses it.
+    /// Whether a finished stage-two run (its summary.json) or a checkpoint (checkpoint.bin) was
+    /// made by this build's numerics (exit 0) or by an older one whose results differ, or cannot
+    /// be read (exit 1, saying why); `make` reruns such runs.
     CheckRun {
-        /// summary.json of a stage-two run.
+        /// summary.json or checkpoint.bin of a stage-two run.
         summary: PathBuf,
     },
     /// Grain-boundary scars of a stage-two run: its final defects grouped into chains along the
@@ -278,16 +279,24 @@ fn run() -> Result<()> {
             println!("{}", stage1::describe(&art));
         }
         Command::CheckRun { summary } => {
-            let text = std::fs::read_to_string(&summary)
-                .with_context(|| format!("reading {}", summary.display()))?;
-            let s: capsid::stage2::MorphSummary = serde_json::from_str(&text)
-                .with_context(|| format!("{}: not a stage-two summary", summary.display()))?;
+            let version = if summary.extension().is_some_and(|e| e == "bin") {
+                let (meta, _) = capsid::stage2::checkpoint::read_checkpoint(&summary)
+                    .with_context(|| {
+                        format!("{}: not a stage-two checkpoint", summary.display())
+                    })?;
+                meta["numerics_version"].as_u64().unwrap_or(1) as u32
+            } else {
+                let text = std::fs::read_to_string(&summary)
+                    .with_context(|| format!("reading {}", summary.display()))?;
+                let s: capsid::stage2::MorphSummary = serde_json::from_str(&text)
+                    .with_context(|| format!("{}: not a stage-two summary", summary.display()))?;
+                s.numerics_version
+            };
             let current = capsid::stage2::NUMERICS_VERSION;
-            if s.numerics_version != current {
+            if version != current {
                 anyhow::bail!(
-                    "{}: made by numerics version {} (field `numerics_version`), this build is {current}: rerun it",
+                    "{}: made by numerics version {version} (field `numerics_version`), this build is {current}: rerun it",
                     summary.display(),
-                    s.numerics_version
                 );
             }
             println!("{}: numerics version {current}, current", summary.display());

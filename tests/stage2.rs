@@ -1758,5 +1758,19 @@ fn check_run_refuses_results_of_older_numerics() {
     std::fs::write(&old, serde_json::to_string(&v).unwrap()).unwrap();
     let (ok, err) = check(&old);
     assert!(!ok && err.contains("version 1"), "{err}");
+    // A checkpoint of this build is current too.
+    let c = tmpdir("numerics_ckpt");
+    let stop = Stage2Options {
+        stop_after: Some(2),
+        ..quiet()
+    };
+    assert!(matches!(
+        stage2::run(&sc, stage_one(), &c, &stop).unwrap(),
+        Outcome::Stopped { step: 2 }
+    ));
+    assert!(check(&c.join(stage2::CHECKPOINT_FILE)).0);
+    let (ok, err) = check(&c.join("no_such_checkpoint.bin"));
+    assert!(!ok && err.contains("no_such_checkpoint.bin"), "{err}");
     let _ = std::fs::remove_dir_all(&d);
+    let _ = std::fs::remove_dir_all(&c);
 }

@@ -674,6 +674,11 @@ fn shape_study_recovers_each_series_and_the_power_law() {
     let mut v = read_json(&p);
     v["surfaces"].as_array_mut().unwrap().truncate(1);
     capsid::io::write_json(&p, &v).unwrap();
+    // Made by an older build's numerics: skipped, to be rerun.
+    let p = shape_run(&data, "vbs_n52_d0.1", "vbs", 0.1, 0.1, 52, 0, 6e-3, true);
+    let mut v = read_json(&p);
+    v["numerics_version"] = serde_json::json!(1);
+    capsid::io::write_json(&p, &v).unwrap();
     // Unfinished (checkpoint only) and never run (empty): skipped with the reason.
     std::fs::create_dir_all(data.join("shape/vbs_n72_d0.1")).unwrap();
     std::fs::write(data.join("shape/vbs_n72_d0.1/checkpoint.bin"), b"x").unwrap();
@@ -726,13 +731,15 @@ fn shape_study_recovers_each_series_and_the_power_law() {
     assert!(rep.skipped[0].reason.contains("no summary.json"));
     assert!(rep.skipped[1].dir.ends_with("vbs_n42_d0.1"));
     assert!(rep.skipped[1].reason.contains("no final shape"));
-    assert!(rep.skipped[2].reason.contains("checkpoint.bin"));
-    assert_eq!(rep.skipped.len(), 4);
+    assert!(rep.skipped[2].dir.ends_with("vbs_n52_d0.1"));
+    assert!(rep.skipped[2].reason.contains("numerics version 1"));
+    assert!(rep.skipped[3].reason.contains("checkpoint.bin"));
+    assert_eq!(rep.skipped.len(), 5);
     assert!(
-        rep.skipped[3].reason.contains("failed")
-            && rep.skipped[3].reason.contains("blow-up at step 37"),
+        rep.skipped[4].reason.contains("failed")
+            && rep.skipped[4].reason.contains("blow-up at step 37"),
         "{:?}",
-        rep.skipped[3]
+        rep.skipped[4]
     );
 
     for f in [
@@ -784,7 +791,7 @@ fn shape_study_recovers_each_series_and_the_power_law() {
     assert_eq!(lost[0]["particles_stage1"], 151);
     assert_eq!(lost[1]["run"], "ddl_n200");
     assert_eq!(lost[1]["particles_final"], 197);
-    assert_eq!(js["skipped"].as_array().unwrap().len(), 4);
+    assert_eq!(js["skipped"].as_array().unwrap().len(), 5);
     // Every plotted point: the N figure has each series (line) then its hollow overlay.
     let fig = &js["figures"][0];
     assert_eq!(fig["image"], "study_shape.svg");

@@ -73,10 +73,17 @@ struct StateMeta {
     density_spectral_tau: Option<f64>,
 }
 
+fn numerics_v1() -> u32 {
+    1
+}
+
 /// The JSON header of a checkpoint; written with `R = &Record` (no copy of the record), read
 /// with `R = Record`.
 #[derive(Serialize, Deserialize)]
 struct Meta<R> {
+    /// [`super::outputs::NUMERICS_VERSION`] of the build that wrote it (absent: 1).
+    #[serde(default = "numerics_v1")]
+    numerics_version: u32,
     scene: serde_json::Value,
     from_sha256: String,
     state: StateMeta,
@@ -124,6 +131,7 @@ impl Checkpointer {
 
     pub fn save(&self, m: &Morph, record: &Record, wall_s: f64) -> Result<(), IoError> {
         let meta = Meta {
+            numerics_version: super::outputs::NUMERICS_VERSION,
             scene: self.scene.clone(),
             from_sha256: self.from_sha256.clone(),
             state: StateMeta {
@@ -173,6 +181,13 @@ impl Checkpointer {
         let (meta, arrays): (Meta<Record>, _) =
             read_checked_binary(&self.path, CHECKPOINT_SCHEMA, CHECKPOINT_VERSION)
                 .map_err(Stage2Error::CheckpointRead)?;
+        if meta.numerics_version != super::outputs::NUMERICS_VERSION {
+            return Err(refuse(format!(
+                "made by numerics version {} (field `numerics_version`), this build is {}: its run would not end where a straight run of this build does; remove it or run without --resume",
+                meta.numerics_version,
+                super::outputs::NUMERICS_VERSION
+            )));
+        }
         if meta.scene != self.scene || meta.from_sha256 != self.from_sha256 {
             return Err(refuse(
                 "belongs to another scene or artifact (field `scene`); remove it or run without --resume".into(),

@@ -224,6 +224,13 @@ pub fn load_run(dir: &Path) -> Result<std::result::Result<ShapeRun, String>> {
             s.schema
         )));
     }
+    if s.numerics_version != crate::stage2::NUMERICS_VERSION {
+        return Ok(Err(format!(
+            "made by numerics version {} (field `numerics_version`), this build is {}: rerun it",
+            s.numerics_version,
+            crate::stage2::NUMERICS_VERSION
+        )));
+    }
     let Some(stop) = &s.stop else {
         return Ok(Err(
             "summary.json has no `stop` record (an older build): steady or t_end is not known"
