@@ -168,8 +168,8 @@ pub struct StudyRow {
     pub at_rule_missing: Option<String>,
 }
 
-/// Reads and checks one rstar.json into a row.
-pub fn load_row(path: &Path) -> Result<StudyRow> {
+/// An rstar.json, read, parsed and its schema checked (errors name the file).
+pub(crate) fn read_rstar(path: &Path) -> Result<RstarResult> {
     let shown = path.display().to_string();
     let text = std::fs::read_to_string(path).map_err(|err| StudyError::Read {
         path: shown.clone(),
@@ -179,16 +179,47 @@ pub fn load_row(path: &Path) -> Result<StudyRow> {
         path: shown.clone(),
         err,
     })?;
+    if r.schema != RSTAR_SCHEMA || r.schema_version != RSTAR_SCHEMA_VERSION {
+        return Err(StudyError::Invalid {
+            path: shown,
+            msg: format!(
+                "schema {} version {} (expected {RSTAR_SCHEMA} version {RSTAR_SCHEMA_VERSION})",
+                r.schema, r.schema_version
+            ),
+        });
+    }
+    Ok(r)
+}
+
+/// A stage-two summary.json, read, parsed and its schema checked (errors name the file).
+pub(crate) fn read_morph_summary(path: &Path) -> Result<crate::stage2::MorphSummary> {
+    let shown = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|err| StudyError::Read {
+        path: shown.clone(),
+        err,
+    })?;
+    let s: crate::stage2::MorphSummary =
+        serde_json::from_str(&text).map_err(|err| StudyError::ParseSummary {
+            path: shown.clone(),
+            err,
+        })?;
+    if s.schema != "capsid-morph" {
+        return Err(StudyError::Invalid {
+            path: shown,
+            msg: format!("schema {} (expected capsid-morph)", s.schema),
+        });
+    }
+    Ok(s)
+}
+
+/// Reads and checks one rstar.json into a row.
+pub fn load_row(path: &Path) -> Result<StudyRow> {
+    let shown = path.display().to_string();
+    let r = read_rstar(path)?;
     let invalid = |msg: String| StudyError::Invalid {
         path: shown.clone(),
         msg,
     };
-    if r.schema != RSTAR_SCHEMA || r.schema_version != RSTAR_SCHEMA_VERSION {
-        return Err(invalid(format!(
-            "schema {} version {} (expected {RSTAR_SCHEMA} version {RSTAR_SCHEMA_VERSION})",
-            r.schema, r.schema_version
-        )));
-    }
     if r.particles < 12 || !(r.r_star.is_finite() && r.r_star > 0.0) {
         return Err(invalid(format!(
             "particles = {}, r_star = {}: not a search result",

@@ -142,21 +142,11 @@ fn read_err(path: &Path, err: std::io::Error) -> StudyError {
 pub fn load_run(dir: &Path) -> Result<KappaRun> {
     let path = dir.join("summary.json");
     let shown = path.display().to_string();
-    let text = std::fs::read_to_string(&path).map_err(|e| read_err(&path, e))?;
-    let s: MorphSummary = serde_json::from_str(&text).map_err(|err| StudyError::ParseSummary {
-        path: shown.clone(),
-        err,
-    })?;
+    let s: MorphSummary = super::read_morph_summary(&path)?;
     let invalid = |msg: String| StudyError::Invalid {
         path: shown.clone(),
         msg,
     };
-    if s.schema != "capsid-morph" {
-        return Err(invalid(format!(
-            "schema {} (expected capsid-morph)",
-            s.schema
-        )));
-    }
     let (family, name_kappa) = split_name(&s.scene_name).ok_or_else(|| {
         invalid(format!(
             "scene_name {:?} does not end in _k<κ> (a κ-sequence scene is named <family>_k<κ>)",

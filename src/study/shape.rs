@@ -23,7 +23,7 @@ use crate::diffuse::isosurface::SurfaceMesh;
 use crate::figures::{final_shape_panel, grid_png, SHAPE_PANEL};
 use crate::io::{read_vtu, write_atomic, write_json, TriMeshData, LOCK_FILE};
 use crate::plot::{grid_svg, line_plot_svg, palette, LegendPos, LinePlot, Series, Style};
-use crate::rstar::{RstarResult, RSTAR_SCHEMA, RSTAR_SCHEMA_VERSION};
+use crate::rstar::RstarResult;
 use crate::stage2::particles::Particle3;
 use crate::stage2::{MorphSummary, CHECKPOINT_FILE};
 use serde::Serialize;
@@ -209,21 +209,11 @@ pub fn load_run(dir: &Path) -> Result<std::result::Result<ShapeRun, String>> {
         return Ok(Err(unfinished_reason(dir)));
     }
     let shown = path.display().to_string();
-    let text = std::fs::read_to_string(&path).map_err(|e| read_err(&path, e))?;
-    let s: MorphSummary = serde_json::from_str(&text).map_err(|err| StudyError::ParseSummary {
-        path: shown.clone(),
-        err,
-    })?;
+    let s: MorphSummary = super::read_morph_summary(&path)?;
     let invalid = |msg: String| StudyError::Invalid {
         path: shown.clone(),
         msg,
     };
-    if s.schema != "capsid-morph" {
-        return Err(invalid(format!(
-            "schema {} (expected capsid-morph)",
-            s.schema
-        )));
-    }
     if s.numerics_version != crate::stage2::NUMERICS_VERSION {
         return Ok(Err(format!(
             "made by numerics version {} (field `numerics_version`), this build is {}: rerun it",
@@ -796,21 +786,11 @@ pub fn artifact_of(dir: &Path) -> Result<PathBuf> {
             msg: "no such file: the R* search has not run there, or found no R* that keeps the state (a search whose start loses it writes no rstar.json; see its log)".into(),
         });
     }
-    let text = std::fs::read_to_string(&file).map_err(|e| read_err(&file, e))?;
-    let r: RstarResult = serde_json::from_str(&text).map_err(|err| StudyError::Parse {
-        path: shown.clone(),
-        err,
-    })?;
+    let r: RstarResult = super::read_rstar(&file)?;
     let invalid = |msg: String| StudyError::Invalid {
         path: shown.clone(),
         msg,
     };
-    if r.schema != RSTAR_SCHEMA || r.schema_version != RSTAR_SCHEMA_VERSION {
-        return Err(invalid(format!(
-            "schema {} version {} (expected {RSTAR_SCHEMA} version {RSTAR_SCHEMA_VERSION})",
-            r.schema, r.schema_version
-        )));
-    }
     if !r.at_r_star.keeps_state {
         return Err(invalid(format!(
             "the search found no R* that keeps the {}-particle state (the point at R = {} has {} particles, coordination {:?}, converged {})",
