@@ -106,23 +106,29 @@ data/fig7/s1_%/defects.json: stages/fig7_s1_%.json | build
 	@mkdir -p data/fig7
 	$(BIN) pfc --scene $< --out data/fig7/s1_$* > data/fig7/s1_$*.log 2>&1 || { cat data/fig7/s1_$*.log; exit 1; }
 
+# One stage-two run of the study targets, in their shell loop: scene $$sc, artifact $$a, output
+# $$d (log $$d.log), name $$run. Kept when its summary.json is newer than scene and artifact and
+# made by this build's numerics (`capsid check-run`); such a checkpoint resumes, any other is
+# dropped. A failed run is added to $$failed (an empty run directory it leaves is removed).
+STAGE2_RUN = o=$$d/summary.json; \
+  if [ ! -f $$o ] || [ $$sc -nt $$o ] || [ $$a -nt $$o ] || ! $(BIN) check-run $$o > /dev/null; then \
+    echo "stage two: $$run (from $$a)"; \
+    c=$$d/checkpoint.bin; r=""; \
+    if [ -f $$c ] && { [ $$sc -nt $$c ] || [ $$a -nt $$c ] || ! $(BIN) check-run $$c > /dev/null; }; then rm $$c; fi; \
+    [ -f $$c ] && r=--resume; \
+    if $(BIN) morph --scene $$sc --from $$a --out $$d $$r > $$d.log 2>&1; then \
+      tail -n 2 $$d.log | head -n 1; \
+    else \
+      tail -n 1 $$d.log; failed="$$failed $$run"; rmdir $$d 2>/dev/null || true; \
+    fi; \
+  fi
+
 study-kappa: build $(KAPPA_S1)
 	@mkdir -p data/study/kappa
 	@failed=""; for pair in $(KAPPA_RUNS); do \
 	  run=$${pair%%:*}; s1=$${pair##*:}; \
 	  a=data/fig7/s1_$$s1/defects.json; sc=stages/study/kappa/$$run.json; d=data/study/kappa/$$run; \
-	  o=$$d/summary.json; \
-	  if [ ! -f $$o ] || [ $$sc -nt $$o ] || [ $$a -nt $$o ] || ! $(BIN) check-run $$o > /dev/null; then \
-	    echo "stage two: $$run (from $$a)"; \
-	    c=$$d/checkpoint.bin; r=""; \
-	    if [ -f $$c ] && { [ $$sc -nt $$c ] || [ $$a -nt $$c ] || ! $(BIN) check-run $$c > /dev/null; }; then rm $$c; fi; \
-	    [ -f $$c ] && r=--resume; \
-	    if $(BIN) morph --scene $$sc --from $$a --out $$d $$r > $$d.log 2>&1; then \
-	      tail -n 2 $$d.log | head -n 1; \
-	    else \
-	      tail -n 1 $$d.log; failed="$$failed $$run"; rmdir $$d 2>/dev/null || true; \
-	    fi; \
-	  fi; \
+	  $(STAGE2_RUN); \
 	done; \
 	$(BIN) study --data data/study --kappa && cp data/study/study_kappa.svg docs/ || exit 1; \
 	if [ -n "$$failed" ]; then echo "study-kappa: failed:$$failed (see data/study/kappa/<run>.log)"; exit 1; fi
@@ -158,18 +164,8 @@ study-shape: build
 	    head -n 1 $$rs.log; \
 	  fi; \
 	  a=$$($(BIN) study --artifact-of $$rs) || { failed="$$failed $$run"; continue; }; \
-	  d=data/study/shape/$$run; o=$$d/summary.json; \
-	  if [ ! -f $$o ] || [ $$sc -nt $$o ] || [ $$a -nt $$o ] || ! $(BIN) check-run $$o > /dev/null; then \
-	    echo "stage two: $$run (from $$a)"; \
-	    c=$$d/checkpoint.bin; r=""; \
-	    if [ -f $$c ] && { [ $$sc -nt $$c ] || [ $$a -nt $$c ] || ! $(BIN) check-run $$c > /dev/null; }; then rm $$c; fi; \
-	    [ -f $$c ] && r=--resume; \
-	    if $(BIN) morph --scene $$sc --from $$a --out $$d $$r > $$d.log 2>&1; then \
-	      tail -n 2 $$d.log | head -n 1; \
-	    else \
-	      tail -n 1 $$d.log; failed="$$failed $$run"; rmdir $$d 2>/dev/null || true; \
-	    fi; \
-	  fi; \
+	  d=data/study/shape/$$run; \
+	  $(STAGE2_RUN); \
 	done; \
 	if $(BIN) study --data data/study --shape; then \
 	  for f in $(DOCS_SHAPE); do [ ! -f data/study/$$f ] || cp data/study/$$f docs/; done; \

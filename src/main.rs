@@ -286,11 +286,7 @@ fn run() -> Result<()> {
                     })?;
                 meta["numerics_version"].as_u64().unwrap_or(1) as u32
             } else {
-                let text = std::fs::read_to_string(&summary)
-                    .with_context(|| format!("reading {}", summary.display()))?;
-                let s: capsid::stage2::MorphSummary = serde_json::from_str(&text)
-                    .with_context(|| format!("{}: not a stage-two summary", summary.display()))?;
-                s.numerics_version
+                capsid::study::read_morph_summary(&summary)?.numerics_version
             };
             let current = capsid::stage2::NUMERICS_VERSION;
             if version != current {

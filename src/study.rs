@@ -168,13 +168,33 @@ pub struct StudyRow {
     pub at_rule_missing: Option<String>,
 }
 
+pub(crate) fn read_err(path: &Path, err: std::io::Error) -> StudyError {
+    StudyError::Read {
+        path: path.display().to_string(),
+        err,
+    }
+}
+
+/// Whether `dir` holds any run directory (so that the κ or shape section is drawn).
+pub fn has_runs(dir: &Path) -> bool {
+    std::fs::read_dir(dir).is_ok_and(|rd| rd.flatten().any(|e| e.path().is_dir()))
+}
+
+/// The subdirectories of `dir` (the run directories of a κ or shape study), by name.
+pub(crate) fn run_dirs(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| read_err(dir, e))?
+        .map(|e| e.map(|e| e.path()).map_err(|e| read_err(dir, e)))
+        .collect::<Result<Vec<_>>>()?;
+    dirs.retain(|d| d.is_dir());
+    dirs.sort();
+    Ok(dirs)
+}
+
 /// An rstar.json, read, parsed and its schema checked (errors name the file).
 pub(crate) fn read_rstar(path: &Path) -> Result<RstarResult> {
     let shown = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|err| StudyError::Read {
-        path: shown.clone(),
-        err,
-    })?;
+    let text = std::fs::read_to_string(path).map_err(|e| read_err(path, e))?;
     let r: RstarResult = serde_json::from_str(&text).map_err(|err| StudyError::Parse {
         path: shown.clone(),
         err,
@@ -192,12 +212,9 @@ pub(crate) fn read_rstar(path: &Path) -> Result<RstarResult> {
 }
 
 /// A stage-two summary.json, read, parsed and its schema checked (errors name the file).
-pub(crate) fn read_morph_summary(path: &Path) -> Result<crate::stage2::MorphSummary> {
+pub fn read_morph_summary(path: &Path) -> Result<crate::stage2::MorphSummary> {
     let shown = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|err| StudyError::Read {
-        path: shown.clone(),
-        err,
-    })?;
+    let text = std::fs::read_to_string(path).map_err(|e| read_err(path, e))?;
     let s: crate::stage2::MorphSummary =
         serde_json::from_str(&text).map_err(|err| StudyError::ParseSummary {
             path: shown.clone(),
@@ -292,23 +309,13 @@ pub fn load_row(path: &Path) -> Result<StudyRow> {
 /// of N = 12 (all twelve particles pentamers, made for the shape study's stage-one state) has no
 /// hexamers, so no Δe or Δg: it is left out.
 pub fn load_rows(dir: &Path) -> Result<Vec<StudyRow>> {
-    let read_dir = |d: &Path| {
-        std::fs::read_dir(d).map_err(|err| StudyError::Read {
-            path: d.display().to_string(),
-            err,
-        })
-    };
     let mut files = Vec::new();
     if dir.join("rstar.json").is_file() {
         files.push(dir.join("rstar.json"));
     }
-    for entry in read_dir(dir)? {
-        let entry = entry.map_err(|err| StudyError::Read {
-            path: dir.display().to_string(),
-            err,
-        })?;
-        let f = entry.path().join("rstar.json");
-        if entry.path().is_dir() && f.is_file() {
+    for d in run_dirs(dir)? {
+        let f = d.join("rstar.json");
+        if f.is_file() {
             files.push(f);
         }
     }
@@ -731,7 +738,7 @@ pub fn study_only(data: &Path, only: Only) -> Result<StudyAll> {
         }
         Only::All => {}
     }
-    let (has_kappa, has_shape) = (kappa::has_runs(&kdir), kappa::has_runs(&sdir));
+    let (has_kappa, has_shape) = (has_runs(&kdir), has_runs(&sdir));
     all.size = match study(data) {
         Ok(r) => Some(r),
         Err(StudyError::NoRuns { .. }) if has_kappa || has_shape => None,

@@ -126,18 +126,6 @@ pub fn split_name(name: &str) -> Option<(&str, f64)> {
     (i > 0 && k.is_finite() && k > 0.0).then_some((&name[..i], k))
 }
 
-/// Whether `dir` holds any run directory (so that the κ section is drawn).
-pub fn has_runs(dir: &Path) -> bool {
-    std::fs::read_dir(dir).is_ok_and(|rd| rd.flatten().any(|e| e.path().is_dir()))
-}
-
-fn read_err(path: &Path, err: std::io::Error) -> StudyError {
-    StudyError::Read {
-        path: path.display().to_string(),
-        err,
-    }
-}
-
 /// Reads one run directory's summary.json and final surface.
 pub fn load_run(dir: &Path) -> Result<KappaRun> {
     let path = dir.join("summary.json");
@@ -222,12 +210,7 @@ pub fn load_run(dir: &Path) -> Result<KappaRun> {
 
 /// The finished runs under `dir` (its subdirectories) and the unfinished ones, by name.
 pub fn load_runs(dir: &Path) -> Result<(Vec<KappaRun>, Vec<String>)> {
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map_err(|e| read_err(dir, e))?
-        .map(|e| e.map(|e| e.path()).map_err(|e| read_err(dir, e)))
-        .collect::<Result<Vec<_>>>()?;
-    dirs.retain(|d| d.is_dir());
-    dirs.sort();
+    let dirs = super::run_dirs(dir)?;
     let (mut runs, mut unfinished) = (Vec::new(), Vec::new());
     for d in &dirs {
         let unfinished_run = !d.join("summary.json").exists()

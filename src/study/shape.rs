@@ -172,13 +172,6 @@ pub struct ShapeReport {
     pub files: Vec<PathBuf>,
 }
 
-fn read_err(path: &Path, err: std::io::Error) -> StudyError {
-    StudyError::Read {
-        path: path.display().to_string(),
-        err,
-    }
-}
-
 /// Why `dir` (with no summary.json) is not a finished run.
 fn unfinished_reason(dir: &Path) -> String {
     // `make study-shape` logs a run to <dir>.log: a failed run's error line says why.
@@ -314,12 +307,7 @@ pub fn load_run(dir: &Path) -> Result<std::result::Result<ShapeRun, String>> {
 
 /// The runs under `dir` (its subdirectories, by name) and the skipped directories.
 pub fn load_runs(dir: &Path) -> Result<(Vec<ShapeRun>, Vec<Skipped>)> {
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map_err(|e| read_err(dir, e))?
-        .map(|e| e.map(|e| e.path()).map_err(|e| read_err(dir, e)))
-        .collect::<Result<Vec<_>>>()?;
-    dirs.retain(|d| d.is_dir());
-    dirs.sort();
+    let dirs = super::run_dirs(dir)?;
     let (mut runs, mut skipped) = (Vec::new(), Vec::new());
     for d in &dirs {
         match load_run(d)? {
