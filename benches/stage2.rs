@@ -9,7 +9,9 @@
 //! should grow like R². Absolute times are noisy on shared machines; compare the rows of one run.
 //! `cargo bench --bench stage2 -- fig7_3 sphere` runs only the sections named (fig7_1, n93,
 //! fig7_4, fig7_3, sphere, margin); `margin` (Fig 7.1 and the 93-particle scene with the box
-//! margin doubled) runs only when named.
+//! margin doubled) runs only when named, and so does `adaptive` (the whole Fig 7.1 run, T = 1,
+//! with the fixed τ = 0.001 and with the adaptive step of `stages/fig7_1_adaptive.json` at two
+//! tolerances: time, steps and the final shape's distance to the fixed-step run).
 
 use capsid::diffuse::evolution::{
     profile, DensityPreconditioner, Morph, MorphParams, PhiPreconditioner, PhiSolver,
@@ -87,6 +89,9 @@ fn main() {
     }
     if named("margin") {
         margin(&tmp, &opts);
+    }
+    if named("adaptive") {
+        adaptive(&tmp, &opts);
     }
     let _ = std::fs::remove_dir_all(tmp);
 }
@@ -356,5 +361,63 @@ fn margin(tmp: &Path, opts: &Stage2Options) {
                 normal = Some((mesh, *s));
             }
         }
+    }
+}
+
+/// The whole Fig 7.1 run with the fixed step and with the adaptive step (tol 10⁻² as in
+/// `stages/fig7_1_adaptive.json`, and 10⁻³), one after the other.
+fn adaptive(tmp: &Path, opts: &Stage2Options) {
+    let s1: PfcScene = scene::load(Path::new("stages/fig7_s1_n32.json")).expect("stage-one scene");
+    let dir = tmp.join("s1a");
+    stage1::run(
+        &s1,
+        &dir,
+        &RunOptions {
+            progress: false,
+            ..Default::default()
+        },
+    )
+    .expect("stage one");
+    let fixed: MorphScene = scene::load(Path::new("stages/fig7_1.json")).expect("stage-two scene");
+    let ad: MorphScene =
+        scene::load(Path::new("stages/fig7_1_adaptive.json")).expect("stage-two scene");
+    let mut fine = ad.clone();
+    if let Some(a) = &mut fine.adaptive {
+        a.tol = 1e-3;
+    }
+    println!("| scene | step | wall [s] | cells | steps | s/step | GMRES it/step | CG it/step | rejected / retried | asphericity | Hausdorff to fixed [h] |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    let mut reference = None;
+    for (label, sc) in [
+        ("fixed τ = 0.001", &fixed),
+        ("adaptive, tol 1e-2", &ad),
+        ("adaptive, tol 1e-3", &fine),
+    ] {
+        let out = tmp.join("s2a");
+        let t0 = std::time::Instant::now();
+        let Outcome::Finished(s) =
+            stage2::run(sc, &dir.join("defects.json"), &out, opts).expect("stage two")
+        else {
+            continue;
+        };
+        let wall = t0.elapsed().as_secs_f64();
+        let surf = capsid::io::read_vtu(&out.join(&s.surfaces.last().expect("surface").file))
+            .expect("final surface");
+        let hd = reference.as_ref().map_or("–".to_string(), |r| {
+            let d = capsid::stage2::outputs::hausdorff(r, &surf).expect("hausdorff");
+            format!("{:.3}", d / sc.h)
+        });
+        let counts = s.step_control.as_ref().map_or("–".to_string(), |c| {
+            format!("{} / {}", c.rejected, c.retried)
+        });
+        println!(
+            "| fig7_1 (T = 1) | {label} | {wall:.1} | {} | {counts} | {:.4e} | {hd} |",
+            run_columns(&s),
+            s.asphericity
+        );
+        if reference.is_none() {
+            reference = Some(surf);
+        }
+        let _ = std::fs::remove_dir_all(&out);
     }
 }

@@ -1768,9 +1768,193 @@ fn check_run_refuses_results_of_older_numerics() {
         stage2::run(&sc, stage_one(), &c, &stop).unwrap(),
         Outcome::Stopped { step: 2 }
     ));
-    assert!(check(&c.join(stage2::CHECKPOINT_FILE)).0);
+    let ck = c.join(stage2::CHECKPOINT_FILE);
+    assert!(check(&ck).0);
     let (ok, err) = check(&c.join("no_such_checkpoint.bin"));
     assert!(!ok && err.contains("no_such_checkpoint.bin"), "{err}");
+    // The same checkpoint stamped with an older numerics version: check-run says so, and a
+    // resume is refused naming the field, with the checkpoint left as it was.
+    let (mut head, arrays) = read_ckpt(&c);
+    head["numerics_version"] = serde_json::json!(NUMERICS_VERSION - 1);
+    let named: Vec<(&str, &[f64])> = arrays
+        .iter()
+        .map(|(n, a)| (n.as_str(), a.as_slice()))
+        .collect();
+    capsid::io::write_checked_binary(
+        &ck,
+        stage2::CHECKPOINT_SCHEMA,
+        stage2::CHECKPOINT_VERSION,
+        &head,
+        &named,
+    )
+    .unwrap();
+    let before = std::fs::read(&ck).unwrap();
+    let (ok, err) = check(&ck);
+    assert!(!ok && err.contains("numerics_version"), "{err}");
+    let resume = Stage2Options {
+        resume: true,
+        ..quiet()
+    };
+    let e = stage2::run(&sc, stage_one(), &c, &resume)
+        .err()
+        .expect("an older checkpoint must be refused");
+    assert!(
+        matches!(e, Stage2Error::Checkpoint { .. }) && e.to_string().contains("numerics_version"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read(&ck).unwrap(), before);
     let _ = std::fs::remove_dir_all(&d);
     let _ = std::fs::remove_dir_all(&c);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Adaptive time step (scene field `adaptive`, src/stage2/adaptive.rs).
+// ---------------------------------------------------------------------------------------------
+
+/// The final surface of a finished run in `dir`.
+fn final_surface(dir: &Path, s: &MorphSummary) -> capsid::io::TriMeshData {
+    capsid::io::read_vtu(&dir.join(&s.surfaces.last().unwrap().file)).unwrap()
+}
+
+/// The faceting 12-defect shell (M_N = 120, ρ coupled, κ_N rebuilt every 0.01) to t = 0.05,
+/// against a fixed τ = 0.0005 (the reference): the adaptive step at tol = 10⁻³ is at least as
+/// close to it as the fixed τ = 0.001 it starts from (measured Hausdorff 1.75e-2 against
+/// 1.97e-2, with 70 steps against 50), ≤ 0.05 h, and its distance falls with tol (6.46e-2 at
+/// 10⁻², 27 steps). Early in the faceting the steps stay near the fixed one; the adaptive step
+/// pays where the shape slows down (Fig 7.1, docs/performance.md).
+#[test]
+fn adaptive_step_reproduces_the_fixed_step_shape() {
+    let base = serde_json::json!({
+        "t_end": 0.05, "output_times": [0.0, 0.05], "record_every": 5, "rebuild_every": 10
+    });
+    let run = |name: &str, extra: serde_json::Value| {
+        let mut v = base.clone();
+        for (k, x) in extra.as_object().unwrap() {
+            v[k] = x.clone();
+        }
+        let dir = tmpdir(name);
+        let s = finished(stage2::run(&morph_scene(v), stage_one(), &dir, &quiet()).unwrap());
+        let surf = final_surface(&dir, &s);
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(
+            (s.simulated_time - 0.05).abs() < 1e-12,
+            "{}",
+            s.simulated_time
+        );
+        (s, surf)
+    };
+    let hd = |a: &capsid::io::TriMeshData, b: &capsid::io::TriMeshData| {
+        capsid::chart::stage2::hausdorff(a, b).unwrap()
+    };
+    let (_, fine) = run(
+        "adapt-fine",
+        serde_json::json!({"tau": 0.0005, "rebuild_every": 20}),
+    );
+    let (fixed, fixed_s) = run("adapt-fixed", serde_json::json!({"tau": 0.001}));
+    assert!(fixed.step_control.is_none());
+    let d_fixed = hd(&fine, &fixed_s);
+    let mut d = Vec::new();
+    for tol in [1e-2, 1e-3] {
+        let (ad, ad_s) = run(
+            &format!("adapt-{tol}"),
+            serde_json::json!({"tau": 0.001, "adaptive": {"tol": tol, "tau_max": 0.01}}),
+        );
+        let c = ad.step_control.clone().unwrap();
+        d.push(hd(&fine, &ad_s));
+        println!(
+            "adaptive tol {tol}: {} steps ({c:?}), Hausdorff to τ = 0.0005 {:.3e} (fixed τ = 0.001, {} steps: {d_fixed:.3e})",
+            ad.steps,
+            d[d.len() - 1],
+            fixed.steps
+        );
+        assert!(c.max_error <= tol, "{c:?}");
+    }
+    assert!(d[1] <= d_fixed, "{d:?} against {d_fixed}");
+    assert!(d[1] <= 0.05 * 0.6, "{d:?}");
+    assert!(d[1] < 0.5 * d[0], "{d:?}");
+}
+
+/// With ρ frozen and a first step of τ = 1 (where the fixed step's energy rises and the run
+/// stops: `blow_up_is_a_documented_error_with_a_checkpoint`), the adaptive step takes such
+/// steps again shorter and runs to t_end with the shape energy falling at every row (measured:
+/// 48 steps, 17 taken again, τ from 5.9e-4 to 0.35; F 1893 → 1359).
+#[test]
+fn adaptive_step_keeps_the_energy_falling_where_the_fixed_step_fails() {
+    let sc = morph_scene(serde_json::json!({
+        "tau": 1.0, "t_end": 2.0, "couple_density": false, "output_times": [0.0, 2.0],
+        "record_every": 1, "rebuild_every": 0,
+        "adaptive": {"tol": 1e-2, "tau_max": 1.0, "tau_min": 1e-4}
+    }));
+    let dir = tmpdir("adapt-energy");
+    let s = finished(stage2::run(&sc, stage_one(), &dir, &quiet()).unwrap());
+    let ts = read_json(&dir.join("timeseries.json"));
+    let col = |k: &str| -> Vec<f64> {
+        ts[k]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect()
+    };
+    let (fh, pa, pv) = (
+        col("f_helfrich"),
+        col("penalty_area"),
+        col("penalty_volume"),
+    );
+    let e: Vec<f64> = (0..fh.len()).map(|i| fh[i] + pa[i] + pv[i]).collect();
+    let c = s.step_control.clone().unwrap();
+    println!(
+        "adaptive, rho frozen: {} steps, {c:?}; energy {:.6} -> {:.6}",
+        s.steps,
+        e[0],
+        e[e.len() - 1]
+    );
+    assert_eq!(col("tau").len(), e.len());
+    assert!(c.retried > 0 && c.tau_longest > 0.1, "{c:?}");
+    assert!(e.windows(2).all(|w| w[1] <= w[0] * (1.0 + 1e-9)), "{e:?}");
+    assert!(e[e.len() - 1] < 0.8 * e[0]);
+    assert_eq!(s.simulated_time, 2.0);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// An adaptive run stopped after 3 steps and resumed takes the same steps as a straight one,
+/// bitwise (the controller and its history are in the checkpoint).
+#[test]
+fn adaptive_resume_is_bitwise() {
+    let sc = morph_scene(serde_json::json!({
+        "t_end": 0.02, "output_times": [0.0, 0.01, 0.02], "rebuild_every": 4,
+        "adaptive": {"tol": 1e-3, "tau_max": 0.005}
+    }));
+    let (sa, sb, a, b) = straight_and_resumed(&sc, ("adapt-straight", "adapt-split"), |b| {
+        let (c, arrays) = read_ckpt(b);
+        assert!(
+            c["control"]["tau_last"].as_f64().unwrap() > 0.0,
+            "{}",
+            c["control"]
+        );
+        assert!(arrays.iter().any(|(n, _)| n == "adaptive.phi_prev"));
+    });
+    let series = |d: &Path| {
+        let mut v = read_json(&d.join("timeseries.json"));
+        v.as_object_mut().unwrap().remove("wall_s");
+        v
+    };
+    let (ta, tb) = (series(&a), series(&b));
+    assert_eq!(ta, tb);
+    assert!(!ta["tau"].as_array().unwrap().is_empty());
+    assert_eq!(sa.step_control, sb.step_control);
+    assert_eq!(sa.steps, sb.steps);
+    assert_eq!(
+        sa.final_energies.helfrich.to_bits(),
+        sb.final_energies.helfrich.to_bits()
+    );
+    assert_eq!(sa.surfaces, sb.surfaces);
+    let last = &sa.surfaces.last().unwrap().file;
+    assert_eq!(
+        std::fs::read(a.join(last)).unwrap(),
+        std::fs::read(b.join(last)).unwrap()
+    );
+    println!("adaptive resume: {} steps, {:?}", sa.steps, sa.step_control);
+    std::fs::remove_dir_all(a).unwrap();
+    std::fs::remove_dir_all(b).unwrap();
 }

@@ -309,6 +309,7 @@ fn summary(name: &str, k: f64, asph: f64, sha: &str) -> MorphSummary {
             asphericity_rate: None,
             energy_rate: None,
         }),
+        step_control: None,
     }
 }
 

@@ -3,6 +3,7 @@
 //! record so far) as JSON in its header. Schema version and SHA-256 are checked on reading, and
 //! the arrays against the grid.
 
+use super::adaptive::{History, StepControl};
 use super::outputs::{SurfaceRef, TimeSeries};
 use super::Stage2Error;
 use crate::diffuse::evolution::{Morph, MorphState, StepStats};
@@ -63,7 +64,16 @@ pub(super) struct Record {
     pub last_total: Option<f64>,
     pub particles_initial: usize,
     pub defects_initial: usize,
+    /// The adaptive step's controller (scenes with `adaptive`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub control: Option<StepControl>,
+    /// Its fields before the last accepted step: arrays of the checkpoint, not header JSON.
+    #[serde(skip)]
+    pub history: Option<History>,
 }
+
+/// The array of [`History`] (present where the adaptive step has a history).
+const HISTORY_ARRAY: &str = "adaptive.phi_prev";
 
 /// The scalar part of [`MorphState`]; its fields travel as arrays.
 #[derive(Serialize, Deserialize)]
@@ -144,17 +154,21 @@ impl Checkpointer {
             wall_s,
             record,
         };
+        let mut arrays: Vec<(&str, &[f64])> = vec![
+            ("state.phi", m.state.phi.as_slice()),
+            ("state.rho", &m.state.rho),
+            ("state.mu", &m.state.mu),
+            ("kappa_n", &m.kappa_n),
+        ];
+        if let Some(h) = &record.history {
+            arrays.push((HISTORY_ARRAY, &h.phi));
+        }
         write_checked_binary(
             &self.path,
             CHECKPOINT_SCHEMA,
             CHECKPOINT_VERSION,
             &meta,
-            &[
-                ("state.phi", &m.state.phi),
-                ("state.rho", &m.state.rho),
-                ("state.mu", &m.state.mu),
-                ("kappa_n", &m.kappa_n),
-            ],
+            &arrays,
         )?;
         if let Some(p) = &self.timeseries {
             let text = serde_json::to_string_pretty(&record.series).expect("serialises") + "\n";
@@ -211,7 +225,24 @@ impl Checkpointer {
             }
             fields.push(a);
         }
-        let rec = &meta.record;
+        let mut record = meta.record;
+        if record.control.as_ref().is_some_and(|c| c.tau_last > 0.0) {
+            let want = HISTORY_ARRAY;
+            let Some(i) = arrays.iter().position(|(n, _)| n == want) else {
+                return Err(refuse(format!(
+                    "array `{want}` is missing (field `control` says the adaptive step has a history); remove it or run without --resume"
+                )));
+            };
+            let (_, phi) = arrays.swap_remove(i);
+            if phi.len() != cells {
+                return Err(refuse(format!(
+                    "array `{want}` has {} entries, {cells} expected; remove it or run without --resume",
+                    phi.len()
+                )));
+            }
+            record.history = Some(History { phi });
+        }
+        let rec = &record;
         let rows = rec.series.time.len();
         if rec.surface_vtu.len() != rec.surfaces.len() {
             return Err(refuse(format!(
@@ -225,6 +256,7 @@ impl Checkpointer {
             || rec.series.wall_s.len() != rows
             || rec.series.phi_iterations.len() != rows
             || rec.series.profile_margin.len() != rows
+            || (rec.control.is_some() && rec.series.tau.len() != rows)
         {
             return Err(refuse(
                 "fields `next_output`, `surfaces` or `series` do not fit the scene's output times; remove it or run without --resume".into(),
@@ -247,7 +279,7 @@ impl Checkpointer {
             a0: meta.a0,
             v0: meta.v0,
             wall_s: meta.wall_s,
-            record: meta.record,
+            record,
         })
     }
 }

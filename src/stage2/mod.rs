@@ -31,6 +31,7 @@
 //! [`checkpoint`]; this file is the driver [`run`]: set-up, start or resume, the time loop (record,
 //! step, rebuild κ_N, checkpoint), and the final write. The numerics are in [`crate::diffuse`].
 
+pub mod adaptive;
 pub mod checkpoint;
 mod kappa;
 pub mod outputs;
@@ -53,6 +54,7 @@ use crate::diffuse::grid::Grid;
 use crate::diffuse::init::DensityExtension;
 use crate::io::{sha256_file, vtu_string, DirLock, IoError, Staging, TriMeshData};
 use crate::mesh::{norm, normalize, sub};
+use adaptive::{Adaptive, History, StepControl};
 use checkpoint::{Checkpointer, Record, OLD_CHECKPOINT_FILE};
 use outputs::{is_result_file, pvd_string, surface_of};
 use std::io::IsTerminal;
@@ -284,6 +286,7 @@ fn fresh_start(
     let record = Record {
         particles_initial: parts.len(),
         defects_initial: parts.iter().filter(|p| p.coordination != 6).count(),
+        control: scene.adaptive.as_ref().map(|_| StepControl::new(scene.tau)),
         ..Record::default()
     };
     let (kn, floored) = kappa::build_kappa(scene, m, &parts, s.art.resolved.lattice_spacing)?;
@@ -389,6 +392,7 @@ fn record_row(
     is_output: bool,
     is_last: bool,
     wall_s: f64,
+    t_eps: f64,
     evo: impl Fn(MorphError) -> Stage2Error,
 ) -> Result<Option<RowFailure>, Stage2Error> {
     let t = m.state.time;
@@ -417,6 +421,9 @@ fn record_row(
     s.profile_margin
         .push(rec.last_stats.profile_margin.filter(|v| *v > 0.0));
     s.wall_s.push(wall_s);
+    if let Some(c) = &rec.control {
+        s.tau.push(c.tau_taken);
+    }
     let total = en.helfrich + en.penalty_area + en.penalty_volume;
     if !total.is_finite() {
         return Ok(Some(RowFailure::NonFiniteEnergy {
@@ -446,11 +453,87 @@ fn record_row(
     }
     if is_output {
         rec.next_output += 1;
-        while rec.next_output < outputs.len() && outputs[rec.next_output] <= t + 0.5 * scene.tau {
+        while rec.next_output < outputs.len() && outputs[rec.next_output] <= t + t_eps {
             rec.next_output += 1;
         }
     }
     Ok(None)
+}
+
+/// One accepted step of the adaptive scheme ([`adaptive`]) from the state `good`, toward
+/// `target` (the next output time or t_end): attempts are taken again from `good` with a shorter
+/// τ while the estimate exceeds the tolerance or the step fails.
+fn adaptive_step(
+    m: &mut Morph,
+    rec: &mut Record,
+    good: &Good,
+    a: &Adaptive,
+    tau0: f64,
+    target: f64,
+) -> Result<crate::diffuse::evolution::StepStats, MorphError> {
+    let tau_min = a.tau_min(tau0);
+    let ctl = rec
+        .control
+        .as_mut()
+        .expect("adaptive runs have a controller");
+    // With ρ frozen the step is a gradient step of F_H + P_A + P_V: one that raises it was too
+    // long for the linearised double well, and is taken again like a failed one.
+    let shape =
+        |e: crate::diffuse::evolution::Energies| e.helfrich + e.penalty_area + e.penalty_volume;
+    let before = match m.p.couple_density {
+        true => None,
+        false => Some(shape(m.energies()?)),
+    };
+    loop {
+        let t = m.state.time;
+        let (tau, landed) = adaptive::clip(ctl.tau_next, t, target);
+        m.p.tau = tau;
+        let rose = |m: &Morph| -> Result<bool, MorphError> {
+            Ok(match before {
+                Some(e0) => (shape(m.energies()?) - e0) / e0.abs().max(1e-300) > 1e-9,
+                None => false,
+            })
+        };
+        let st = match m.step() {
+            Ok(_) if rose(m)? && ctl.retry(tau, tau_min).is_some() => {
+                m.state = good.state.clone();
+                continue;
+            }
+            Ok(st) => st,
+            Err(err) => {
+                let retryable = matches!(
+                    err,
+                    MorphError::PhiBounds { .. }
+                        | MorphError::BlowUp { .. }
+                        | MorphError::Solver { .. }
+                );
+                if retryable && ctl.retry(tau, tau_min).is_some() {
+                    m.state = good.state.clone();
+                    continue;
+                }
+                return Err(err);
+            }
+        };
+        if landed {
+            m.state.time = target;
+        }
+        // The estimate is of φ alone: ρ's does not shrink like τ² (cells entering the density
+        // band start to move at once), and would hold the step near the fixed one.
+        let err = rec
+            .history
+            .as_ref()
+            .filter(|_| ctl.tau_last > 0.0)
+            .map(|h| {
+                adaptive::local_error(&h.phi, &good.state.phi, &m.state.phi, ctl.tau_last, tau)
+            });
+        if ctl.judge(a, tau_min, tau, landed, err).accept {
+            rec.history = Some(History {
+                phi: good.state.phi.clone(),
+            });
+            return Ok(st);
+        }
+        m.state = good.state.clone();
+    }
 }
 
 /// Run a stage-two scene from a defects artifact.
@@ -517,17 +600,33 @@ pub fn run(
         (rec, 0.0)
     };
     let wall = |start: &Instant| wall_before + start.elapsed().as_secs_f64();
+    // Fixed τ: the run is `steps_total` steps and times within τ/2 count as equal. Adaptive: the
+    // steps land on the output times and t_end, equal to round-off.
     let steps_total = (scene.t_end / scene.tau).round() as usize;
+    let t_eps = if scene.adaptive.is_some() {
+        1e-9 * scene.t_end
+    } else {
+        0.5 * scene.tau
+    };
+    let at_end = |m: &Morph| match scene.adaptive {
+        Some(_) => m.state.time >= scene.t_end - t_eps,
+        None => m.state.step >= steps_total,
+    };
+    // With an adaptive step κ_N is rebuilt in time, every `rebuild_every` · `tau`, as the fixed
+    // step does.
+    let rebuild_period = scene
+        .adaptive
+        .as_ref()
+        .filter(|_| setup.rebuild_every > 0)
+        .map(|_| setup.rebuild_every as f64 * scene.tau);
     let mut last_ckpt = Instant::now();
     let mut steps_here = 0usize;
     let mut steady_stop = false;
     let mut good = Good::of(&m, &rec);
     loop {
         let t = m.state.time;
-        let is_output =
-            rec.next_output < outputs.len() && t >= outputs[rec.next_output] - 0.5 * scene.tau;
-        let due =
-            m.state.step % scene.record_every == 0 || is_output || m.state.step == steps_total;
+        let is_output = rec.next_output < outputs.len() && t >= outputs[rec.next_output] - t_eps;
+        let due = m.state.step % scene.record_every == 0 || is_output || at_end(&m);
         let already = rec
             .series
             .time
@@ -540,8 +639,9 @@ pub fn run(
                 &mut rec,
                 &outputs,
                 is_output,
-                m.state.step >= steps_total,
+                at_end(&m),
                 wall(&start),
+                t_eps,
                 unsaved,
             ) {
                 Ok(None) => {}
@@ -562,11 +662,27 @@ pub fn run(
             steady_stop = true;
             break;
         }
-        if m.state.step >= steps_total {
+        if at_end(&m) {
             break;
         }
         good = Good::of(&m, &rec);
-        match m.step() {
+        let stepped = match &scene.adaptive {
+            None => m.step(),
+            Some(a) => {
+                let t = m.state.time;
+                let mut target = outputs
+                    .iter()
+                    .copied()
+                    .find(|&o| o > t + t_eps)
+                    .unwrap_or(scene.t_end)
+                    .min(scene.t_end);
+                if let Some(p) = rebuild_period {
+                    target = target.min(((t + t_eps) / p).floor() * p + p);
+                }
+                adaptive_step(&mut m, &mut rec, &good, a, scene.tau, target)
+            }
+        };
+        match stepped {
             Ok(st) => {
                 rec.last_stats = st.into();
                 rec.iter_sums.0 += st.phi_iterations;
@@ -578,7 +694,15 @@ pub fn run(
             }
         }
         steps_here += 1;
-        if setup.rebuild_every > 0 && m.state.step % setup.rebuild_every == 0 {
+        let rebuild = match rebuild_period {
+            // The adaptive steps land on the multiples of the period.
+            Some(p) => {
+                let t = m.state.time;
+                ((t / p).round() * p - t).abs() < t_eps
+            }
+            None => setup.rebuild_every > 0 && m.state.step % setup.rebuild_every == 0,
+        };
+        if rebuild {
             let parts = match particles_3d(&m) {
                 Ok(p) => p,
                 Err(err) => return Err(saved(unsaved(err), &mut m, &good, wall(&start))),
@@ -589,16 +713,24 @@ pub fn run(
                     kappa::build_kappa(scene, &m, &parts, setup.art.resolved.lattice_spacing)?;
                 m.kappa_n = kn;
                 floor_cells = Some(floored);
-                // κ_N changed without a gradient step: the energy reference starts anew.
+                // κ_N changed without a gradient step: the energy reference starts anew, and so
+                // does the adaptive step's history (the jump is not a local error of the step).
                 rec.last_total = None;
+                if let Some(c) = &mut rec.control {
+                    c.tau_last = 0.0;
+                    rec.history = None;
+                }
             }
         }
         if opts.progress {
+            let of = match scene.adaptive {
+                Some(_) => format!(" τ = {:.3e}", m.p.tau),
+                None => format!("/{steps_total}"),
+            };
             eprint!(
-                "\r{}: step {}/{} t = {:.4}  iterations phi {} rho {}   ",
+                "\r{}: step {}{of} t = {:.4}  iterations phi {} rho {}   ",
                 scene.name,
                 m.state.step,
-                steps_total,
                 m.state.time,
                 rec.last_stats.phi_iterations,
                 rec.last_stats.rho_iterations
@@ -698,6 +830,7 @@ fn summarise(
             asphericity_rate: rates.map(|r| r.0),
             energy_rate: rates.map(|r| r.1),
         }),
+        step_control: rec.control.clone(),
     })
 }
 

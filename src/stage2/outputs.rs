@@ -106,6 +106,9 @@ pub struct TimeSeries {
     #[serde(default)]
     pub profile_margin: Vec<Option<f64>>,
     pub wall_s: Vec<f64>,
+    /// The last step's τ (runs with an adaptive step only).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub tau: Vec<f64>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -165,6 +168,9 @@ pub struct MorphSummary {
     /// Steady state or t_end, and when (absent in summaries of older builds).
     #[serde(default)]
     pub stop: Option<StopInfo>,
+    /// The adaptive step's counts and extremes (scenes with `adaptive`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step_control: Option<super::adaptive::StepControl>,
 }
 
 /// Files of a stage-two result set in an output directory.

@@ -1,5 +1,6 @@
 //! The stage-two scene: its fields, their defaults, and their validation.
 
+use super::adaptive::Adaptive;
 use super::steady::Steady;
 use crate::diffuse::evolution::{
     layer_width, DensityPreconditioner, PhiPreconditioner, PhiSolver, TensionScheme,
@@ -150,6 +151,10 @@ pub struct MorphScene {
     /// Stop at a steady state ([`Steady`]); absent: run to `t_end`. With it `t_end` is a limit.
     #[serde(default)]
     pub steady: Option<Steady>,
+    /// Adaptive time step ([`Adaptive`]): `tau` is then the first step. Absent: every step is
+    /// `tau`.
+    #[serde(default)]
+    pub adaptive: Option<Adaptive>,
 }
 
 impl MorphScene {
@@ -175,7 +180,15 @@ impl MorphScene {
         let mut s = self.clone();
         s.relax_time = Some(self.relax_time.unwrap_or(time));
         s.relax_tau = Some(self.relax_tau.unwrap_or(tau));
+        if let Some(a) = &mut s.adaptive {
+            a.tau_min = Some(a.tau_min(self.tau));
+        }
         s
+    }
+
+    /// The longest step the run may take: `adaptive.tau_max`, else `tau`.
+    pub fn longest_step(&self) -> f64 {
+        self.adaptive.as_ref().map_or(self.tau, |a| a.tau_max)
     }
 }
 
@@ -261,15 +274,38 @@ impl Validate for MorphScene {
             pos(file, "steady.asphericity_rate", st.asphericity_rate)?;
             pos(file, "steady.energy_rate", st.energy_rate)?;
             pos(file, "steady.asphericity_floor", st.asphericity_floor)?;
-            let row = self.record_every as f64 * self.tau;
+            let row = self.record_every as f64 * self.longest_step();
             if st.window < row || st.window >= self.t_end {
                 return Err(SceneError::field(
                     file,
                     "steady.window",
                     format!(
-                        "must lie in [record_every · tau = {row}, t_end = {}) so that it holds two rows of the time series and can end before t_end (got {})",
+                        "must lie in [record_every · tau = {row} (tau_max with `adaptive`), t_end = {}) so that it holds two rows of the time series and can end before t_end (got {})",
                         self.t_end, st.window
                     ),
+                ));
+            }
+        }
+        if let Some(a) = &self.adaptive {
+            pos(file, "adaptive.tol", a.tol)?;
+            pos(file, "adaptive.tau_max", a.tau_max)?;
+            if a.tau_max < self.tau || a.tau_max >= self.t_end {
+                return Err(SceneError::field(
+                    file,
+                    "adaptive.tau_max",
+                    format!(
+                        "must lie in [tau = {}, t_end = {}) (got {})",
+                        self.tau, self.t_end, a.tau_max
+                    ),
+                ));
+            }
+            let tmin = a.tau_min(self.tau);
+            pos(file, "adaptive.tau_min", tmin)?;
+            if tmin > self.tau {
+                return Err(SceneError::field(
+                    file,
+                    "adaptive.tau_min",
+                    format!("must be ≤ tau = {} (got {tmin})", self.tau),
                 ));
             }
         }
@@ -364,6 +400,50 @@ mod tests {
         // A given relax_tau is kept where there is no relaxation.
         let d = scene(ddl, serde_json::json!({"relax_tau": 0.5})).with_defaults();
         assert_eq!((d.relax_time, d.relax_tau), (Some(0.0), Some(0.5)));
+    }
+
+    #[test]
+    fn bad_adaptive_fields_are_refused_by_name() {
+        let ddl = serde_json::json!({"kind": "ddl", "m_n": 120.0});
+        let ok = serde_json::json!({"adaptive": {"tol": 1e-3, "tau_max": 0.5}});
+        let s = scene(ddl.clone(), ok);
+        s.validate("x.json").unwrap();
+        assert_eq!(s.with_defaults().adaptive.unwrap().tau_min, Some(1e-4));
+        for (field, a) in [
+            (
+                "adaptive.tol",
+                serde_json::json!({"tol": 0.0, "tau_max": 0.5}),
+            ),
+            (
+                "adaptive.tau_max",
+                serde_json::json!({"tol": 1e-3, "tau_max": 0.05}),
+            ),
+            (
+                "adaptive.tau_max",
+                serde_json::json!({"tol": 1e-3, "tau_max": 1.0}),
+            ),
+            (
+                "adaptive.tau_min",
+                serde_json::json!({"tol": 1e-3, "tau_max": 0.5, "tau_min": 0.2}),
+            ),
+            (
+                "adaptive.tau_min",
+                serde_json::json!({"tol": 1e-3, "tau_max": 0.5, "tau_min": -1.0}),
+            ),
+        ] {
+            let err = scene(ddl.clone(), serde_json::json!({ "adaptive": a }))
+                .validate("x.json")
+                .unwrap_err();
+            assert!(err.to_string().contains(field), "{err}");
+            assert!(err.to_string().contains("x.json"), "{err}");
+        }
+        // The steady window must hold two rows at the longest step.
+        let st = serde_json::json!({
+            "adaptive": {"tol": 1e-3, "tau_max": 0.5},
+            "steady": {"window": 0.3, "asphericity_rate": 1e-3, "energy_rate": 1e-3}
+        });
+        let err = scene(ddl, st).validate("x.json").unwrap_err();
+        assert!(err.to_string().contains("steady.window"), "{err}");
     }
 
     #[test]
