@@ -4,6 +4,10 @@
 //! face neighbours are ~10⁴× stiffer. The double well enters F_H only through w at that cell,
 //! weighted by its κ_N, so φ there follows the neighbours' bending instead of its profile and
 //! leaves [0, 1], with or without tension. [`limit_neighbour_ratio`] removes it.
+//!
+//! On 12 particles the floor is not enough: g̃ falls toward the shell's centre below g̃_min, so
+//! the whole core is soft, and the area penalty's negative tension drives φ off the wells there
+//! (`soft_core_lets_the_shell_shrink_at_the_papers_delta`).
 //! The `#[ignore]` probes produced the numbers in docs/study.md.
 
 use capsid::artifact::DefectsArtifact;
@@ -39,6 +43,29 @@ fn stage_one_n9() -> &'static Path {
         };
         let art = stage1::run(&sc, &dir, &opts).unwrap();
         assert_eq!(art.summary.n_particles, 9);
+        dir.join("defects.json")
+    })
+}
+
+/// Stage one of `stages/test/t12.json` (12 five-fold particles on R = 6.3, 0.3 s), once per
+/// process.
+fn stage_one_n12() -> &'static Path {
+    static ART: OnceLock<PathBuf> = OnceLock::new();
+    ART.get_or_init(|| {
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
+            .join(format!("capsid-vbs-{}-t12", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let text = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("stages/test/t12.json"),
+        )
+        .unwrap();
+        let sc: PfcScene = serde_json::from_str(&text).unwrap();
+        let opts = RunOptions {
+            progress: false,
+            ..RunOptions::default()
+        };
+        let art = stage1::run(&sc, &dir, &opts).unwrap();
+        assert_eq!(art.summary.n_particles, 12);
         dir.join("defects.json")
     })
 }
@@ -667,4 +694,341 @@ fn vbs_g_on_a_fine_grid_needs_the_density_relaxed() {
         rel3 < 1.5 * rel6 && rel6 < 1.5 * rel3,
         "relaxed spreads {rel6} (h 0.6), {rel3} (h 0.3)"
     );
+}
+
+/// Quantiles of `v` at `qs` (sorted copy).
+fn quantiles(v: &[f64], qs: &[f64]) -> Vec<f64> {
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    qs.iter()
+        .map(|q| s[((s.len() - 1) as f64 * q).round() as usize])
+        .collect()
+}
+
+/// Measurements on the 12-particle shape-study scene (`stages/study/shape/vbs_n12_d1e-4.json`)
+/// through the driver's path (one density relaxation step of τ = 0.01, VBS κ_N with the floor).
+/// VBS_ART: the stage-one defects.json at R* (`capsid study --artifact-of data/study/rstar_n12`);
+/// VBS_DELTA, VBS_TAU, VBS_STEPS, VBS_MA, VBS_COUPLE as in [`probe_fig7_6_n9`].
+#[test]
+#[ignore]
+fn probe_n12() {
+    let json = PathBuf::from(std::env::var("VBS_ART").expect("VBS_ART"));
+    let pr = Probe {
+        kappa: 0.6,
+        h: 0.6,
+        tau: env("VBS_TAU", 0.1),
+        delta: env("VBS_DELTA", 1e-4),
+        tension: TensionScheme::Split,
+        solver: PhiSolver::Band,
+        half_width: 15.0,
+    };
+    let steps = env("VBS_STEPS", 40.0) as usize;
+    let every = env("VBS_EVERY", 1.0) as usize;
+    let mut m = fresh(&json, &pr);
+    m.relax_density(0.01, 1).unwrap();
+    let Setup {
+        mut m,
+        vbs,
+        raw,
+        raised,
+        ..
+    } = vbs_setup(m, &pr);
+    let cs = centres(&m.grid);
+    if std::env::var("VBS_GMIN").as_deref() == Ok("all") {
+        // g̃_min over every cell centre (the literal min over Ω), then the grid floor.
+        let parts = particles_3d(&m).unwrap();
+        let all = Vbs::new(
+            parts.iter().map(|p| p.position).collect(),
+            parts.iter().map(|p| p.g).collect(),
+            0.03,
+            300.0,
+            pr.delta,
+            &cs,
+        )
+        .unwrap();
+        let mut kn = all.kappa_many(&cs);
+        let n = limit_neighbour_ratio(&m.grid, &mut kn, NEIGHBOUR_RATIO);
+        println!("g_min over the grid {:.5}: floor raised {n}", all.g_min);
+        m.kappa_n = kn;
+    }
+    let floor = env("VBS_FLOOR", 0.0);
+    if floor > 0.0 {
+        let n = m.kappa_n.iter().filter(|&&k| k < floor).count();
+        m.kappa_n.iter_mut().for_each(|k| *k = k.max(floor));
+        println!("absolute floor {floor}: raised {n} cells");
+    }
+    let r: Vec<f64> = cs.iter().map(|&c| norm(c)).collect();
+    let kn = m.kappa_n.clone();
+    let phi0 = m.state.phi.clone();
+    let qs = [0.0, 0.01, 0.1, 0.5, 0.9, 1.0];
+    let layer: Vec<usize> = (0..kn.len())
+        .filter(|&i| phi0[i] > 0.05 && phi0[i] < 0.95)
+        .collect();
+    let kl: Vec<f64> = layer.iter().map(|&i| kn[i]).collect();
+    println!(
+        "g_min {:.5} floor raised {raised}; layer cells {}: kN quantiles {:?}",
+        vbs.g_min,
+        layer.len(),
+        quantiles(&kl, &qs)
+    );
+    for (lo, hi) in [
+        (0.0, 1.0),
+        (1.0, 2.0),
+        (2.0, 3.0),
+        (3.0, 4.0),
+        (4.0, 5.0),
+        (5.0, 5.6),
+        (5.6, 6.2),
+        (6.2, 6.8),
+        (6.8, 7.4),
+        (7.4, 8.0),
+        (8.0, 10.0),
+        (10.0, 14.0),
+    ] {
+        let sel: Vec<usize> = (0..kn.len()).filter(|&i| r[i] >= lo && r[i] < hi).collect();
+        let k: Vec<f64> = sel.iter().map(|&i| kn[i]).collect();
+        let kr: Vec<f64> = sel.iter().map(|&i| raw[i]).collect();
+        let q = quantiles(&k, &[0.0, 0.5, 1.0]);
+        let qr = quantiles(&kr, &[0.0, 0.5, 1.0]);
+        let gt: Vec<f64> = sel.iter().map(|&i| vbs.g_tilde(cs[i])).collect();
+        let qg = quantiles(&gt, &[0.0, 1.0]);
+        println!(
+            "r in [{lo}, {hi}): {} cells, phi~{:.3}, kN min/med/max {:.3e} {:.3e} {:.3e} (raw {:.3e} {:.3e} {:.3e}) g~ {:.4}..{:.4}",
+            sel.len(),
+            sel.iter().map(|&i| phi0[i]).sum::<f64>() / sel.len() as f64,
+            q[0], q[1], q[2], qr[0], qr[1], qr[2], qg[0], qg[1]
+        );
+    }
+    let centre = (0..r.len()).min_by(|&a, &b| r[a].total_cmp(&r[b])).unwrap();
+    println!(
+        "centre cell r {:.3}: kN {:.3e}, 1 - phi {:.3e}",
+        r[centre],
+        kn[centre],
+        1.0 - phi0[centre]
+    );
+    for s in 1..=steps {
+        let sg = sigma(&m);
+        let phim = m.state.phi.clone();
+        let res = m.step();
+        let phi = &m.state.phi;
+        let imax = (0..phi.len())
+            .max_by(|&a, &b| phi[a].total_cmp(&phi[b]))
+            .unwrap();
+        let v = m.grid.integrate(phi).unwrap();
+        let en = m.energies().unwrap();
+        let line = format!(
+            "step {s}: phi max {:.4} at r {:.2} (kN {:.3e}, sigma {:.3}, phi_m {:.4}), centre 1-phi {:.3e}, R_V {:.3}, F_H {:.3}, A-A0 {:.4}",
+            phi[imax],
+            r[imax],
+            m.kappa_n[imax],
+            sg[imax],
+            phim[imax],
+            1.0 - phi[centre],
+            (3.0 * v / (4.0 * std::f64::consts::PI)).cbrt(),
+            en.helfrich,
+            en.a_kappa - m.a0
+        );
+        match res {
+            Ok(st) => {
+                if s % every == 0 {
+                    println!(
+                        "{line}; margin {:.3e} phi_cells {} it {}",
+                        st.profile_margin, st.phi_cells, st.phi_iterations
+                    );
+                }
+            }
+            Err(e) => {
+                println!("{line}; step {s}: {e}");
+                break;
+            }
+        }
+    }
+}
+
+/// The driver's fresh start of a VBS scene (h = κ = 0.6, τ = 0.1, box 15, M_N = 300, β = 0.03):
+/// one density relaxation step of τ = 0.01 (the VBS default) before κ_N is built.
+fn relaxed_setup(json: &Path, delta: f64) -> Setup {
+    let pr = Probe {
+        kappa: 0.6,
+        h: 0.6,
+        tau: 0.1,
+        delta,
+        tension: TensionScheme::Split,
+        solver: PhiSolver::Band,
+        half_width: 15.0,
+    };
+    let mut m = fresh(json, &pr);
+    m.relax_density(0.01, 1).unwrap();
+    vbs_setup(m, &pr)
+}
+
+/// Radius of the ball with the volume ∫φ.
+fn volume_radius(m: &Morph) -> f64 {
+    let v = m.grid.integrate(&m.state.phi).unwrap();
+    (3.0 * v / (4.0 * std::f64::consts::PI)).cbrt()
+}
+
+/// What [`shell_run`] saw: the volume radius before and after, the largest φ and its cell
+/// over the run, and the first step's bulk-instability check.
+struct ShellRun {
+    r0: f64,
+    /// R_V after 10 steps, past the start's settling.
+    r10: f64,
+    r1: f64,
+    steps: usize,
+    err: Option<String>,
+    phi_max: f64,
+    at: usize,
+    /// (κ_N, κ²|σ|/2) at the first cell whose φ passed 1.05, with σ at its φ_m.
+    first_out: Option<(f64, f64)>,
+    /// A_κ − A₀ after the run.
+    da: f64,
+}
+
+fn shell_run(m: &mut Morph, steps: usize) -> ShellRun {
+    let k = m.p.kappa;
+    let r0 = volume_radius(m);
+    let (mut phi_max, mut at, mut first_out) = (f64::MIN, 0, None);
+    let mut done = 0;
+    let mut err = None;
+    let mut r10 = f64::NAN;
+    for _ in 0..steps {
+        let sg = sigma(m);
+        if let Err(e) = m.step() {
+            err = Some(e.to_string());
+            break;
+        }
+        done += 1;
+        if done == 10 {
+            r10 = volume_radius(m);
+        }
+        let phi = &m.state.phi;
+        let i = (0..phi.len())
+            .max_by(|&a, &b| phi[a].total_cmp(&phi[b]))
+            .unwrap();
+        if phi[i] > 1.05 && first_out.is_none() {
+            first_out = Some((m.kappa_n[i], 0.5 * k * k * sg[i].abs()));
+        }
+        if phi[i] > phi_max {
+            (phi_max, at) = (phi[i], i);
+        }
+    }
+    let da = m.energies().unwrap().a_kappa - m.a0;
+    ShellRun {
+        r0,
+        r10,
+        r1: volume_radius(m),
+        steps: done,
+        err,
+        phi_max,
+        at,
+        first_out,
+        da,
+    }
+}
+
+/// Why VBS fails at the paper's δκ_N = 1e-4 on 12 particles (`stages/study/shape/vbs_n12_d1e-4`:
+/// blow-up at step 37; here the t12 artifact, R = 6.3, through the driver's κ_N path): a soft
+/// core, neither one soft cell nor a soft layer. Measured values in brackets.
+///
+/// 1. g̃ falls toward the shell's centre (−0.495) below g̃_min (−0.460, taken over the band), so
+///    every interior cell has the clamp κ_N = δκ_N; the ratio-4 floor lifts the core only by
+///    4^−d from the layer (5.3e-3 at the centre), while the layer 0.05 < φ < 0.95 stays stiff
+///    (min 9.0).
+/// 2. The layer's κ_N rises outward, so F_H falls as the shell shrinks: without the area penalty
+///    (M_A = 0, ρ frozen) δκ_N = 1 shrinks too (R_V 5.85 at step 10 → 4.37 at step 30). With it
+///    the shell is held at A_κ < A₀, i.e. under a negative tension σ = M_A(A − A₀) (−2.3) and
+///    stands still (δκ_N = 1: R_V 6.326 → 6.323, max φ 1.013).
+/// 3. Negative tension makes bulk φ unstable where κ_N < κ²|σ|/2 (second variation
+///    κ_N λ²/κ + σλ at the bulk's lowest λ = 2/κ of L, the continuum edge of the spectrum whose
+///    bound state gives the profile margin's (2/3)κ²|σ|). The soft core is below it (the first
+///    cell past φ = 1.05: κ_N 0.076 against 0.26): φ rises past 1 there, that e_κ refills A_κ, so
+///    the area penalty stops holding the shell, which shrinks into its core (R_V 6.16 → 5.05)
+///    while φ at the centre climbs toward 2 (1.69 at step 30).
+///
+/// With κ_N raised to 1 on the cells below 1 (the core; the layer keeps κ_N of δκ_N = 1e-4) the
+/// same start holds as δκ_N = 1 does (R_V 6.326 → 6.323, max φ 1.014). 28 s in release.
+#[test]
+fn soft_core_lets_the_shell_shrink_at_the_papers_delta() {
+    let k = 0.6;
+    let Setup {
+        mut m,
+        vbs,
+        raw,
+        raised,
+        ..
+    } = relaxed_setup(stage_one_n12(), 1e-4);
+    let cs = centres(&m.grid);
+    let r: Vec<f64> = cs.iter().map(|&c| norm(c)).collect();
+    let phi0 = m.state.phi.clone();
+    let kn = m.kappa_n.clone();
+    let centre = (0..r.len()).min_by(|&a, &b| r[a].total_cmp(&r[b])).unwrap();
+    let layer_min = (0..kn.len())
+        .filter(|&i| phi0[i] > 0.05 && phi0[i] < 0.95)
+        .map(|i| kn[i])
+        .fold(f64::INFINITY, f64::min);
+    let core: Vec<usize> = (0..r.len()).filter(|&i| r[i] < 2.0).collect();
+    let clamped = core.iter().filter(|&&i| raw[i] == 1e-4).count();
+    println!(
+        "g~ centre {:.4} < g_min {:.4}; raw kN = delta on {clamped} of {} cells r < 2; floor raised \
+         {raised}; kN centre {:.2e}, layer min {layer_min:.3}",
+        vbs.g_tilde(cs[centre]),
+        vbs.g_min,
+        core.len(),
+        kn[centre]
+    );
+    assert!(vbs.g_tilde(cs[centre]) < vbs.g_min);
+    assert_eq!(clamped, core.len(), "the clamp is the whole core");
+    assert!(kn[centre] < 0.01, "{}", kn[centre]);
+    assert!(layer_min > 1.0, "not a soft layer: {layer_min}");
+
+    // The paper's δκ_N: the core gives way and the shell shrinks into it.
+    let soft = shell_run(&mut m, 30);
+    let (kn_out, limit) = soft.first_out.expect("phi stayed below 1.05");
+    println!(
+        "delta 1e-4: {} steps {:?}, R_V {:.3} -> {:.3} (step 10) -> {:.3}, max phi {:.3} at r {:.2} (kN {:.2e}); \
+         first past 1.05: kN {kn_out:.3e} < k^2|sigma|/2 = {limit:.3}",
+        soft.steps, soft.err, soft.r0, soft.r10, soft.r1, soft.phi_max, r[soft.at], m.kappa_n[soft.at]
+    );
+    assert!(kn_out < limit, "{kn_out} vs {limit}");
+    assert!(soft.r1 < 0.9 * soft.r10, "{} -> {}", soft.r10, soft.r1);
+    assert!(soft.phi_max > 1.5 && m.kappa_n[soft.at] < 0.01);
+
+    // δκ_N = 1: the area penalty holds the shell under negative tension.
+    let mut stiff = relaxed_setup(stage_one_n12(), 1.0).m;
+    let held = shell_run(&mut stiff, 30);
+    println!(
+        "delta 1: {} steps, R_V {:.4} -> {:.4} (step 10) -> {:.4}, max phi {:.4}, A - A0 {:.3}",
+        held.steps, held.r0, held.r10, held.r1, held.phi_max, held.da
+    );
+    assert_eq!((held.steps, held.err.as_deref()), (30, None));
+    assert!((held.r1 / held.r10 - 1.0).abs() < 1e-3);
+    assert!(held.phi_max < 1.05 && held.da < -1.0);
+    let core_kn = stiff.kappa_n[centre];
+    assert!(
+        core_kn > 0.5 * k * k * (stiff.p.m_a * held.da).abs(),
+        "{core_kn}"
+    );
+
+    // ... and only it: without it the same shell shrinks at δκ_N = 1 too.
+    let mut free = relaxed_setup(stage_one_n12(), 1.0).m;
+    free.p.m_a = 0.0;
+    free.p.couple_density = false;
+    let gone = shell_run(&mut free, 30);
+    println!(
+        "delta 1, M_A = 0, rho frozen: R_V {:.3} -> {:.3} (step 10) -> {:.3}",
+        gone.r0, gone.r10, gone.r1
+    );
+    assert!(gone.err.is_none() && gone.r1 < 0.9 * gone.r10);
+
+    // The paper's δκ_N on the layer with the core raised to κ_N ≥ 1 holds like δκ_N = 1.
+    let mut floored = relaxed_setup(stage_one_n12(), 1e-4).m;
+    floored.kappa_n.iter_mut().for_each(|v| *v = v.max(1.0));
+    let fixed = shell_run(&mut floored, 30);
+    println!(
+        "delta 1e-4, kN >= 1: R_V {:.4} -> {:.4} (step 10) -> {:.4}, max phi {:.4}",
+        fixed.r0, fixed.r10, fixed.r1, fixed.phi_max
+    );
+    assert_eq!((fixed.steps, fixed.err.as_deref()), (30, None));
+    assert!((fixed.r1 / fixed.r10 - 1.0).abs() < 1e-3 && fixed.phi_max < 1.05);
 }
