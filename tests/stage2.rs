@@ -561,14 +561,24 @@ fn straight_and_resumed(
     names: (&str, &str),
     inspect: impl FnOnce(&Path),
 ) -> (MorphSummary, MorphSummary, PathBuf, PathBuf) {
+    straight_and_resumed_after(sc, names, 3, inspect)
+}
+
+/// [`straight_and_resumed`] with the break after `steps` steps.
+fn straight_and_resumed_after(
+    sc: &MorphScene,
+    names: (&str, &str),
+    steps: usize,
+    inspect: impl FnOnce(&Path),
+) -> (MorphSummary, MorphSummary, PathBuf, PathBuf) {
     let (a, b) = (tmpdir(names.0), tmpdir(names.1));
     let sa = finished(stage2::run(sc, stage_one(), &a, &quiet()).unwrap());
     let stop = Stage2Options {
-        stop_after: Some(3),
+        stop_after: Some(steps),
         ..quiet()
     };
     match stage2::run(sc, stage_one(), &b, &stop).unwrap() {
-        Outcome::Stopped { step } => assert_eq!(step, 3),
+        Outcome::Stopped { step } => assert_eq!(step, steps),
         Outcome::Finished(_) => panic!("did not stop"),
     }
     assert!(b.join(stage2::CHECKPOINT_FILE).exists());
@@ -1818,9 +1828,9 @@ fn final_surface(dir: &Path, s: &MorphSummary) -> capsid::io::TriMeshData {
 
 /// The faceting 12-defect shell (M_N = 120, ρ coupled, κ_N rebuilt every 0.01) to t = 0.05,
 /// against a fixed τ = 0.0005 (the reference): the adaptive step at tol = 10⁻³ is at least as
-/// close to it as the fixed τ = 0.001 it starts from (measured Hausdorff 1.75e-2 against
-/// 1.97e-2, with 70 steps against 50), ≤ 0.05 h, and its distance falls with tol (6.46e-2 at
-/// 10⁻², 27 steps). Early in the faceting the steps stay near the fixed one; the adaptive step
+/// close to it as the fixed τ = 0.001 it starts from (measured Hausdorff 1.54e-2 against
+/// 1.97e-2, with 73 steps against 50), ≤ 0.05 h, and its distance falls with tol (5.78e-2 at
+/// 10⁻², 28 steps). Early in the faceting the steps stay near the fixed one; the adaptive step
 /// pays where the shape slows down (Fig 7.1, docs/performance.md).
 #[test]
 fn adaptive_step_reproduces_the_fixed_step_shape() {
@@ -1917,44 +1927,57 @@ fn adaptive_step_keeps_the_energy_falling_where_the_fixed_step_fails() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// An adaptive run stopped after 3 steps and resumed takes the same steps as a straight one,
-/// bitwise (the controller and its history are in the checkpoint).
+/// An adaptive run stopped and resumed takes the same steps as a straight one, bitwise (the
+/// controller and φ before the last step are in the checkpoint): stopped after 3 steps with a
+/// history (no κ_N rebuild), and stopped right after a rebuild (period 0.001, tol 0.1: the first
+/// step of 0.0005 without an estimate, the second landing on t = 0.001 with one, then the
+/// rebuild, which clears the history).
 #[test]
 fn adaptive_resume_is_bitwise() {
-    let sc = morph_scene(serde_json::json!({
-        "t_end": 0.02, "output_times": [0.0, 0.01, 0.02], "rebuild_every": 4,
-        "adaptive": {"tol": 1e-3, "tau_max": 0.005}
-    }));
-    let (sa, sb, a, b) = straight_and_resumed(&sc, ("adapt-straight", "adapt-split"), |b| {
-        let (c, arrays) = read_ckpt(b);
-        assert!(
-            c["control"]["tau_last"].as_f64().unwrap() > 0.0,
-            "{}",
-            c["control"]
+    let cases = [
+        (serde_json::json!(0), 1e-3, 3, true),
+        (serde_json::json!(1), 1e-1, 2, false),
+    ];
+    for (rebuild, tol, stop, history) in cases {
+        let sc = morph_scene(serde_json::json!({
+            "t_end": 0.02, "output_times": [0.0, 0.01, 0.02], "rebuild_every": rebuild,
+            "adaptive": {"tol": tol, "tau_max": 0.005}
+        }));
+        let names = (
+            format!("adapt-straight-{stop}"),
+            format!("adapt-split-{stop}"),
         );
-        assert!(arrays.iter().any(|(n, _)| n == "adaptive.phi_prev"));
-    });
-    let series = |d: &Path| {
-        let mut v = read_json(&d.join("timeseries.json"));
-        v.as_object_mut().unwrap().remove("wall_s");
-        v
-    };
-    let (ta, tb) = (series(&a), series(&b));
-    assert_eq!(ta, tb);
-    assert!(!ta["tau"].as_array().unwrap().is_empty());
-    assert_eq!(sa.step_control, sb.step_control);
-    assert_eq!(sa.steps, sb.steps);
-    assert_eq!(
-        sa.final_energies.helfrich.to_bits(),
-        sb.final_energies.helfrich.to_bits()
-    );
-    assert_eq!(sa.surfaces, sb.surfaces);
-    let last = &sa.surfaces.last().unwrap().file;
-    assert_eq!(
-        std::fs::read(a.join(last)).unwrap(),
-        std::fs::read(b.join(last)).unwrap()
-    );
-    println!("adaptive resume: {} steps, {:?}", sa.steps, sa.step_control);
-    std::fs::remove_dir_all(a).unwrap();
-    std::fs::remove_dir_all(b).unwrap();
+        let (sa, sb, a, b) = straight_and_resumed_after(&sc, (&names.0, &names.1), stop, |b| {
+            let (c, arrays) = read_ckpt(b);
+            let has = arrays.iter().any(|(n, _)| n == "adaptive.phi_prev");
+            assert_eq!(has, history, "{}", c["control"]);
+            assert_eq!(c["control"]["tau_last"].as_f64().unwrap() > 0.0, history);
+        });
+        let series = |d: &Path| {
+            let mut v = read_json(&d.join("timeseries.json"));
+            v.as_object_mut().unwrap().remove("wall_s");
+            v
+        };
+        let (ta, tb) = (series(&a), series(&b));
+        assert_eq!(ta, tb);
+        assert!(!ta["tau"].as_array().unwrap().is_empty());
+        assert_eq!(sa.step_control, sb.step_control);
+        assert_eq!(sa.steps, sb.steps);
+        assert_eq!(
+            sa.final_energies.helfrich.to_bits(),
+            sb.final_energies.helfrich.to_bits()
+        );
+        assert_eq!(sa.surfaces, sb.surfaces);
+        let last = &sa.surfaces.last().unwrap().file;
+        assert_eq!(
+            std::fs::read(a.join(last)).unwrap(),
+            std::fs::read(b.join(last)).unwrap()
+        );
+        println!(
+            "adaptive resume (rebuild_every {rebuild}): {} steps, {:?}",
+            sa.steps, sa.step_control
+        );
+        std::fs::remove_dir_all(a).unwrap();
+        std::fs::remove_dir_all(b).unwrap();
+    }
 }

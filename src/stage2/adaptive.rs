@@ -13,10 +13,13 @@
 //! τ_n · clamp(0.9 √(tol/err_n), 0.2, 2), held in [`Adaptive::tau_min`, `tau_max`]. A step that
 //! fails (φ out of bounds, a solver that does not converge, a non-finite field) is taken again
 //! with τ/4 while τ > `tau_min`. The first step, and the first after a κ_N rebuild (whose jump
-//! in the right-hand side is not a local error of the time step), have no estimate and are
-//! accepted at the proposed τ. Steps are shortened to land on the output times and `t_end`
-//! (never lengthened: the remainder is split in two where it is less than 2τ); such a shortened
-//! step, if its estimate would let it grow, leaves the proposal as it was.
+//! in the right-hand side is not a local error of the time step), have no estimate: they are
+//! accepted at the proposed τ, which after a rebuild is at most half the rebuild period, so that
+//! the step that lands on the next rebuild is checked. Steps are shortened to land on the output
+//! times, the rebuilds and `t_end` (never lengthened: a remainder below 2τ is split in two); such
+//! a shortened step keeps the proposal it replaced unless its own estimate predicts it too long.
+//! A step at `tau_min` is accepted whatever its estimate (counted in `at_floor`; the run goes on,
+//! possibly with many short steps).
 
 use serde::{Deserialize, Serialize};
 
@@ -64,7 +67,9 @@ pub struct StepControl {
     pub rejected: usize,
     pub retried: usize,
     pub at_floor: usize,
-    /// The shortest and longest accepted steps, and the largest accepted estimate.
+    /// Steps accepted without an estimate (the first, and the first after each κ_N rebuild).
+    pub unchecked: usize,
+    /// The shortest (0: none yet) and longest accepted steps, and the largest accepted estimate.
     pub tau_shortest: f64,
     pub tau_longest: f64,
     pub max_error: f64,
@@ -100,7 +105,6 @@ impl StepControl {
     pub fn new(tau: f64) -> Self {
         StepControl {
             tau_next: tau,
-            tau_shortest: f64::INFINITY,
             ..StepControl::default()
         }
     }
@@ -116,6 +120,7 @@ impl StepControl {
         err: Option<f64>,
     ) -> Verdict {
         let Some(err) = err else {
+            self.unchecked += 1;
             self.note_accepted(tau, 0.0);
             return Verdict {
                 accept: true,
@@ -133,10 +138,14 @@ impl StepControl {
                 self.at_floor += 1;
             }
             self.note_accepted(tau, err);
-            // A step shortened to land on a target that could have been longer keeps the
-            // proposal it replaced.
-            let next = if landed && next >= tau {
-                next.max(self.tau_next).min(a.tau_max)
+            // A step shortened to land on a target keeps the proposal it replaced, unless its
+            // own estimate predicts that proposal too long (err ∝ τ²).
+            let next = if landed {
+                let predicted = match err > 0.0 {
+                    true => tau * SAFETY * (a.tol / err).sqrt(),
+                    false => f64::INFINITY,
+                };
+                self.tau_next.min(predicted).clamp(tau_min, a.tau_max)
             } else {
                 next
             };
@@ -156,7 +165,9 @@ impl StepControl {
         self.accepted += 1;
         self.tau_last = tau;
         self.tau_taken = tau;
-        self.tau_shortest = self.tau_shortest.min(tau);
+        if self.tau_shortest == 0.0 || tau < self.tau_shortest {
+            self.tau_shortest = tau;
+        }
         self.tau_longest = self.tau_longest.max(tau);
         self.max_error = self.max_error.max(err);
     }
@@ -236,6 +247,42 @@ mod tests {
         assert_eq!((c.accepted, c.rejected), (4, 2));
         assert_eq!(c.retry(tmin, tmin), None);
         assert_eq!(c.retry(0.04, tmin), Some(0.01));
+    }
+
+    /// The controller goes through the checkpoint's JSON header before any step and after some.
+    #[test]
+    fn controller_round_trips_through_json() {
+        let a = Adaptive {
+            tol: 1e-3,
+            tau_max: 0.1,
+            tau_min: None,
+        };
+        let mut c = StepControl::new(0.01);
+        let back: StepControl = serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
+        c.judge(&a, 1e-5, 0.01, false, None);
+        c.judge(&a, 1e-5, 0.01, true, Some(2.5e-4));
+        let back: StepControl = serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
+        assert_eq!((c.unchecked, c.accepted, c.tau_shortest), (1, 2, 0.01));
+    }
+
+    /// A landing step keeps the proposal unless its own estimate predicts it too long.
+    #[test]
+    fn a_landing_step_keeps_the_proposal_it_can_support() {
+        let a = Adaptive {
+            tol: 1e-3,
+            tau_max: 0.1,
+            tau_min: None,
+        };
+        let mut c = StepControl::new(0.05);
+        // Landing step of 0.001 with err = tol/100: predicts 0.009 < 0.05.
+        let v = c.judge(&a, 1e-5, 0.001, true, Some(1e-5));
+        assert!(v.accept && (v.next - 0.009).abs() < 1e-12, "{v:?}");
+        // A tiny error keeps the proposal.
+        c.tau_next = 0.05;
+        let v = c.judge(&a, 1e-5, 0.001, true, Some(1e-12));
+        assert!(v.accept && v.next == 0.05, "{v:?}");
     }
 
     #[test]

@@ -11,7 +11,8 @@
 //! - Particles in 3-D: cells where ρ̃ = e_κρ > 0 is a maximum over its 26 neighbours, refined by a
 //!   parabola per axis; coordination from the convex hull of their directions from the centroid.
 //! - κ_N (DDL or VBS) is built from the 3-D particles at the start and rebuilt every
-//!   `rebuild_every` steps (default 50 for DDL, 0 = never for VBS), so it follows the particles.
+//!   `rebuild_every` steps (default 50 for DDL, 0 = never for VBS), so it follows the particles;
+//!   with an adaptive step ([`adaptive`]) every `rebuild_every`·`tau` in time.
 //!
 //! Output directory: one run at a time (`<out>/.capsid.lock`, [`crate::io::DirLock`]; a second run
 //! is refused naming the first one's pid, a crashed run's lock is taken over). The results
@@ -470,6 +471,7 @@ fn adaptive_step(
     a: &Adaptive,
     tau0: f64,
     target: f64,
+    rebuild_period: Option<f64>,
 ) -> Result<crate::diffuse::evolution::StepStats, MorphError> {
     let tau_min = a.tau_min(tau0);
     let ctl = rec
@@ -486,7 +488,13 @@ fn adaptive_step(
     };
     loop {
         let t = m.state.time;
-        let (tau, landed) = adaptive::clip(ctl.tau_next, t, target);
+        // A step without an estimate is at most half the rebuild period, so that the step which
+        // lands on the next rebuild has one.
+        let proposal = match rebuild_period {
+            Some(p) if ctl.tau_last == 0.0 => ctl.tau_next.min(0.5 * p),
+            _ => ctl.tau_next,
+        };
+        let (tau, landed) = adaptive::clip(proposal, t, target);
         m.p.tau = tau;
         let rose = |m: &Morph| -> Result<bool, MorphError> {
             Ok(match before {
@@ -679,7 +687,15 @@ pub fn run(
                 if let Some(p) = rebuild_period {
                     target = target.min(((t + t_eps) / p).floor() * p + p);
                 }
-                adaptive_step(&mut m, &mut rec, &good, a, scene.tau, target)
+                adaptive_step(
+                    &mut m,
+                    &mut rec,
+                    &good,
+                    a,
+                    scene.tau,
+                    target,
+                    rebuild_period,
+                )
             }
         };
         match stepped {

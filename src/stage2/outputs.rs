@@ -106,7 +106,7 @@ pub struct TimeSeries {
     #[serde(default)]
     pub profile_margin: Vec<Option<f64>>,
     pub wall_s: Vec<f64>,
-    /// The last step's τ (runs with an adaptive step only).
+    /// The last accepted step's τ (runs with an adaptive step only; 0 at t = 0).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub tau: Vec<f64>,
 }

@@ -97,10 +97,12 @@ pub struct MorphScene {
     pub box_half_width: Option<f64>,
     /// Times at which isosurfaces are written (0 ≤ t ≤ t_end).
     pub output_times: Vec<f64>,
+    /// Steps between time-series rows (with `adaptive`, rows are then uneven in time).
     #[serde(default = "d_record")]
     pub record_every: usize,
     /// Steps between κ_N rebuilds from re-detected particles (0: never). Default: 50 for DDL,
-    /// 0 for VBS (rebuilt VBS κ_N made F_Helfrich jump 5–12×; README).
+    /// 0 for VBS (rebuilt VBS κ_N made F_Helfrich jump 5–12×; README). With `adaptive` a period
+    /// in time, `rebuild_every`·`tau`, on whose multiples the steps land.
     #[serde(default)]
     pub rebuild_every: Option<usize>,
     #[serde(default = "d_true")]
@@ -152,8 +154,9 @@ pub struct MorphScene {
     #[serde(default)]
     pub steady: Option<Steady>,
     /// Adaptive time step ([`Adaptive`]): `tau` is then the first step. Absent: every step is
-    /// `tau`.
-    #[serde(default)]
+    /// `tau` (and the key stays out of the scene the summary and checkpoint carry, so that runs
+    /// and checkpoints of fixed-step scenes made before the field existed still match).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub adaptive: Option<Adaptive>,
 }
 
@@ -300,12 +303,16 @@ impl Validate for MorphScene {
                 ));
             }
             let tmin = a.tau_min(self.tau);
-            pos(file, "adaptive.tau_min", tmin)?;
-            if tmin > self.tau {
+            // Steps land on output times to 1e-9·t_end: a step must be far longer than that.
+            if !(tmin >= 1e-6 * self.t_end && tmin <= self.tau) {
                 return Err(SceneError::field(
                     file,
                     "adaptive.tau_min",
-                    format!("must be ≤ tau = {} (got {tmin})", self.tau),
+                    format!(
+                        "must lie in [1e-6 · t_end = {}, tau = {}] (got {tmin})",
+                        1e-6 * self.t_end,
+                        self.tau
+                    ),
                 ));
             }
         }
@@ -409,6 +416,9 @@ mod tests {
         let s = scene(ddl.clone(), ok);
         s.validate("x.json").unwrap();
         assert_eq!(s.with_defaults().adaptive.unwrap().tau_min, Some(1e-4));
+        // A fixed-step scene carries no `adaptive` key (its runs match those of older builds).
+        let fixed = serde_json::to_value(scene(ddl.clone(), serde_json::json!({})).with_defaults());
+        assert!(fixed.unwrap().get("adaptive").is_none());
         for (field, a) in [
             (
                 "adaptive.tol",
@@ -429,6 +439,10 @@ mod tests {
             (
                 "adaptive.tau_min",
                 serde_json::json!({"tol": 1e-3, "tau_max": 0.5, "tau_min": -1.0}),
+            ),
+            (
+                "adaptive.tau_min",
+                serde_json::json!({"tol": 1e-3, "tau_max": 0.5, "tau_min": 1e-7}),
             ),
         ] {
             let err = scene(ddl.clone(), serde_json::json!({ "adaptive": a }))
