@@ -494,6 +494,16 @@ fn kappa_study_names_missing_or_malformed_summaries() {
     let e = study::study_all(&data, true).unwrap_err().to_string();
     assert!(e.contains("scene.kappa = 0.42") && e.contains("0.3"), "{e}");
 
+    // A run of older numerics is refused, naming the field.
+    let mut old = summary("a_k0.42", 0.42, 0.01, "abc");
+    old.numerics_version = capsid::stage2::NUMERICS_VERSION - 1;
+    capsid::io::write_json(&p, &old).unwrap();
+    let e = study::study_all(&data, true).unwrap_err().to_string();
+    assert!(
+        e.contains("a_k0.42/summary.json") && e.contains("numerics_version"),
+        "{e}"
+    );
+
     // A missing final surface file is named; so are runs of one family from two artifacts.
     capsid::io::write_json(&p, &summary("a_k0.42", 0.42, 0.01, "abc")).unwrap();
     std::fs::remove_file(kdir.join("a_k0.42/surface_0001.vtu")).unwrap();

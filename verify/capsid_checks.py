@@ -667,29 +667,44 @@ def closest_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndar
 
 
 def distance_to_mesh(points: np.ndarray, mesh: TriMesh, k: int = 16, chunk: int = 20000) -> np.ndarray:
-    """Distance from each point to the triangle mesh.
+    """Distance from each point to the triangle mesh, exact.
 
-    Exact against the k triangles with nearest centroids (all triangles for
-    small meshes); with small, well-spread triangles the true nearest is
-    among them, and otherwise the answer errs high, never low.
+    Exact against the k triangles with nearest centroids; a triangle outside them has its
+    centroid at least d_k (the k-th centroid distance) away, so none of its points is nearer
+    than d_k - R, R the largest centroid-to-vertex distance of the mesh. Points whose answer is
+    not below that bound are done again with 4k candidates, until it is or all triangles are
+    candidates (the slivers of marching-tetrahedra surfaces need more than 16: with k = 16
+    alone an isosurface of Fig 7.1 was 0.025 from itself).
     """
     tris = mesh.triangles
     _, cents = triangle_areas_centroids(mesh.points, tris)
-    k = min(k, len(tris))
+    reach = np.linalg.norm(mesh.points[tris] - cents[:, None, :], axis=2).max()
     tree = cKDTree(cents)
     out = np.empty(len(points))
-    for s in range(0, len(points), chunk):
-        p = points[s:s + chunk]
-        if k == len(tris):
-            idx = np.broadcast_to(np.arange(k), (len(p), k))
-        else:
-            _, idx = tree.query(p, k=k)
-        idx = idx.reshape(len(p), k)
-        pr = np.repeat(p, k, axis=0)
-        t = tris[idx.ravel()]
-        q = closest_on_triangles(pr, mesh.points[t[:, 0]], mesh.points[t[:, 1]], mesh.points[t[:, 2]])
-        d = np.linalg.norm(pr - q, axis=1).reshape(len(p), k)
-        out[s:s + chunk] = np.where(np.isnan(d), np.inf, d).min(axis=1)  # degenerate triangles give NaN
+    todo = np.arange(len(points))
+    k = min(k, len(tris))
+    while len(todo):
+        done = []
+        for s in range(0, len(todo), chunk):
+            ids = todo[s:s + chunk]
+            p = points[ids]
+            if k == len(tris):
+                idx = np.broadcast_to(np.arange(k), (len(p), k))
+                dk = np.full(len(p), np.inf)
+            else:
+                dist, idx = tree.query(p, k=k)
+                dist, idx = dist.reshape(len(p), k), idx.reshape(len(p), k)
+                dk = dist[:, -1]
+            pr = np.repeat(p, k, axis=0)
+            t = tris[idx.ravel()]
+            q = closest_on_triangles(pr, mesh.points[t[:, 0]], mesh.points[t[:, 1]], mesh.points[t[:, 2]])
+            d = np.linalg.norm(pr - q, axis=1).reshape(len(p), k)
+            d = np.where(np.isnan(d), np.inf, d).min(axis=1)  # degenerate triangles give NaN
+            out[ids] = d
+            done.append(ids[d <= dk - reach])
+        finished = np.concatenate(done) if done else np.array([], dtype=int)
+        todo = np.setdiff1d(todo, finished, assume_unique=True)
+        k = min(4 * k, len(tris))
     return out
 
 

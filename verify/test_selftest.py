@@ -80,6 +80,18 @@ def test_distance_to_mesh_is_exact():
     assert np.allclose(cc.distance_to_mesh(q, mesh), got)  # k nearest centroids suffice here
 
 
+def test_distance_to_a_mesh_with_slivers_is_exact():
+    # A UV sphere's pole fans are long slivers: the 16 triangles with the nearest centroids miss
+    # the one a point lies on (the distance of the mesh to itself read 1.5e-3 with them alone).
+    import trimesh
+    m = trimesh.creation.uv_sphere(radius=5.0, count=[64, 64])
+    mesh = cc.TriMesh(np.asarray(m.vertices), np.asarray(m.faces, dtype=np.int64), {}, {})
+    pts = cc.sample_surface(mesh, 20000)
+    assert cc.distance_to_mesh(pts, mesh).max() < 1e-9
+    d, _ = cc.hausdorff(mesh, mesh)
+    assert d < 1e-9
+
+
 def test_hausdorff_of_concentric_spheres():
     a, t = sy.blended_surface(10.0, 0.0, np.eye(3), subdivisions=4)
     inner = cc.TriMesh(a, t, {}, {})

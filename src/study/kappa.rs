@@ -135,6 +135,13 @@ pub fn load_run(dir: &Path) -> Result<KappaRun> {
         path: shown.clone(),
         msg,
     };
+    if s.numerics_version != crate::stage2::NUMERICS_VERSION {
+        return Err(invalid(format!(
+            "made by numerics version {} (field `numerics_version`), this build is {}: rerun it (make study-kappa does)",
+            s.numerics_version,
+            crate::stage2::NUMERICS_VERSION
+        )));
+    }
     let (family, name_kappa) = split_name(&s.scene_name).ok_or_else(|| {
         invalid(format!(
             "scene_name {:?} does not end in _k<κ> (a κ-sequence scene is named <family>_k<κ>)",
