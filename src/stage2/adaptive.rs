@@ -40,14 +40,15 @@ pub struct Adaptive {
     /// Largest step; the scene's `tau` is the first one.
     pub tau_max: f64,
     /// Smallest step: a step this short is accepted whatever its estimate, and a failure at it
-    /// ends the run. Absent: `tau` / 1000.
+    /// ends the run. Absent: `tau`/1000, but at least 1e-6 · `t_end` (and at most `tau`).
     #[serde(default)]
     pub tau_min: Option<f64>,
 }
 
 impl Adaptive {
-    pub fn tau_min(&self, tau: f64) -> f64 {
-        self.tau_min.unwrap_or(tau / 1000.0)
+    pub fn tau_min(&self, tau: f64, t_end: f64) -> f64 {
+        self.tau_min
+            .unwrap_or_else(|| (tau / 1000.0).max(1e-6 * t_end).min(tau))
     }
 }
 
@@ -223,7 +224,7 @@ mod tests {
             tau_max: 0.1,
             tau_min: None,
         };
-        let tmin = a.tau_min(0.01);
+        let tmin = a.tau_min(0.01, 1.0);
         assert_eq!(tmin, 1e-5);
         let mut c = StepControl::new(0.01);
         // No history: accepted at the proposal.

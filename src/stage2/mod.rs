@@ -469,11 +469,10 @@ fn adaptive_step(
     rec: &mut Record,
     good: &Good,
     a: &Adaptive,
-    tau0: f64,
+    tau_min: f64,
     target: f64,
     rebuild_period: Option<f64>,
 ) -> Result<crate::diffuse::evolution::StepStats, MorphError> {
-    let tau_min = a.tau_min(tau0);
     let ctl = rec
         .control
         .as_mut()
@@ -692,7 +691,7 @@ pub fn run(
                     &mut rec,
                     &good,
                     a,
-                    scene.tau,
+                    a.tau_min(scene.tau, scene.t_end),
                     target,
                     rebuild_period,
                 )

@@ -184,7 +184,7 @@ impl MorphScene {
         s.relax_time = Some(self.relax_time.unwrap_or(time));
         s.relax_tau = Some(self.relax_tau.unwrap_or(tau));
         if let Some(a) = &mut s.adaptive {
-            a.tau_min = Some(a.tau_min(self.tau));
+            a.tau_min = Some(a.tau_min(self.tau, self.t_end));
         }
         s
     }
@@ -302,7 +302,7 @@ impl Validate for MorphScene {
                     ),
                 ));
             }
-            let tmin = a.tau_min(self.tau);
+            let tmin = a.tau_min(self.tau, self.t_end);
             // Steps land on output times to 1e-9·t_end: a step must be far longer than that.
             if !(tmin >= 1e-6 * self.t_end && tmin <= self.tau) {
                 return Err(SceneError::field(
@@ -417,6 +417,11 @@ mod tests {
         s.validate("x.json").unwrap();
         assert_eq!(s.with_defaults().adaptive.unwrap().tau_min, Some(1e-4));
         // A fixed-step scene carries no `adaptive` key (its runs match those of older builds).
+        // The default tau_min is valid for a long run too (tau/1000 would be < 1e-6 · t_end).
+        let long = serde_json::json!({"t_end": 200.0, "adaptive": {"tol": 1e-3, "tau_max": 0.5}});
+        let s = scene(ddl.clone(), long);
+        s.validate("x.json").unwrap();
+        assert_eq!(s.with_defaults().adaptive.unwrap().tau_min, Some(1e-6 * 200.0));
         let fixed = serde_json::to_value(scene(ddl.clone(), serde_json::json!({})).with_defaults());
         assert!(fixed.unwrap().get("adaptive").is_none());
         for (field, a) in [
