@@ -672,7 +672,7 @@ def distance_to_mesh(points: np.ndarray, mesh: TriMesh, k: int = 16, chunk: int 
     Exact against the k triangles with nearest centroids; a triangle outside them has its
     centroid at least d_k (the k-th centroid distance) away, so none of its points is nearer
     than d_k - R, R the largest centroid-to-vertex distance of the mesh. Points whose answer is
-    not below that bound are done again with 4k candidates, until it is or all triangles are
+    above that bound are done again with 4k candidates, until it is or all triangles are
     candidates (the slivers of marching-tetrahedra surfaces need more than 16: with k = 16
     alone an isosurface of Fig 7.1 was 0.025 from itself).
     """
@@ -685,8 +685,9 @@ def distance_to_mesh(points: np.ndarray, mesh: TriMesh, k: int = 16, chunk: int 
     k = min(k, len(tris))
     while len(todo):
         done = []
-        for s in range(0, len(todo), chunk):
-            ids = todo[s:s + chunk]
+        step = max(1, chunk * 16 // k)  # rows of one pass: step · k, as for k = 16
+        for s in range(0, len(todo), step):
+            ids = todo[s:s + step]
             p = points[ids]
             if k == len(tris):
                 idx = np.broadcast_to(np.arange(k), (len(p), k))

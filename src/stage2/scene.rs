@@ -305,13 +305,23 @@ impl Validate for MorphScene {
             let tmin = a.tau_min(self.tau, self.t_end);
             // Steps land on output times to 1e-9·t_end: a step must be far longer than that.
             if !(tmin >= 1e-6 * self.t_end && tmin <= self.tau) {
+                // Without a given tau_min the default is tau itself here: tau is what is wrong.
+                let field = match a.tau_min {
+                    Some(_) => "adaptive.tau_min",
+                    None => "tau",
+                };
                 return Err(SceneError::field(
                     file,
-                    "adaptive.tau_min",
+                    field,
                     format!(
-                        "must lie in [1e-6 · t_end = {}, tau = {}] (got {tmin})",
+                        "adaptive.tau_min must lie in [1e-6 · t_end = {}, tau = {}] (got {tmin}{})",
                         1e-6 * self.t_end,
-                        self.tau
+                        self.tau,
+                        if a.tau_min.is_some() {
+                            ""
+                        } else {
+                            ", the default"
+                        }
                     ),
                 ));
             }
@@ -421,7 +431,10 @@ mod tests {
         let long = serde_json::json!({"t_end": 200.0, "adaptive": {"tol": 1e-3, "tau_max": 0.5}});
         let s = scene(ddl.clone(), long);
         s.validate("x.json").unwrap();
-        assert_eq!(s.with_defaults().adaptive.unwrap().tau_min, Some(1e-6 * 200.0));
+        assert_eq!(
+            s.with_defaults().adaptive.unwrap().tau_min,
+            Some(1e-6 * 200.0)
+        );
         let fixed = serde_json::to_value(scene(ddl.clone(), serde_json::json!({})).with_defaults());
         assert!(fixed.unwrap().get("adaptive").is_none());
         for (field, a) in [
@@ -456,6 +469,10 @@ mod tests {
             assert!(err.to_string().contains(field), "{err}");
             assert!(err.to_string().contains("x.json"), "{err}");
         }
+        // A tau below 1e-6 · t_end leaves no valid default tau_min: the error names `tau`.
+        let tiny = serde_json::json!({"tau": 1e-7, "adaptive": {"tol": 1e-3, "tau_max": 0.5}});
+        let err = scene(ddl.clone(), tiny).validate("x.json").unwrap_err();
+        assert!(err.to_string().contains("field `tau`"), "{err}");
         // The steady window must hold two rows at the longest step.
         let st = serde_json::json!({
             "adaptive": {"tol": 1e-3, "tau_max": 0.5},
