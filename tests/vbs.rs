@@ -25,49 +25,36 @@ use capsid::stiffness::{
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+/// Stage one of `stages/test/<name>.json` into the target's tmp dir; asserts its particle count.
+fn stage_one_test(name: &str, particles: usize) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("capsid-vbs-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("stages/test/{name}.json")),
+    )
+    .unwrap();
+    let sc: PfcScene = serde_json::from_str(&text).unwrap();
+    let opts = RunOptions {
+        progress: false,
+        ..RunOptions::default()
+    };
+    let art = stage1::run(&sc, &dir, &opts).unwrap();
+    assert_eq!(art.summary.n_particles, particles);
+    dir.join("defects.json")
+}
+
 /// Stage one of `stages/test/t9.json` (the Fig 7.6 9-particle scene, 0.6 s), once per process.
 fn stage_one_n9() -> &'static Path {
     static ART: OnceLock<PathBuf> = OnceLock::new();
-    ART.get_or_init(|| {
-        let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
-            .join(format!("capsid-vbs-{}-t9", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let text = std::fs::read_to_string(
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("stages/test/t9.json"),
-        )
-        .unwrap();
-        let sc: PfcScene = serde_json::from_str(&text).unwrap();
-        let opts = RunOptions {
-            progress: false,
-            ..RunOptions::default()
-        };
-        let art = stage1::run(&sc, &dir, &opts).unwrap();
-        assert_eq!(art.summary.n_particles, 9);
-        dir.join("defects.json")
-    })
+    ART.get_or_init(|| stage_one_test("t9", 9))
 }
 
 /// Stage one of `stages/test/t12.json` (12 five-fold particles on R = 6.3, 0.3 s), once per
 /// process.
 fn stage_one_n12() -> &'static Path {
     static ART: OnceLock<PathBuf> = OnceLock::new();
-    ART.get_or_init(|| {
-        let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
-            .join(format!("capsid-vbs-{}-t12", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let text = std::fs::read_to_string(
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("stages/test/t12.json"),
-        )
-        .unwrap();
-        let sc: PfcScene = serde_json::from_str(&text).unwrap();
-        let opts = RunOptions {
-            progress: false,
-            ..RunOptions::default()
-        };
-        let art = stage1::run(&sc, &dir, &opts).unwrap();
-        assert_eq!(art.summary.n_particles, 12);
-        dir.join("defects.json")
-    })
+    ART.get_or_init(|| stage_one_test("t12", 12))
 }
 
 fn norm(x: [f64; 3]) -> f64 {
