@@ -34,8 +34,8 @@ fn run_columns(s: &MorphSummary) -> String {
     )
 }
 
-/// Stage one of `stage1_scene` into `dir`, and the stage-two `stage2_scene` cut to `steps` steps.
-fn prepare(stage1_scene: &str, dir: &Path, stage2_scene: &str, steps: usize) -> MorphScene {
+/// Stage one of `stage1_scene` into `dir`.
+fn stage_one(stage1_scene: &str, dir: &Path) {
     let s1: PfcScene = scene::load(Path::new(stage1_scene)).expect("stage-one scene");
     stage1::run(
         &s1,
@@ -46,6 +46,11 @@ fn prepare(stage1_scene: &str, dir: &Path, stage2_scene: &str, steps: usize) -> 
         },
     )
     .expect("stage one");
+}
+
+/// Stage one of `stage1_scene` into `dir`, and the stage-two `stage2_scene` cut to `steps` steps.
+fn prepare(stage1_scene: &str, dir: &Path, stage2_scene: &str, steps: usize) -> MorphScene {
+    stage_one(stage1_scene, dir);
     let mut sc: MorphScene = scene::load(Path::new(stage2_scene)).expect("stage-two scene");
     sc.t_end = steps as f64 * sc.tau;
     sc.output_times = vec![0.0, sc.t_end];
@@ -367,17 +372,8 @@ fn margin(tmp: &Path, opts: &Stage2Options) {
 /// The whole Fig 7.1 run with the fixed step and with the adaptive step (tol 10⁻² as in
 /// `stages/fig7_1_adaptive.json`, and 10⁻³), one after the other.
 fn adaptive(tmp: &Path, opts: &Stage2Options) {
-    let s1: PfcScene = scene::load(Path::new("stages/fig7_s1_n32.json")).expect("stage-one scene");
     let dir = tmp.join("s1a");
-    stage1::run(
-        &s1,
-        &dir,
-        &RunOptions {
-            progress: false,
-            ..Default::default()
-        },
-    )
-    .expect("stage one");
+    stage_one("stages/fig7_s1_n32.json", &dir);
     let fixed: MorphScene = scene::load(Path::new("stages/fig7_1.json")).expect("stage-two scene");
     let ad: MorphScene =
         scene::load(Path::new("stages/fig7_1_adaptive.json")).expect("stage-two scene");

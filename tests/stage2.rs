@@ -216,6 +216,13 @@ fn read_json(p: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
 }
 
+/// A run's timeseries.json without its wall times (what a resumed run must repeat bitwise).
+fn series(d: &Path) -> serde_json::Value {
+    let mut v = read_json(&d.join("timeseries.json"));
+    v.as_object_mut().unwrap().remove("wall_s");
+    v
+}
+
 /// A run's checkpoint: its JSON header and its arrays by name.
 fn read_ckpt(dir: &Path) -> (serde_json::Value, Vec<(String, Vec<f64>)>) {
     stage2::read_checkpoint(&dir.join(stage2::CHECKPOINT_FILE)).unwrap()
@@ -632,11 +639,6 @@ fn resume_reproduces_the_straight_run_bitwise() {
         (sa.mean_phi_iterations, sa.mean_rho_iterations),
         (sb.mean_phi_iterations, sb.mean_rho_iterations)
     );
-    let series = |d: &Path| {
-        let mut v = read_json(&d.join("timeseries.json"));
-        v.as_object_mut().unwrap().remove("wall_s");
-        v
-    };
     let (ta, tb) = (series(&a), series(&b));
     assert_eq!(ta["time"].as_array().unwrap().len(), 7);
     for k in ["phi_iterations", "rho_iterations"] {
@@ -1542,11 +1544,6 @@ fn steady_stop_after_resume_is_bitwise() {
         sa.final_energies.helfrich.to_bits(),
         sb.final_energies.helfrich.to_bits()
     );
-    let series = |d: &Path| {
-        let mut v = read_json(&d.join("timeseries.json"));
-        v.as_object_mut().unwrap().remove("wall_s");
-        v
-    };
     assert_eq!(series(&a), series(&b));
     assert_eq!(sa.surfaces, sb.surfaces);
     std::fs::remove_dir_all(a).unwrap();
@@ -1953,11 +1950,6 @@ fn adaptive_resume_is_bitwise() {
             assert_eq!(has, history, "{}", c["control"]);
             assert_eq!(c["control"]["tau_last"].as_f64().unwrap() > 0.0, history);
         });
-        let series = |d: &Path| {
-            let mut v = read_json(&d.join("timeseries.json"));
-            v.as_object_mut().unwrap().remove("wall_s");
-            v
-        };
         let (ta, tb) = (series(&a), series(&b));
         assert_eq!(ta, tb);
         assert!(!ta["tau"].as_array().unwrap().is_empty());
@@ -1980,4 +1972,65 @@ fn adaptive_resume_is_bitwise() {
         std::fs::remove_dir_all(a).unwrap();
         std::fs::remove_dir_all(b).unwrap();
     }
+}
+
+/// A checkpoint whose arrays do not fit is refused naming the array: the adaptive history
+/// missing, or a field of the wrong length; the file is left as it was.
+#[test]
+fn checkpoint_with_a_missing_or_short_array_is_refused() {
+    let sc = morph_scene(serde_json::json!({
+        "t_end": 0.02, "output_times": [0.0, 0.02], "rebuild_every": 0,
+        "adaptive": {"tol": 1e-3, "tau_max": 0.005}
+    }));
+    let d = tmpdir("ckpt-arrays");
+    let stop = Stage2Options {
+        stop_after: Some(3),
+        ..quiet()
+    };
+    assert!(matches!(
+        stage2::run(&sc, stage_one(), &d, &stop).unwrap(),
+        Outcome::Stopped { step: 3 }
+    ));
+    let ck = d.join(stage2::CHECKPOINT_FILE);
+    let (head, arrays) = read_ckpt(&d);
+    let resume = Stage2Options {
+        resume: true,
+        ..quiet()
+    };
+    let cases: [(&str, &str); 2] = [
+        ("adaptive.phi_prev", "is missing"),
+        ("state.rho", "entries"),
+    ];
+    for (name, what) in cases {
+        let mut named: Vec<(&str, Vec<f64>)> = arrays
+            .iter()
+            .filter(|(n, _)| what != "is missing" || n != name)
+            .map(|(n, a)| (n.as_str(), a.clone()))
+            .collect();
+        if what == "entries" {
+            named.iter_mut().find(|(n, _)| *n == name).unwrap().1.pop();
+        }
+        let slices: Vec<(&str, &[f64])> = named.iter().map(|(n, a)| (*n, a.as_slice())).collect();
+        capsid::io::write_checked_binary(
+            &ck,
+            stage2::CHECKPOINT_SCHEMA,
+            stage2::CHECKPOINT_VERSION,
+            &head,
+            &slices,
+        )
+        .unwrap();
+        let before = std::fs::read(&ck).unwrap();
+        let e = stage2::run(&sc, stage_one(), &d, &resume)
+            .err()
+            .expect("must be refused");
+        let msg = e.to_string();
+        assert!(
+            matches!(e, Stage2Error::Checkpoint { .. })
+                && msg.contains(&format!("`{name}`"))
+                && msg.contains(what),
+            "{msg}"
+        );
+        assert_eq!(std::fs::read(&ck).unwrap(), before);
+    }
+    std::fs::remove_dir_all(&d).unwrap();
 }

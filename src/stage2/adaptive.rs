@@ -202,6 +202,15 @@ pub fn clip(tau: f64, t: f64, target: f64) -> (f64, bool) {
 mod tests {
     use super::*;
 
+    /// tol 10⁻³, tau_max 0.1, the default tau_min.
+    fn tol_1e3() -> Adaptive {
+        Adaptive {
+            tol: 1e-3,
+            tau_max: 0.1,
+            tau_min: None,
+        }
+    }
+
     #[test]
     fn estimate_is_exact_for_a_quadratic() {
         // x(t) = a t² + b t + c per entry, uneven steps: err = (τ_n²/2)·x_tt = a τ_n².
@@ -219,11 +228,7 @@ mod tests {
 
     #[test]
     fn the_proposal_follows_the_square_root_rule_within_its_limits() {
-        let a = Adaptive {
-            tol: 1e-3,
-            tau_max: 0.1,
-            tau_min: None,
-        };
+        let a = tol_1e3();
         let tmin = a.tau_min(0.01, 1.0);
         assert_eq!(tmin, 1e-5);
         let mut c = StepControl::new(0.01);
@@ -253,11 +258,7 @@ mod tests {
     /// The controller goes through the checkpoint's JSON header before any step and after some.
     #[test]
     fn controller_round_trips_through_json() {
-        let a = Adaptive {
-            tol: 1e-3,
-            tau_max: 0.1,
-            tau_min: None,
-        };
+        let a = tol_1e3();
         let mut c = StepControl::new(0.01);
         let back: StepControl = serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
         assert_eq!(back, c);
@@ -271,11 +272,7 @@ mod tests {
     /// A landing step keeps the proposal unless its own estimate predicts it too long.
     #[test]
     fn a_landing_step_keeps_the_proposal_it_can_support() {
-        let a = Adaptive {
-            tol: 1e-3,
-            tau_max: 0.1,
-            tau_min: None,
-        };
+        let a = tol_1e3();
         let mut c = StepControl::new(0.05);
         // Landing step of 0.001 with err = tol/100: predicts 0.009 < 0.05.
         let v = c.judge(&a, 1e-5, 0.001, true, Some(1e-5));

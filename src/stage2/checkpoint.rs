@@ -208,13 +208,13 @@ impl Checkpointer {
                 "belongs to another scene or artifact (field `scene`); remove it or run without --resume".into(),
             ));
         }
-        let names = ["state.phi", "state.rho", "state.mu", "kappa_n"];
         let mut arrays = arrays;
-        let mut fields: Vec<Vec<f64>> = Vec::new();
-        for want in names {
+        // The array `want`, taken out of `arrays`, of one value per cell; `why` says why it must
+        // be there.
+        let mut take = |want: &str, why: &str| -> Result<Vec<f64>, Stage2Error> {
             let Some(i) = arrays.iter().position(|(n, _)| n == want) else {
                 return Err(refuse(format!(
-                    "array `{want}` is missing; remove it or run without --resume"
+                    "array `{want}` is missing{why}; remove it or run without --resume"
                 )));
             };
             let (_, a) = arrays.swap_remove(i);
@@ -224,24 +224,18 @@ impl Checkpointer {
                     a.len()
                 )));
             }
-            fields.push(a);
-        }
+            Ok(a)
+        };
+        let phi = take("state.phi", "")?;
+        let rho = take("state.rho", "")?;
+        let mu = take("state.mu", "")?;
+        let kappa_n = take("kappa_n", "")?;
         let mut record = meta.record;
         if record.control.as_ref().is_some_and(|c| c.tau_last > 0.0) {
-            let want = HISTORY_ARRAY;
-            let Some(i) = arrays.iter().position(|(n, _)| n == want) else {
-                return Err(refuse(format!(
-                    "array `{want}` is missing (field `control` says the adaptive step has a history); remove it or run without --resume"
-                )));
-            };
-            let (_, phi) = arrays.swap_remove(i);
-            if phi.len() != cells {
-                return Err(refuse(format!(
-                    "array `{want}` has {} entries, {cells} expected; remove it or run without --resume",
-                    phi.len()
-                )));
-            }
-            record.history = Some(History { phi });
+            let why = " (field `control` says the adaptive step has a history)";
+            record.history = Some(History {
+                phi: take(HISTORY_ARRAY, why)?,
+            });
         }
         let rec = &record;
         let rows = rec.series.time.len();
@@ -263,10 +257,6 @@ impl Checkpointer {
                 "fields `next_output`, `surfaces` or `series` do not fit the scene's output times; remove it or run without --resume".into(),
             ));
         }
-        let kappa_n = fields.pop().expect("four fields");
-        let mu = fields.pop().expect("four fields");
-        let rho = fields.pop().expect("four fields");
-        let phi = fields.pop().expect("four fields");
         Ok(Resumed {
             state: MorphState {
                 phi,
