@@ -1532,6 +1532,44 @@ fn steady_criterion_does_not_stop_a_faceting_shell() {
     std::fs::remove_dir_all(dir).unwrap();
 }
 
+/// The trend measure (the least-squares slope over the window's rows) makes the same calls: it
+/// stops the settled sphere before its limit and lets the faceting shell run to t_end, its rates
+/// there far above the tolerances.
+#[test]
+fn trend_criterion_stops_a_settled_sphere_and_not_a_faceting_shell() {
+    let trend = |window: f64| {
+        let mut st = steady_fields();
+        st["window"] = serde_json::json!(window);
+        st["measure"] = serde_json::json!("trend");
+        st
+    };
+    let mut sphere = settled_sphere();
+    // Rows every 0.01: a window of 0.04 holds five.
+    sphere.steady = Some(serde_json::from_value(trend(0.04)).unwrap());
+    let dir = tmpdir("steady-trend-sphere");
+    let s = finished(stage2::run(&sphere, stage_one(), &dir, &quiet()).unwrap());
+    let stop = s.stop.clone().unwrap();
+    println!("settled sphere, trend: {stop:?}");
+    assert_eq!(stop.reason, "steady", "{stop:?}");
+    assert!(stop.time < 0.5 * sphere.t_end, "{stop:?}");
+    std::fs::remove_dir_all(dir).unwrap();
+
+    let shell = morph_scene(serde_json::json!({
+        "tau": 0.001, "t_end": 0.05, "output_times": [0.0, 0.05], "record_every": 2,
+        "rebuild_every": 10, "steady": trend(0.02)
+    }));
+    let dir = tmpdir("steady-trend-facet");
+    let s = finished(stage2::run(&shell, stage_one(), &dir, &quiet()).unwrap());
+    let stop = s.stop.clone().unwrap();
+    println!("faceting shell, trend: {stop:?}");
+    assert_eq!(stop.reason, "t_end", "{stop:?}");
+    assert!(
+        stop.asphericity_rate.unwrap() > 1e-2 || stop.energy_rate.unwrap() > 1e-2,
+        "{stop:?}"
+    );
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
 /// A run that stops at a steady state after a resume stops at the same step, bitwise.
 #[test]
 fn steady_stop_after_resume_is_bitwise() {

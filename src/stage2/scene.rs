@@ -278,6 +278,17 @@ impl Validate for MorphScene {
             pos(file, "steady.energy_rate", st.energy_rate)?;
             pos(file, "steady.asphericity_floor", st.asphericity_floor)?;
             let row = self.record_every as f64 * self.longest_step();
+            if st.measure == super::steady::Measure::Trend && st.window < 3.0 * row {
+                return Err(SceneError::field(
+                    file,
+                    "steady.window",
+                    format!(
+                        "with `measure` \"trend\" must be at least 3 · record_every · tau = {} (tau_max with `adaptive`) so that the slope is fitted to four rows or more (got {})",
+                        3.0 * row,
+                        st.window
+                    ),
+                ));
+            }
             if st.window < row || st.window >= self.t_end {
                 return Err(SceneError::field(
                     file,
@@ -478,8 +489,17 @@ mod tests {
             "adaptive": {"tol": 1e-3, "tau_max": 0.5},
             "steady": {"window": 0.3, "asphericity_rate": 1e-3, "energy_rate": 1e-3}
         });
+        let err = scene(ddl.clone(), st).validate("x.json").unwrap_err();
+        assert!(err.to_string().contains("steady.window"), "{err}");
+        // The trend measure needs four rows in the window.
+        let st = serde_json::json!({
+            "tau": 0.01, "record_every": 10, "t_end": 2.0,
+            "steady": {"window": 0.25, "asphericity_rate": 1e-3, "energy_rate": 1e-3,
+                       "measure": "trend"}
+        });
         let err = scene(ddl, st).validate("x.json").unwrap_err();
         assert!(err.to_string().contains("steady.window"), "{err}");
+        assert!(err.to_string().contains("four rows"), "{err}");
     }
 
     #[test]
