@@ -179,7 +179,10 @@ mod tests {
         let (ta, te) = steady_rates(&s, &steady(Measure::Trend), false).unwrap();
         // Window [1, 2]: 11 rows, slope of A 1e-4 per unit time over its mean 1.15e-3.
         assert!((ra - 1e-4 / 1.15e-3).abs() < 1e-12, "{ra}");
-        assert!((ta - ra).abs() < 1e-12 && (te - re).abs() < 1e-12, "{ta} {te} {ra} {re}");
+        assert!(
+            (ta - ra).abs() < 1e-12 && (te - re).abs() < 1e-12,
+            "{ta} {te} {ra} {re}"
+        );
         assert!((re - 0.5 / 99.0).abs() < 1e-12, "{re}");
     }
 
