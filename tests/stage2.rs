@@ -1357,14 +1357,17 @@ fn band_phi_solver_matches_the_full_grid() {
 
 /// The box changes nothing once the band is off its walls: the artifact's scene (R = 6.3, DDL,
 /// ρ coupled, 4 steps, solved to 1e-11 as in `band_phi_solver_matches_the_full_grid`) with the
-/// margin L − R = 8.4 (the band reaches 7.7 from the interface at the defaults: core 5.9, pad and
+/// margin L − R = 8.1 (the band reaches 7.7 from the interface at the defaults: core 5.9, pad and
 /// ghost 1.8) and with it doubled (cell counts of the same parity, so the cell centres are the
-/// same points) ends in the same shape, Hausdorff distance ≤ 0.01 h, and A_κ, V_κ, F_Helfrich
-/// agree to 1e-6 relative, the bound of that test (measured 7e-8). At the scene's own margin 3.0
-/// the band and the profile's tail reach the walls (φ ≈ 10⁻³ there) and doubling it changed
-/// F_Helfrich by 2e-5, so this fails. Not asserted, open: F_PFC differs by 1.4e-4, the
-/// asphericity by 9e-6 and the Hausdorff distance is 2e-4; F_PFC and the ρ mass differ at t = 0
-/// already, before any step (the set-up of ρ, not the φ step).
+/// same points) ends in the same shape and energies to round-off: measured Hausdorff 4e-10,
+/// every energy, the ρ mass and the asphericity within 3e-12 relative. The cell counts are even
+/// (48³ → 76³), so no cell centre lies on the stage-one mesh's mirror planes x, y, z = 0. With
+/// odd counts (49³ → 77³) some do, and there the closest point of the ρ extension is a tie
+/// between two mirror facets, broken by the last bits of the centre's other coordinates, which
+/// differ between the boxes: F_PFC then differs by 1.4e-4 and the ρ mass by 1.3e-5 (at t = 0
+/// already), the asphericity by 9e-6, the φ side by < 1e-7 (docs/performance.md). At the
+/// scene's own margin 3.0 the band and the profile's tail reach the walls (φ ≈ 10⁻³ there) and
+/// doubling it changed F_Helfrich by 2e-5.
 #[test]
 fn doubling_the_box_margin_changes_neither_shape_nor_energies() {
     let run = |extra: serde_json::Value, name: &str| {
@@ -1375,8 +1378,8 @@ fn doubling_the_box_margin_changes_neither_shape_nor_energies() {
         (s, mesh)
     };
     let h = 0.6;
-    // 49 cells: L = 14.7.
-    let half0 = 0.5 * (49.0 - 1e-6) * h;
+    // 48 cells: L = 14.4.
+    let half0 = 0.5 * (48.0 - 1e-6) * h;
     let (s0, m0) = run(
         serde_json::json!({ "solver_tol": 1e-11, "box_half_width": half0 }),
         "margin1",
@@ -1409,14 +1412,17 @@ fn doubling_the_box_margin_changes_neither_shape_nor_energies() {
         rel(e0.rho_mass, e1.rho_mass)
     );
     assert_eq!(s0.steps, s1.steps);
-    assert!(hd <= 0.01 * h, "{hd}");
-    // The φ side: A_κ, V_κ and F_Helfrich.
+    assert!(hd <= 1e-6 * h, "{hd}");
+    // Both sides, φ and ρ, to round-off of the 1e-11 solves.
     for (a, b) in [
         (e0.a_kappa, e1.a_kappa),
         (e0.v_kappa, e1.v_kappa),
         (e0.helfrich, e1.helfrich),
+        (e0.pfc, e1.pfc),
+        (e0.rho_mass, e1.rho_mass),
+        (s0.asphericity, s1.asphericity),
     ] {
-        assert!(rel(a, b) < 1e-6, "{a} vs {b}");
+        assert!(rel(a, b) < 1e-9, "{a} vs {b}");
     }
 }
 
@@ -1552,6 +1558,7 @@ fn trend_criterion_stops_a_settled_sphere_and_not_a_faceting_shell() {
     println!("settled sphere, trend: {stop:?}");
     assert_eq!(stop.reason, "steady", "{stop:?}");
     assert!(stop.time < 0.5 * sphere.t_end, "{stop:?}");
+    assert!(stop.asphericity_rate.unwrap() < 1e-3 && stop.energy_rate.unwrap() < 1e-3);
     std::fs::remove_dir_all(dir).unwrap();
 
     let shell = morph_scene(serde_json::json!({
@@ -1566,6 +1573,30 @@ fn trend_criterion_stops_a_settled_sphere_and_not_a_faceting_shell() {
     assert!(
         stop.asphericity_rate.unwrap() > 1e-2 || stop.energy_rate.unwrap() > 1e-2,
         "{stop:?}"
+    );
+    // The rate reported is the slope of the written rows: recompute it from timeseries.json
+    // (rows from the last one at or before t − window), over the window mean (above the floor).
+    let ts = read_json(&dir.join("timeseries.json"));
+    let col = |k: &str| -> Vec<f64> {
+        ts[k]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
+    let (t, a) = (col("time"), col("asphericity"));
+    let j = t.iter().rposition(|&x| x <= 0.05 - 0.02 + 1e-12).unwrap();
+    let (t, a) = (&t[j..], &a[j..]);
+    let n = t.len() as f64;
+    let (tm, am) = (t.iter().sum::<f64>() / n, a.iter().sum::<f64>() / n);
+    let sty: f64 = t.iter().zip(a).map(|(x, y)| (x - tm) * (y - am)).sum();
+    let stt: f64 = t.iter().map(|x| (x - tm) * (x - tm)).sum();
+    let rate = (sty / stt).abs() / am.max(1e-3);
+    assert!(n >= 10.0, "{n} rows in the window");
+    assert!(
+        (rate - stop.asphericity_rate.unwrap()).abs() < 1e-9 * rate,
+        "recomputed {rate} against {stop:?}"
     );
     std::fs::remove_dir_all(dir).unwrap();
 }

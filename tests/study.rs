@@ -606,6 +606,10 @@ fn shape_run(
         "stiffness": stiffness,
         "steady": {"window": 5.0, "asphericity_rate": 1e-3, "energy_rate": 1e-3},
     });
+    // DDL's criterion measures the trend, as in stages/study/shape; VBS the default range.
+    if model == "ddl" {
+        s.scene["steady"]["measure"] = serde_json::json!("trend");
+    }
     s.particles_stage1 = n;
     s.particles_initial = n;
     s.particles_final = n - lost;
@@ -795,6 +799,8 @@ fn shape_study_recovers_each_series_and_the_power_law() {
     assert_eq!(d1["surface"], "surface_0001.vtu");
     assert_eq!(run("ddl_n32")["delta"], serde_json::Value::Null);
     assert_eq!(run("ddl_n32")["steady"], true);
+    assert_eq!(run("ddl_n32")["steady_measure"], "trend");
+    assert_eq!(d1["steady_measure"], "range");
     assert_eq!(run("ddl_n200")["lost_particles"], true);
     let lost = js["lost_particles"].as_array().unwrap();
     assert_eq!(lost.len(), 2);

@@ -278,7 +278,8 @@ impl Validate for MorphScene {
             pos(file, "steady.energy_rate", st.energy_rate)?;
             pos(file, "steady.asphericity_floor", st.asphericity_floor)?;
             let row = self.record_every as f64 * self.longest_step();
-            if st.measure == super::steady::Measure::Trend && st.window < 3.0 * row {
+            // The slack of `steady_rates`' window, so that exactly three rows are allowed.
+            if st.measure == super::steady::Measure::Trend && st.window < 3.0 * row * (1.0 - 1e-9) {
                 return Err(SceneError::field(
                     file,
                     "steady.window",
@@ -497,9 +498,15 @@ mod tests {
             "steady": {"window": 0.25, "asphericity_rate": 1e-3, "energy_rate": 1e-3,
                        "measure": "trend"}
         });
-        let err = scene(ddl, st).validate("x.json").unwrap_err();
+        let err = scene(ddl.clone(), st.clone())
+            .validate("x.json")
+            .unwrap_err();
         assert!(err.to_string().contains("steady.window"), "{err}");
         assert!(err.to_string().contains("four rows"), "{err}");
+        // Exactly three row intervals (0.3, which 3 · 0.1 misses by an ulp) are allowed.
+        let mut ok = st;
+        ok["steady"]["window"] = serde_json::json!(0.3);
+        scene(ddl, ok).validate("x.json").unwrap();
     }
 
     #[test]

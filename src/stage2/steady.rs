@@ -190,7 +190,7 @@ mod tests {
     /// trend test; the same jitter on a drift of 1 % per unit time fails both.
     #[test]
     fn trend_leaves_out_a_jitter_but_not_a_drift() {
-        let jit = |k: usize| if k % 2 == 0 { 1.0045 } else { 0.9955 };
+        let jit = |k: usize| if k.is_multiple_of(2) { 1.0045 } else { 0.9955 };
         let asph = vec![1e-3; 21];
         let flat: Vec<f64> = (0..21).map(|k| 100.0 * jit(k)).collect();
         let s = series(&asph, &flat);

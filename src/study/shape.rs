@@ -104,6 +104,9 @@ pub struct ShapeRun {
     pub steady: bool,
     /// Whether the scene had a steady-state criterion at all.
     pub steady_criterion: bool,
+    /// How its criterion measured the change over the window ("range" or "trend"; absent
+    /// without a criterion).
+    pub steady_measure: Option<String>,
     pub stop_reason: String,
     pub simulated_time: f64,
     pub steps: usize,
@@ -292,6 +295,12 @@ pub fn load_run(dir: &Path) -> Result<std::result::Result<ShapeRun, String>> {
         asphericity: s.asphericity,
         steady,
         steady_criterion: !s.scene["steady"].is_null(),
+        steady_measure: (!s.scene["steady"].is_null()).then(|| {
+            s.scene["steady"]["measure"]
+                .as_str()
+                .unwrap_or("range")
+                .to_string()
+        }),
         stop_reason: stop.reason.clone(),
         simulated_time: s.simulated_time,
         steps: s.steps,
