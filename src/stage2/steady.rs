@@ -98,22 +98,24 @@ pub fn steady_rates(series: &TimeSeries, st: &Steady, couple_density: bool) -> O
     let times = &series.time[j..=i];
     let asph = &series.asphericity[j..=i];
     let en: Vec<f64> = (j..=i).map(|k| energy(k).0).collect();
-    let change = |y: &[f64]| match st.measure {
+    // The change per unit time over `scale`; the range as (max − min) / (window · scale), the
+    // expression of the builds before `measure`, so that their stops are reproduced bitwise.
+    let rate = |y: &[f64], scale: f64| match st.measure {
         Measure::Range => {
             let (lo, hi) = y
                 .iter()
                 .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| {
                     (lo.min(x), hi.max(x))
                 });
-            (hi - lo) / st.window
+            (hi - lo) / (st.window * scale)
         }
-        Measure::Trend => slope(times, y).abs(),
+        Measure::Trend => slope(times, y).abs() / scale,
     };
     let amean = asph.iter().sum::<f64>() / asph.len() as f64;
     let scale = energy(i).1.max(1e-300);
     Some((
-        change(asph) / amean.abs().max(st.asphericity_floor),
-        change(&en) / scale,
+        rate(asph, amean.abs().max(st.asphericity_floor)),
+        rate(&en, scale),
     ))
 }
 
