@@ -223,6 +223,16 @@ fn series(d: &Path) -> serde_json::Value {
     v
 }
 
+/// One numeric column of a timeseries.json.
+fn column(ts: &serde_json::Value, k: &str) -> Vec<f64> {
+    ts[k]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect()
+}
+
 /// A run's checkpoint: its JSON header and its arrays by name.
 fn read_ckpt(dir: &Path) -> (serde_json::Value, Vec<(String, Vec<f64>)>) {
     stage2::read_checkpoint(&dir.join(stage2::CHECKPOINT_FILE)).unwrap()
@@ -1577,14 +1587,7 @@ fn trend_criterion_stops_a_settled_sphere_and_not_a_faceting_shell() {
     // The rate reported is the slope of the written rows: recompute it from timeseries.json
     // (rows from the last one at or before t − window), over the window mean (above the floor).
     let ts = read_json(&dir.join("timeseries.json"));
-    let col = |k: &str| -> Vec<f64> {
-        ts[k]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|x| x.as_f64().unwrap())
-            .collect()
-    };
+    let col = |k: &str| column(&ts, k);
     let (t, a) = (col("time"), col("asphericity"));
     let j = t.iter().rposition(|&x| x <= 0.05 - 0.02 + 1e-12).unwrap();
     let (t, a) = (&t[j..], &a[j..]);
@@ -1964,14 +1967,7 @@ fn adaptive_step_keeps_the_energy_falling_where_the_fixed_step_fails() {
     let dir = tmpdir("adapt-energy");
     let s = finished(stage2::run(&sc, stage_one(), &dir, &quiet()).unwrap());
     let ts = read_json(&dir.join("timeseries.json"));
-    let col = |k: &str| -> Vec<f64> {
-        ts[k]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_f64().unwrap())
-            .collect()
-    };
+    let col = |k: &str| column(&ts, k);
     let (fh, pa, pv) = (
         col("f_helfrich"),
         col("penalty_area"),

@@ -47,7 +47,7 @@ pub use outputs::{
 };
 pub use particles::{centroid, particles_3d, Particle3};
 pub use scene::{MorphScene, StiffnessModel};
-pub use steady::{steady_rates, Steady, StopInfo};
+pub use steady::{steady_rates, Measure, Steady, StopInfo};
 
 use crate::artifact::DefectsArtifact;
 use crate::diffuse::evolution::{layer_width, profile, Morph, MorphError, MorphParams, MorphState};

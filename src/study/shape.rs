@@ -25,7 +25,7 @@ use crate::io::{read_vtu, write_atomic, write_json, TriMeshData, LOCK_FILE};
 use crate::plot::{grid_svg, line_plot_svg, palette, LegendPos, LinePlot, Series, Style};
 use crate::rstar::RstarResult;
 use crate::stage2::particles::Particle3;
-use crate::stage2::{MorphSummary, CHECKPOINT_FILE};
+use crate::stage2::{Measure, MorphSummary, Steady, CHECKPOINT_FILE};
 use serde::Serialize;
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
@@ -104,9 +104,8 @@ pub struct ShapeRun {
     pub steady: bool,
     /// Whether the scene had a steady-state criterion at all.
     pub steady_criterion: bool,
-    /// How its criterion measured the change over the window ("range" or "trend"; absent
-    /// without a criterion).
-    pub steady_measure: Option<String>,
+    /// How its criterion measured the change over the window (absent without a criterion).
+    pub steady_measure: Option<Measure>,
     pub stop_reason: String,
     pub simulated_time: f64,
     pub steps: usize,
@@ -232,6 +231,15 @@ pub fn load_run(dir: &Path) -> Result<std::result::Result<ShapeRun, String>> {
             )))
         }
     };
+    // The scene's criterion read as stage two reads it (its defaults included).
+    let steady_measure = match &s.scene["steady"] {
+        Value::Null => None,
+        v => Some(
+            serde_json::from_value::<Steady>(v.clone())
+                .map_err(|e| invalid(format!("field `scene.steady`: {e}")))?
+                .measure,
+        ),
+    };
     let st = &s.scene["stiffness"];
     let model = st["kind"]
         .as_str()
@@ -294,13 +302,8 @@ pub fn load_run(dir: &Path) -> Result<std::result::Result<ShapeRun, String>> {
         defects_final: s.defects_final,
         asphericity: s.asphericity,
         steady,
-        steady_criterion: !s.scene["steady"].is_null(),
-        steady_measure: (!s.scene["steady"].is_null()).then(|| {
-            s.scene["steady"]["measure"]
-                .as_str()
-                .unwrap_or("range")
-                .to_string()
-        }),
+        steady_criterion: steady_measure.is_some(),
+        steady_measure,
         stop_reason: stop.reason.clone(),
         simulated_time: s.simulated_time,
         steps: s.steps,
