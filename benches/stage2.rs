@@ -6,9 +6,11 @@
 //! both density preconditioners; the Fig 7.3 scene (342 particles, 173³ cells) for 2 steps with the
 //! band solve (the whole-grid solve takes 200–244 s per step there, docs/performance.md); and a
 //! diffuse sphere at the Fig 7.1 radius scaled by 1, 2, 3 (φ step alone, band solve), whose cost
-//! should grow like R². Absolute times are noisy on shared machines; compare the rows of one run.
+//! should grow like R², and the Fig 7.1 sphere at κ = h = 0.6 and 0.3 (φ step alone), whose
+//! ratio splits the cost of a thinner interface into core cells, iterations and cost per cell.
+//! Absolute times are noisy on shared machines; compare the rows of one run.
 //! `cargo bench --bench stage2 -- fig7_3 sphere` runs only the sections named (fig7_1, n93,
-//! fig7_4, fig7_3, sphere, margin); `margin` (Fig 7.1 and the 93-particle scene with the box
+//! fig7_4, fig7_3, sphere, thin, margin); `margin` (Fig 7.1 and the 93-particle scene with the box
 //! margin doubled) runs only when named, and so does `adaptive` (the whole Fig 7.1 run, T = 1,
 //! with the fixed τ = 0.001 and with the adaptive step of `stages/fig7_1_adaptive.json` at two
 //! tolerances: time, steps and the final shape's distance to the fixed-step run).
@@ -91,6 +93,9 @@ fn main() {
     }
     if wanted("sphere") {
         sphere_scaling();
+    }
+    if wanted("thin") {
+        thin_interface();
     }
     if named("margin") {
         margin(&tmp, &opts);
@@ -178,56 +183,115 @@ fn sphere_scaling() {
     println!();
     println!("| R | grid cells | φ core cells | s/step | s/step ÷ s/step(R = 11.5) | (R/11.5)² | µs per core cell | GMRES it/step | inner CG it/step |");
     println!("|---|---|---|---|---|---|---|---|---|");
-    let (h, kappa): (f64, f64) = (0.6, 0.6);
     let mut base = None;
     for scale in [1.0, 2.0, 3.0] {
         let r = 11.5 * scale;
-        let half = (15.0 / 11.5 * r / h).ceil() * h;
-        let grid = Grid::from_box([-half; 3], [half; 3], h).expect("grid");
-        let phi =
-            grid.sample(|x| profile(r - (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt(), kappa));
-        let n = grid.len();
-        let p = MorphParams {
-            kappa,
-            gamma: 1.0,
-            m_a: 15.0,
-            m_v: 0.0,
-            tau: 0.001,
-            epsilon: 0.4,
-            xi: 1e-6,
-            band_cut: 1e-3,
-            stabilization: 1.0,
-            couple_density: false,
-            solver_tol: 1e-8,
-            max_iters: 1000,
-            restart: 100,
-            tension: Default::default(),
-            phi_solver: PhiSolver::Band,
-            phi_band_tol: capsid::diffuse::evolution::DEFAULT_PHI_BAND_TOL,
-            preconditioner: Default::default(),
-            density_preconditioner: Default::default(),
-            printed_signs: false,
-        };
-        let mut m = Morph::new(grid, p, vec![120.0; n], phi, vec![-0.3; n]).expect("morph");
-        let steps = 3;
-        let (mut its, mut inner, mut core) = (0, 0, 0);
-        let t0 = std::time::Instant::now();
-        for _ in 0..steps {
-            let s = m.step().expect("step");
-            its += s.phi_iterations;
-            inner += s.phi_inner_iterations;
-            core = s.phi_cells;
-        }
-        let sps = t0.elapsed().as_secs_f64() / steps as f64;
-        let b = *base.get_or_insert(sps);
+        let row = phi_sphere(r, 0.6, 0.6, 15.0 / 11.5 * r);
+        let b = *base.get_or_insert(row.sps);
         println!(
-            "| {r:.1} | {n} | {core} | {sps:.3} | {:.2} | {:.0} | {:.2} | {:.1} | {:.1} |",
-            sps / b,
+            "| {r:.1} | {} | {} | {:.3} | {:.2} | {:.0} | {:.2} | {:.1} | {:.1} |",
+            row.cells,
+            row.core,
+            row.sps,
+            row.sps / b,
             scale * scale,
-            sps * 1e6 / core as f64,
-            its as f64 / steps as f64,
-            inner as f64 / steps as f64
+            row.sps * 1e6 / row.core as f64,
+            row.its,
+            row.inner
         );
+    }
+}
+
+/// The φ step alone of the Fig 7.1 sphere (R = 11.5) at κ = h = 0.6 and κ = h = 0.3, 3 steps
+/// each: how the cost of a thinner interface splits into core cells, iterations and cost per cell
+/// and iteration, in the box of Fig 7.1 (half-width 15, which cuts the κ = 0.6 band: it reaches
+/// r ≈ 18.6) and in one of half-width 20 (`cargo bench --bench stage2 -- thin`).
+fn thin_interface() {
+    println!();
+    println!("| box half-width | κ = h | grid cells | φ core cells | s/step | GMRES it/step | inner CG it/step | µs per core cell per GMRES it. |");
+    println!("|---|---|---|---|---|---|---|---|");
+    for half in [15.0, 20.0] {
+        let rows: Vec<PhiSphere> = [0.6, 0.3]
+            .iter()
+            .map(|&k| phi_sphere(11.5, k, k, half))
+            .collect();
+        for (k, row) in [0.6, 0.3].iter().zip(&rows) {
+            println!(
+                "| {half} | {k} | {} | {} | {:.3} | {:.1} | {:.1} | {:.3} |",
+                row.cells,
+                row.core,
+                row.sps,
+                row.its,
+                row.inner,
+                row.sps * 1e6 / (row.core as f64 * row.its)
+            );
+        }
+        let (a, b) = (&rows[0], &rows[1]);
+        println!(
+            "| {half} | ratio 0.3 / 0.6 | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |",
+            b.cells as f64 / a.cells as f64,
+            b.core as f64 / a.core as f64,
+            b.sps / a.sps,
+            b.its / a.its,
+            b.inner / a.inner,
+            (b.sps / (b.core as f64 * b.its)) / (a.sps / (a.core as f64 * a.its))
+        );
+    }
+}
+
+/// One row of [`sphere_scaling`] / [`thin_interface`].
+struct PhiSphere {
+    cells: usize,
+    core: usize,
+    sps: f64,
+    its: f64,
+    inner: f64,
+}
+
+/// Three φ steps (ρ frozen, κ_N = 120, τ = 0.001, M_A = 15, band solve) of a tanh sphere of
+/// radius `r` and width `kappa` on a grid of spacing `h` over [−half, half]³ (rounded up to h).
+fn phi_sphere(r: f64, h: f64, kappa: f64, half: f64) -> PhiSphere {
+    let half = (half / h).ceil() * h;
+    let grid = Grid::from_box([-half; 3], [half; 3], h).expect("grid");
+    let phi = grid.sample(|x| profile(r - (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt(), kappa));
+    let n = grid.len();
+    let p = MorphParams {
+        kappa,
+        gamma: 1.0,
+        m_a: 15.0,
+        m_v: 0.0,
+        tau: 0.001,
+        epsilon: 0.4,
+        xi: 1e-6,
+        band_cut: 1e-3,
+        stabilization: 1.0,
+        couple_density: false,
+        solver_tol: 1e-8,
+        max_iters: 1000,
+        restart: 100,
+        tension: Default::default(),
+        phi_solver: PhiSolver::Band,
+        phi_band_tol: capsid::diffuse::evolution::DEFAULT_PHI_BAND_TOL,
+        preconditioner: Default::default(),
+        density_preconditioner: Default::default(),
+        printed_signs: false,
+    };
+    let mut m = Morph::new(grid, p, vec![120.0; n], phi, vec![-0.3; n]).expect("morph");
+    let steps = 3;
+    let (mut its, mut inner, mut core) = (0, 0, 0);
+    let t0 = std::time::Instant::now();
+    for _ in 0..steps {
+        let s = m.step().expect("step");
+        its += s.phi_iterations;
+        inner += s.phi_inner_iterations;
+        core = s.phi_cells;
+    }
+    PhiSphere {
+        cells: n,
+        core,
+        sps: t0.elapsed().as_secs_f64() / steps as f64,
+        its: its as f64 / steps as f64,
+        inner: inner as f64 / steps as f64,
     }
 }
 

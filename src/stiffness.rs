@@ -24,7 +24,6 @@
 
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
 use rayon::prelude::*;
-use std::collections::HashMap;
 
 /// δκ_N of the paper (§5.1): the floor added to κ_N so that the problem does not degenerate.
 pub const DEFAULT_DELTA: f64 = 1e-4;
@@ -127,9 +126,118 @@ pub struct Ddl {
     m_n: f64,
     a: f64,
     delta: f64,
-    /// Uniform bins of side `a`: since κ_N saturates at distance `a`, only the defects in the 27
-    /// bins around a query point can matter, which makes a query O(defects per bin).
-    bins: HashMap<[i64; 3], Vec<u32>>,
+    bins: Bins,
+}
+
+/// Uniform bins of side `side ≥ a` over the defects' bounding box, stored densely (CSR): since
+/// κ_N saturates at distance `a`, only the defects in the 27 bins around a query point can
+/// matter, which makes a query O(defects per bin) with no hashing. The side is `a` unless the
+/// box would hold more than [`Bins::MAX`] bins; a larger side only adds candidates, each checked
+/// by its true distance.
+#[derive(Clone, Debug)]
+struct Bins {
+    side: f64,
+    /// Bin coordinates of the box's first bin, and the box's size in bins.
+    lo: [i64; 3],
+    dims: [i64; 3],
+    /// Defects of local bin b (x fastest): `ids[start[b]..start[b + 1]]`, ascending.
+    start: Vec<u32>,
+    ids: Vec<u32>,
+}
+
+impl Bins {
+    const MAX: i64 = 1 << 21;
+
+    #[inline]
+    fn bin(p: [f64; 3], side: f64) -> [i64; 3] {
+        // `as` saturates for huge quotients, and neighbouring bins use saturating arithmetic.
+        p.map(|v| (v / side).floor() as i64)
+    }
+
+    fn new(points: &[[f64; 3]], a: f64) -> Self {
+        let mut side = a;
+        let (lo, dims) = loop {
+            let keys = points.iter().map(|&p| Self::bin(p, side));
+            let (lo, hi) = keys.fold(([i64::MAX; 3], [i64::MIN; 3]), |(lo, hi), c| {
+                (
+                    [0, 1, 2].map(|k| lo[k].min(c[k])),
+                    [0, 1, 2].map(|k| hi[k].max(c[k])),
+                )
+            });
+            if points.is_empty() {
+                break ([0; 3], [0; 3]);
+            }
+            let dims = [0, 1, 2].map(|k| hi[k].saturating_sub(lo[k]).saturating_add(1));
+            if dims
+                .iter()
+                .try_fold(1i64, |n, &d| n.checked_mul(d))
+                .is_some_and(|n| n <= Self::MAX)
+            {
+                break (lo, dims);
+            }
+            side *= 2.0;
+        };
+        let nbins = (dims[0] * dims[1] * dims[2]) as usize;
+        let local = |p: [f64; 3]| {
+            let c = Self::bin(p, side);
+            (((c[2] - lo[2]) * dims[1] + (c[1] - lo[1])) * dims[0] + (c[0] - lo[0])) as usize
+        };
+        let mut start = vec![0u32; nbins + 1];
+        for &p in points {
+            start[local(p) + 1] += 1;
+        }
+        for b in 0..nbins {
+            start[b + 1] += start[b];
+        }
+        let mut next = start.clone();
+        let mut ids = vec![0u32; points.len()];
+        for (i, &p) in points.iter().enumerate() {
+            let b = local(p);
+            ids[next[b] as usize] = i as u32;
+            next[b] += 1;
+        }
+        Bins {
+            side,
+            lo,
+            dims,
+            start,
+            ids,
+        }
+    }
+
+    /// Calls `f` with every point id in the 27 bins around `x` (finite).
+    #[inline]
+    fn for_each_near(&self, x: [f64; 3], mut f: impl FnMut(u32)) {
+        let c = Self::bin(x, self.side);
+        // Local coordinates of x's bin; a bin more than one away from the box sees nothing.
+        let l = [0, 1, 2].map(|k| c[k].saturating_sub(self.lo[k]));
+        if (0..3).any(|k| l[k] < -1 || l[k] > self.dims[k]) {
+            return;
+        }
+        for dz in -1i64..=1 {
+            let z = l[2] + dz;
+            if z < 0 || z >= self.dims[2] {
+                continue;
+            }
+            for dy in -1i64..=1 {
+                let y = l[1] + dy;
+                if y < 0 || y >= self.dims[1] {
+                    continue;
+                }
+                let row = (z * self.dims[1] + y) * self.dims[0];
+                let (x0, x1) = ((l[0] - 1).max(0), (l[0] + 1).min(self.dims[0] - 1));
+                if x0 > x1 {
+                    continue;
+                }
+                // Bins x0..=x1 of a row are contiguous in the CSR.
+                let (s, e) = (
+                    self.start[(row + x0) as usize] as usize,
+                    self.start[(row + x1) as usize + 1] as usize,
+                );
+                self.ids[s..e].iter().for_each(|&i| f(i));
+            }
+        }
+    }
 }
 
 impl Ddl {
@@ -152,10 +260,7 @@ impl Ddl {
                 requirement: "too many defects",
             });
         }
-        let mut bins: HashMap<[i64; 3], Vec<u32>> = HashMap::new();
-        for (i, &p) in defects.iter().enumerate() {
-            bins.entry(Self::bin(p, a)).or_default().push(i as u32);
-        }
+        let bins = Bins::new(&defects, a);
         Ok(Ddl {
             defects,
             m_n,
@@ -165,37 +270,15 @@ impl Ddl {
         })
     }
 
-    #[inline]
-    fn bin(p: [f64; 3], a: f64) -> [i64; 3] {
-        // `as` saturates for huge quotients; neighbouring bins use saturating arithmetic, so
-        // far-away points cannot overflow (they only share saturated bins, which is still exact
-        // because every candidate is checked by its true distance).
-        p.map(|v| (v / a).floor() as i64)
-    }
-
     /// Distance from `x` to the nearest defect, capped at `a`.
     pub fn capped_distance(&self, x: [f64; 3]) -> f64 {
         if !is_finite3(x) {
             return f64::NAN;
         }
-        let c = Self::bin(x, self.a);
         let mut best2 = self.a * self.a;
-        for dz in -1i64..=1 {
-            for dy in -1i64..=1 {
-                for dx in -1i64..=1 {
-                    let key = [
-                        c[0].saturating_add(dx),
-                        c[1].saturating_add(dy),
-                        c[2].saturating_add(dz),
-                    ];
-                    if let Some(ids) = self.bins.get(&key) {
-                        for &i in ids {
-                            best2 = best2.min(dist2(x, self.defects[i as usize]));
-                        }
-                    }
-                }
-            }
-        }
+        self.bins.for_each_near(x, |i| {
+            best2 = best2.min(dist2(x, self.defects[i as usize]));
+        });
         best2.sqrt().min(self.a)
     }
 
@@ -579,6 +662,36 @@ mod tests {
                 .fold(f64::INFINITY, f64::min)
                 .min(crate::potential::LATTICE_SPACING);
             assert!(close(*k, 3.0 * d + DEFAULT_DELTA, 1e-14), "{k} vs {d}");
+        }
+    }
+
+    #[test]
+    fn ddl_bins_widen_for_spread_defects() {
+        // Defect clusters far apart (the bins of side a would number more than Bins::MAX) and at
+        // huge coordinates: the wider bins still give the brute-force distance.
+        let mut rng = SplitMix64::new(11);
+        let a = 0.5;
+        for far in [1e6, 1e300] {
+            let centres = [[-far, 0.0, 0.0], [far, 0.0, 3.0], [0.0, far, -far]];
+            let defects: Vec<[f64; 3]> = (0..90)
+                .map(|i| {
+                    let c = centres[i % 3];
+                    [0, 1, 2].map(|k| c[k] + rng.range(-2.0, 2.0))
+                })
+                .collect();
+            let ddl = Ddl::new(defects.clone(), 1.0, a, DEFAULT_DELTA).unwrap();
+            assert!(ddl.bins.side > a, "{far}: side {}", ddl.bins.side);
+            for i in 0..600 {
+                let c = centres[i % 3];
+                let x = [0, 1, 2].map(|k| c[k] + rng.range(-3.0, 3.0));
+                let d = defects
+                    .iter()
+                    .map(|&p| dist2(x, p).sqrt())
+                    .fold(f64::INFINITY, f64::min)
+                    .min(a);
+                assert_eq!(ddl.capped_distance(x), d, "{far}: {x:?}");
+            }
+            assert_eq!(ddl.capped_distance([0.0; 3]), a);
         }
     }
 

@@ -1041,6 +1041,9 @@ impl Morph {
                 .map(|l| 1.0 / (sk * band.faces(l) * inv_h2 + q_mass[l]))
                 .collect();
             let q_apply = |x: &[f64], y: &mut [f64]| band.second_order(-sk, &q_mass, x, y);
+            let q_residual = |x: &[f64], r: &[f64], out: &mut [f64]| {
+                band.second_order_residual(-sk, &q_mass, x, r, out)
+            };
             let coarse = PhiCoarse::new(
                 &band,
                 grid,
@@ -1051,7 +1054,14 @@ impl Morph {
             );
             // CG preconditioner for Q: the two-level cycle, Jacobi without a coarse space.
             let q_precond = |r: &[f64], z: &mut [f64]| match &coarse {
-                Some(cs) => cs.cycle(&q_apply, &q_inv_diag, PHI_SMOOTHER_WEIGHT, r, z),
+                Some(cs) => cs.cycle(
+                    &q_apply,
+                    &q_residual,
+                    &q_inv_diag,
+                    PHI_SMOOTHER_WEIGHT,
+                    r,
+                    z,
+                ),
                 None => {
                     for l in 0..nc {
                         z[l] = r[l] * q_inv_diag[l];
@@ -1063,14 +1073,16 @@ impl Morph {
             // Q⁻¹r by CG from 0, stopped at PHI_INNER_TOL; its last iterate on a stall or a
             // breakdown (FGMRES takes any preconditioner; only the true residual decides).
             let q_solve = |r: &[f64], z: &mut [f64]| {
-                z.iter_mut().for_each(|v| *v = 0.0);
                 let its = conjugate_gradient(
                     &q_apply,
                     &q_precond,
                     r,
                     z,
-                    PHI_INNER_TOL,
-                    PHI_INNER_MAX,
+                    true,
+                    CgStop {
+                        tol: PHI_INNER_TOL,
+                        max_iters: PHI_INNER_MAX,
+                    },
                     pool,
                 )
                 .unwrap_or_else(|e| {
@@ -1250,8 +1262,11 @@ impl Morph {
                 pre,
                 &rhs,
                 x,
-                p.solver_tol,
-                p.max_iters,
+                false,
+                CgStop {
+                    tol: p.solver_tol,
+                    max_iters: p.max_iters,
+                },
                 &self.pool,
             )
         };
@@ -1416,17 +1431,41 @@ impl Drop for Scratch<'_> {
     }
 }
 
-/// Preconditioned conjugate gradients for the SPD density system (`precond` applies M⁻¹, SPD);
-/// its vectors come from `pool`.
+/// y_i = f(y_i, x_i) for every i, in parallel chunks for long vectors (bitwise the serial loop).
+fn elementwise(y: &mut [f64], x: &[f64], f: impl Fn(&mut f64, f64) + Sync) {
+    const PAR_MIN: usize = 1 << 14;
+    assert_eq!(y.len(), x.len());
+    if y.len() >= PAR_MIN {
+        y.par_chunks_mut(4096)
+            .zip(x.par_chunks(4096))
+            .for_each(|(y, x)| y.iter_mut().zip(x).for_each(|(y, &x)| f(y, x)));
+    } else {
+        y.iter_mut().zip(x).for_each(|(y, &x)| f(y, x));
+    }
+}
+
+/// When [`conjugate_gradient`] stops: relative residual `tol`, or `max_iters` iterations.
+#[derive(Clone, Copy, Debug)]
+struct CgStop {
+    tol: f64,
+    max_iters: usize,
+}
+
+/// Preconditioned conjugate gradients for an SPD system (`precond` applies M⁻¹, SPD); its
+/// vectors come from `pool`. With `from_zero` the start is x = 0 (x is zeroed and its product,
+/// which is 0, is not formed: r = b). The preconditioner is not applied after the last allowed
+/// iteration, whose direction would go unused; iterates and results are those of the textbook
+/// loop, bitwise (test `cg_skips_only_unused_products`).
 fn conjugate_gradient(
     a: &dyn Fn(&[f64], &mut [f64]),
     precond: &dyn Fn(&[f64], &mut [f64]),
     b: &[f64],
     x: &mut [f64],
-    tol: f64,
-    max_iters: usize,
+    from_zero: bool,
+    stop: CgStop,
     pool: &Pool,
 ) -> Result<usize, KrylovError> {
+    let CgStop { tol, max_iters } = stop;
     let n = b.len();
     let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
     let bnorm = dot(b, b).sqrt();
@@ -1434,26 +1473,36 @@ fn conjugate_gradient(
         x.iter_mut().for_each(|v| *v = 0.0);
         return Ok(0);
     }
-    let mut ax = pool.scratch(n);
     let mut r = pool.scratch(n);
     let mut z = pool.scratch(n);
     let mut pvec = pool.scratch(n);
     let mut ap = pool.scratch(n);
-    a(x, &mut ax);
-    for i in 0..n {
-        r[i] = b[i] - ax[i];
+    if from_zero {
+        x.iter_mut().for_each(|v| *v = 0.0);
+        r.copy_from_slice(b);
+    } else {
+        a(x, &mut ap);
+        for i in 0..n {
+            r[i] = b[i] - ap[i];
+        }
     }
     precond(&r, &mut z);
     pvec.copy_from_slice(&z);
     let mut rz = dot(&r, &z);
+    let mut rn = dot(&r, &r).sqrt();
+    if max_iters == 0 {
+        return Err(KrylovError::NoConvergence {
+            iterations: 0,
+            rel_residual: rn / bnorm,
+        });
+    }
+    if !rn.is_finite() {
+        return Err(KrylovError::NonFinite);
+    }
+    if rn <= tol * bnorm {
+        return Ok(0);
+    }
     for it in 0..max_iters {
-        let rn = dot(&r, &r).sqrt();
-        if !rn.is_finite() {
-            return Err(KrylovError::NonFinite);
-        }
-        if rn <= tol * bnorm {
-            return Ok(it);
-        }
         a(&pvec, &mut ap);
         let pap = dot(&pvec, &ap);
         if pap <= 0.0 {
@@ -1464,19 +1513,24 @@ fn conjugate_gradient(
             });
         }
         let alpha = rz / pap;
-        for i in 0..n {
-            x[i] += alpha * pvec[i];
-            r[i] -= alpha * ap[i];
+        elementwise(x, &pvec, |x, p| *x += alpha * p);
+        elementwise(&mut r, &ap, |r, q| *r -= alpha * q);
+        rn = dot(&r, &r).sqrt();
+        if it + 1 == max_iters {
+            break;
+        }
+        if !rn.is_finite() {
+            return Err(KrylovError::NonFinite);
+        }
+        if rn <= tol * bnorm {
+            return Ok(it + 1);
         }
         precond(&r, &mut z);
         let rz_new = dot(&r, &z);
         let beta = rz_new / rz;
         rz = rz_new;
-        for i in 0..n {
-            pvec[i] = z[i] + beta * pvec[i];
-        }
+        elementwise(&mut pvec, &z, |p, z| *p = z + beta * *p);
     }
-    let rn = dot(&r, &r).sqrt();
     Err(KrylovError::NoConvergence {
         iterations: max_iters,
         rel_residual: rn / bnorm,
@@ -1576,5 +1630,140 @@ mod tests {
             .map(|f| (36.0 * dg_dw(*f) / kappa).abs())
             .fold(0.0, f64::max);
         assert!(w36 / g36 > 0.5, "{}", w36 / g36);
+    }
+
+    /// The textbook loop [`conjugate_gradient`] replaced: it forms A x₀ even for x₀ = 0 and
+    /// applies the preconditioner after the last allowed iteration.
+    fn textbook_cg(
+        a: &dyn Fn(&[f64], &mut [f64]),
+        precond: &dyn Fn(&[f64], &mut [f64]),
+        b: &[f64],
+        x: &mut [f64],
+        tol: f64,
+        max_iters: usize,
+    ) -> Result<usize, KrylovError> {
+        let n = b.len();
+        let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
+        let bnorm = dot(b, b).sqrt();
+        let (mut ax, mut r, mut z, mut p, mut ap) = (
+            vec![0.0; n],
+            vec![0.0; n],
+            vec![0.0; n],
+            vec![0.0; n],
+            vec![0.0; n],
+        );
+        a(x, &mut ax);
+        for i in 0..n {
+            r[i] = b[i] - ax[i];
+        }
+        precond(&r, &mut z);
+        p.copy_from_slice(&z);
+        let mut rz = dot(&r, &z);
+        for it in 0..max_iters {
+            let rn = dot(&r, &r).sqrt();
+            if rn <= tol * bnorm {
+                return Ok(it);
+            }
+            a(&p, &mut ap);
+            let alpha = rz / dot(&p, &ap);
+            for i in 0..n {
+                x[i] += alpha * p[i];
+                r[i] -= alpha * ap[i];
+            }
+            precond(&r, &mut z);
+            let rz_new = dot(&r, &z);
+            let beta = rz_new / rz;
+            rz = rz_new;
+            for i in 0..n {
+                p[i] = z[i] + beta * p[i];
+            }
+        }
+        Err(KrylovError::NoConvergence {
+            iterations: max_iters,
+            rel_residual: dot(&r, &r).sqrt() / bnorm,
+        })
+    }
+
+    #[test]
+    fn cg_skips_only_unused_products() {
+        // A 1-D operator with a varying mass (SPD), Jacobi preconditioner, a rough right-hand side.
+        let n = 200;
+        let mass: Vec<f64> = (0..n).map(|i| 0.01 + (i % 7) as f64 * 0.3).collect();
+        let (na, np) = (Cell::new(0usize), Cell::new(0usize));
+        let a = |x: &[f64], y: &mut [f64]| {
+            na.set(na.get() + 1);
+            for i in 0..n {
+                let l = if i > 0 { x[i - 1] } else { 0.0 };
+                let r = if i + 1 < n { x[i + 1] } else { 0.0 };
+                y[i] = (2.0 + mass[i]) * x[i] - l - r;
+            }
+        };
+        let pre = |r: &[f64], z: &mut [f64]| {
+            np.set(np.get() + 1);
+            for i in 0..n {
+                z[i] = r[i] / (2.0 + mass[i]);
+            }
+        };
+        let b: Vec<f64> = (0..n).map(|i| ((i * 37 % 11) as f64 - 5.0) / 3.0).collect();
+        let x0: Vec<f64> = (0..n).map(|i| (i as f64 * 0.1).sin()).collect();
+        let pool = Pool::default();
+        for (tol, max) in [
+            (1e-2, 2),
+            (1e-2, 4),
+            (1e-10, 3),
+            (1e-10, 500),
+            (0.9, 5),
+            (1e-3, 1),
+        ] {
+            for from_zero in [true, false] {
+                let start = if from_zero { vec![0.0; n] } else { x0.clone() };
+                let (mut x_ref, mut x) = (start.clone(), vec![7.0; n]);
+                if !from_zero {
+                    x.copy_from_slice(&start);
+                }
+                na.set(0);
+                np.set(0);
+                let want = textbook_cg(&a, &pre, &b, &mut x_ref, tol, max);
+                let (na_ref, np_ref) = (na.get(), np.get());
+                na.set(0);
+                np.set(0);
+                let got = conjugate_gradient(
+                    &a,
+                    &pre,
+                    &b,
+                    &mut x,
+                    from_zero,
+                    CgStop {
+                        tol,
+                        max_iters: max,
+                    },
+                    &pool,
+                );
+                let case = format!("tol {tol}, max {max}, from zero {from_zero}");
+                assert_eq!(x, x_ref, "{case}");
+                match (&want, &got) {
+                    (Ok(i), Ok(j)) => assert_eq!(i, j, "{case}"),
+                    (
+                        Err(KrylovError::NoConvergence {
+                            iterations: i,
+                            rel_residual: u,
+                        }),
+                        Err(KrylovError::NoConvergence {
+                            iterations: j,
+                            rel_residual: v,
+                        }),
+                    ) => assert!(i == j && u.to_bits() == v.to_bits(), "{case}"),
+                    _ => panic!("{case}: {want:?} against {got:?}"),
+                }
+                // One product fewer from zero; one preconditioner application fewer once an
+                // iteration has run (its last residual is not preconditioned).
+                let ran = match &want {
+                    Ok(i) => *i > 0,
+                    Err(e) => e.iterations() > 0,
+                };
+                assert_eq!(na.get() + usize::from(from_zero), na_ref, "{case}");
+                assert_eq!(np.get() + usize::from(ran), np_ref, "{case}");
+            }
+        }
     }
 }

@@ -25,6 +25,9 @@ use std::cell::RefCell;
 const PAR_MIN: usize = 1 << 14;
 const CHUNK: usize = 4096;
 
+/// `f(x, r, out)`: out = r − Qx for the operator Q a cycle smooths.
+pub type ResidualFn<'a> = dyn Fn(&[f64], &[f64], &mut [f64]) + 'a;
+
 pub struct PhiBand {
     /// Grid index of each cell: the core C (ascending), then the ghost ring G (ascending).
     pub cells: Vec<usize>,
@@ -190,8 +193,28 @@ impl PhiBand {
 
     /// y = a Δx + m x on the core, x a core vector (zero outside the core).
     pub fn second_order(&self, a: f64, m: &[f64], x: &[f64], y: &mut [f64]) {
+        self.second_order_map(a, m, x, y, |_, v| v);
+    }
+
+    /// out = r − (a Δx + m x) on the core: the residual of [`PhiBand::second_order`] in one pass,
+    /// bitwise r − y for its y.
+    pub fn second_order_residual(&self, a: f64, m: &[f64], x: &[f64], r: &[f64], out: &mut [f64]) {
+        assert_eq!(r.len(), self.n_core);
+        self.second_order_map(a, m, x, out, |l, v| r[l] - v);
+    }
+
+    /// out_l = f(l, (a Δx + m x)_l) on the core.
+    #[inline]
+    fn second_order_map(
+        &self,
+        a: f64,
+        m: &[f64],
+        x: &[f64],
+        out: &mut [f64],
+        f: impl Fn(usize, f64) -> f64 + Sync,
+    ) {
         let nc = self.n_core;
-        assert!(x.len() == nc && y.len() == nc && m.len() == nc);
+        assert!(x.len() == nc && out.len() == nc && m.len() == nc);
         let body = |(c, o): (usize, &mut [f64])| {
             let off = c * CHUNK;
             for (t, v) in o.iter_mut().enumerate() {
@@ -202,13 +225,13 @@ impl PhiBand {
                     let q = q as usize;
                     s += if q < nc { x[q] } else { 0.0 } - up;
                 }
-                *v = a * (s * self.inv_h2) + m[l] * up;
+                *v = f(l, a * (s * self.inv_h2) + m[l] * up);
             }
         };
         if nc >= PAR_MIN {
-            y.par_chunks_mut(CHUNK).enumerate().for_each(body);
+            out.par_chunks_mut(CHUNK).enumerate().for_each(body);
         } else {
-            y.chunks_mut(CHUNK).enumerate().for_each(body);
+            out.chunks_mut(CHUNK).enumerate().for_each(body);
         }
     }
 
@@ -484,27 +507,34 @@ impl CoarseSpace {
     pub fn cycle(
         &self,
         q_apply: &dyn Fn(&[f64], &mut [f64]),
+        q_residual: &ResidualFn,
         inv_diag: &[f64],
         omega: f64,
         r: &[f64],
         z: &mut [f64],
     ) {
         let n = r.len();
-        for l in 0..n {
-            z[l] = omega * inv_diag[l] * r[l];
-        }
+        // Elementwise passes, in parallel chunks on large bands (bitwise the serial loop).
+        let each = |z: &mut [f64], f: &(dyn Fn(usize, &mut f64) + Sync)| {
+            let body = |(c, o): (usize, &mut [f64])| {
+                for (t, v) in o.iter_mut().enumerate() {
+                    f(c * CHUNK + t, v);
+                }
+            };
+            if z.len() >= PAR_MIN {
+                z.par_chunks_mut(CHUNK).enumerate().for_each(body);
+            } else {
+                z.chunks_mut(CHUNK).enumerate().for_each(body);
+            }
+        };
+        each(z, &|l, v| *v = omega * inv_diag[l] * r[l]);
         let [mut qz, mut res, mut rc] = std::mem::take(&mut *self.scratch.borrow_mut());
         qz.resize(n, 0.0);
         res.resize(n, 0.0);
-        q_apply(z, &mut qz);
-        for l in 0..n {
-            res[l] = r[l] - qz[l];
-        }
+        q_residual(z, r, &mut res);
         self.correct_with(&res, z, &mut rc);
         q_apply(z, &mut qz);
-        for l in 0..n {
-            z[l] += omega * inv_diag[l] * (r[l] - qz[l]);
-        }
+        each(z, &|l, v| *v += omega * inv_diag[l] * (r[l] - qz[l]));
         *self.scratch.borrow_mut() = [qz, res, rc];
     }
 }
