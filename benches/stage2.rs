@@ -16,7 +16,7 @@
 //! tolerances: time, steps and the final shape's distance to the fixed-step run).
 
 use capsid::diffuse::evolution::{
-    profile, DensityPreconditioner, Morph, MorphParams, PhiPreconditioner, PhiSolver,
+    profile, DensityPreconditioner, Morph, MorphParams, PhiPreconditioner, PhiQCycle, PhiSolver,
 };
 use capsid::diffuse::grid::Grid;
 use capsid::scene::{self, PfcScene};
@@ -186,7 +186,7 @@ fn sphere_scaling() {
     let mut base = None;
     for scale in [1.0, 2.0, 3.0] {
         let r = 11.5 * scale;
-        let row = phi_sphere(r, 0.6, 0.6, 15.0 / 11.5 * r);
+        let row = phi_sphere(r, 0.6, 0.6, 15.0 / 11.5 * r, PhiQCycle::TwoLevel);
         let b = *base.get_or_insert(row.sps);
         println!(
             "| {r:.1} | {} | {} | {:.3} | {:.2} | {:.0} | {:.2} | {:.1} | {:.1} |",
@@ -208,34 +208,36 @@ fn sphere_scaling() {
 /// r ≈ 18.6) and in one of half-width 20 (`cargo bench --bench stage2 -- thin`).
 fn thin_interface() {
     println!();
-    println!("| box half-width | κ = h | grid cells | φ core cells | s/step | GMRES it/step | inner CG it/step | µs per core cell per GMRES it. |");
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("| box half-width | Q cycle | κ = h | grid cells | φ core cells | s/step | GMRES it/step | inner CG it/step | µs per core cell per GMRES it. |");
+    println!("|---|---|---|---|---|---|---|---|---|");
     for half in [15.0, 20.0] {
-        let rows: Vec<PhiSphere> = [0.6, 0.3]
-            .iter()
-            .map(|&k| phi_sphere(11.5, k, k, half))
-            .collect();
-        for (k, row) in [0.6, 0.3].iter().zip(&rows) {
+        for cycle in [PhiQCycle::TwoLevel, PhiQCycle::ThreeLevel] {
+            let rows: Vec<PhiSphere> = [0.6, 0.3]
+                .iter()
+                .map(|&k| phi_sphere(11.5, k, k, half, cycle))
+                .collect();
+            for (k, row) in [0.6, 0.3].iter().zip(&rows) {
+                println!(
+                    "| {half} | {cycle:?} | {k} | {} | {} | {:.3} | {:.1} | {:.1} | {:.3} |",
+                    row.cells,
+                    row.core,
+                    row.sps,
+                    row.its,
+                    row.inner,
+                    row.sps * 1e6 / (row.core as f64 * row.its)
+                );
+            }
+            let (a, b) = (&rows[0], &rows[1]);
             println!(
-                "| {half} | {k} | {} | {} | {:.3} | {:.1} | {:.1} | {:.3} |",
-                row.cells,
-                row.core,
-                row.sps,
-                row.its,
-                row.inner,
-                row.sps * 1e6 / (row.core as f64 * row.its)
+                "| {half} | {cycle:?} | ratio 0.3 / 0.6 | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |",
+                b.cells as f64 / a.cells as f64,
+                b.core as f64 / a.core as f64,
+                b.sps / a.sps,
+                b.its / a.its,
+                b.inner / a.inner,
+                (b.sps / (b.core as f64 * b.its)) / (a.sps / (a.core as f64 * a.its))
             );
         }
-        let (a, b) = (&rows[0], &rows[1]);
-        println!(
-            "| {half} | ratio 0.3 / 0.6 | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |",
-            b.cells as f64 / a.cells as f64,
-            b.core as f64 / a.core as f64,
-            b.sps / a.sps,
-            b.its / a.its,
-            b.inner / a.inner,
-            (b.sps / (b.core as f64 * b.its)) / (a.sps / (a.core as f64 * a.its))
-        );
     }
 }
 
@@ -249,8 +251,9 @@ struct PhiSphere {
 }
 
 /// Three φ steps (ρ frozen, κ_N = 120, τ = 0.001, M_A = 15, band solve) of a tanh sphere of
-/// radius `r` and width `kappa` on a grid of spacing `h` over [−half, half]³ (rounded up to h).
-fn phi_sphere(r: f64, h: f64, kappa: f64, half: f64) -> PhiSphere {
+/// radius `r` and width `kappa` on a grid of spacing `h` over [−half, half]³ (rounded up to h),
+/// the inner Q solves preconditioned by `cycle`.
+fn phi_sphere(r: f64, h: f64, kappa: f64, half: f64, cycle: PhiQCycle) -> PhiSphere {
     let half = (half / h).ceil() * h;
     let grid = Grid::from_box([-half; 3], [half; 3], h).expect("grid");
     let phi = grid.sample(|x| profile(r - (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt(), kappa));
@@ -272,6 +275,7 @@ fn phi_sphere(r: f64, h: f64, kappa: f64, half: f64) -> PhiSphere {
         tension: Default::default(),
         phi_solver: PhiSolver::Band,
         phi_band_tol: capsid::diffuse::evolution::DEFAULT_PHI_BAND_TOL,
+        phi_q_cycle: cycle,
         preconditioner: Default::default(),
         density_preconditioner: Default::default(),
         printed_signs: false,

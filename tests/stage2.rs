@@ -85,6 +85,7 @@ fn params(m_a: f64, m_v: f64, tau: f64, couple_density: bool) -> MorphParams {
         tension: TensionScheme::default(),
         phi_solver: Default::default(),
         phi_band_tol: capsid::diffuse::evolution::DEFAULT_PHI_BAND_TOL,
+        phi_q_cycle: Default::default(),
         preconditioner: Default::default(),
         density_preconditioner: Default::default(),
         printed_signs: false,
@@ -2098,4 +2099,82 @@ fn checkpoint_with_a_missing_or_short_array_is_refused() {
         assert_eq!(std::fs::read(&ck).unwrap(), before);
     }
     std::fs::remove_dir_all(&d).unwrap();
+}
+
+// ---------------------------------------------------------------------------------------------
+// The cycle of the band solve's inner Q solves (scene field `phi_q_cycle`).
+// ---------------------------------------------------------------------------------------------
+
+/// Mean FGMRES iterations of 3 φ steps (ρ frozen, κ_N = 120, τ = 0.001, M_A = 15) of a tanh
+/// sphere of radius 7 and width κ = h in the box [−9.6, 9.6]³.
+fn thin_sphere_iterations(kappa: f64, cycle: capsid::diffuse::evolution::PhiQCycle) -> f64 {
+    let (r, half) = (7.0, 9.6);
+    let g = Grid::from_box([-half; 3], [half; 3], kappa).unwrap();
+    let phi = g.sample(|x| profile(r - norm(x), kappa));
+    let n = g.len();
+    let mut p = params(15.0, 0.0, 0.001, false);
+    p.kappa = kappa;
+    p.phi_q_cycle = cycle;
+    let mut m = Morph::new(g, p, vec![120.0; n], phi, vec![-0.3; n]).unwrap();
+    let its: usize = (0..3).map(|_| m.step().unwrap().phi_iterations).sum();
+    its as f64 / 3.0
+}
+
+/// Halving κ = h (the thin-interface limit) leaves the three-level cycle's FGMRES count within
+/// 25 % of itself, where the two-level cycle's grows by more.
+#[test]
+fn three_level_q_cycle_keeps_the_count_when_kappa_and_h_halve() {
+    use capsid::diffuse::evolution::PhiQCycle;
+    let mut ratio = Vec::new();
+    for cycle in [PhiQCycle::TwoLevel, PhiQCycle::ThreeLevel] {
+        let (a, b) = (
+            thin_sphere_iterations(0.6, cycle),
+            thin_sphere_iterations(0.3, cycle),
+        );
+        println!("{cycle:?}: κ = h = 0.6 {a:.1}, 0.3 {b:.1} FGMRES iterations per step");
+        ratio.push(b / a);
+    }
+    assert!(ratio[1] <= 1.25, "three-level: {}", ratio[1]);
+    assert!(
+        ratio[0] > ratio[1],
+        "two-level {} against three-level {}",
+        ratio[0],
+        ratio[1]
+    );
+}
+
+/// A run with `"phi_q_cycle": "three_level"` ends where the default run does, to the solves'
+/// tolerance (both at solver_tol 1e-11), with fewer FGMRES iterations.
+#[test]
+fn three_level_q_cycle_run_matches_the_two_level_run() {
+    let run = |cycle: &str| {
+        let out = tmpdir(&format!("qcycle-{cycle}"));
+        let sc = morph_scene(serde_json::json!({ "solver_tol": 1e-11, "phi_q_cycle": cycle }));
+        let s = finished(stage2::run(&sc, stage_one(), &out, &quiet()).unwrap());
+        let _ = std::fs::remove_dir_all(out);
+        s
+    };
+    let (two, three) = (run("two_level"), run("three_level"));
+    let rel = |a: f64, b: f64| (a - b).abs() / a.abs().max(1e-300);
+    let (e2, e3) = (&two.final_energies, &three.final_energies);
+    println!(
+        "FGMRES per step {:.1} -> {:.1}; asphericity {:.3e} rel {:.1e}, F_H rel {:.1e}, F_PFC rel {:.1e}",
+        two.mean_phi_iterations,
+        three.mean_phi_iterations,
+        two.asphericity,
+        rel(two.asphericity, three.asphericity),
+        rel(e2.helfrich, e3.helfrich),
+        rel(e2.pfc, e3.pfc)
+    );
+    assert_eq!(two.steps, three.steps);
+    assert!(three.mean_phi_iterations < two.mean_phi_iterations);
+    for (a, b) in [
+        (e2.a_kappa, e3.a_kappa),
+        (e2.v_kappa, e3.v_kappa),
+        (e2.helfrich, e3.helfrich),
+        (e2.pfc, e3.pfc),
+        (two.asphericity, three.asphericity),
+    ] {
+        assert!(rel(a, b) < 1e-8, "{a} vs {b}");
+    }
 }

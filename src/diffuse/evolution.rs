@@ -89,6 +89,8 @@ pub struct MorphParams {
     pub phi_solver: PhiSolver,
     /// The φ band's core is {min(|φ_m|, |1 − φ_m|) > tol} (dilated by [`PHI_BAND_PAD`] cells).
     pub phi_band_tol: f64,
+    /// The cycle of the band solve's inner Q solves.
+    pub phi_q_cycle: PhiQCycle,
     /// Preconditioner of the whole-grid φ solve (`phi_solver` = full).
     pub preconditioner: PhiPreconditioner,
     /// Preconditioner of the density CG.
@@ -128,8 +130,8 @@ pub const DEFAULT_PHI_BAND_TOL: f64 = 1e-6;
 
 /// Relative residual at which each inner CG solve with Q of the band preconditioner stops, and
 /// its iteration limit: the outer FGMRES accepts an inexact, varying preconditioner, and two
-/// two-level-preconditioned CG iterations per solve gave the least work per step of the limits
-/// tried (docs/performance.md).
+/// CG iterations per solve gave the least work per step of the limits tried with the two-level
+/// cycle for Q (docs/performance.md).
 const PHI_INNER_TOL: f64 = 1e-2;
 const PHI_INNER_MAX: usize = 2;
 /// Floor of the mass term of Q (the band preconditioner's square root of A), as a shift θ/κ of
@@ -142,9 +144,14 @@ const PHI_Q_FLOOR: f64 = 0.12;
 const PHI_Q_FLOOR_TRIES: usize = 3;
 /// FGMRES iterations after which the band solve gives way to the whole-grid solve of that step.
 const PHI_BAND_MAX_ITERS: usize = 300;
-/// Coarse blocks of the inner two-level cycle (grid cells per side) and its Jacobi weight.
+/// Coarse blocks (grid cells per side) of the outer coarse correction PᵀAP and of the two-level
+/// cycle for Q, and the Jacobi weight of the cycles for Q.
 const PHI_COARSE_BLOCK: usize = 4;
 const PHI_SMOOTHER_WEIGHT: f64 = 0.7;
+/// Blocks of the three-level cycle for Q (grid cells per side) and the Jacobi sweeps on its
+/// coarse level ([`PhiQCycle::ThreeLevel`]).
+const PHI_Q_BLOCK: usize = 2;
+const PHI_Q_LOWER_SWEEPS: usize = 2;
 
 /// Where and how the φ–w system of a step is solved.
 ///
@@ -157,7 +164,8 @@ const PHI_SMOOTHER_WEIGHT: f64 = 0.7;
 /// for constant κ_N the eigenvalues of P⁻¹A lie in [½, 1] whatever τ, κ_N and h. Unlike the
 /// DCT preconditioner, P sees the layer (G'' ≠ 2). The slow shape modes φ_m'·f are taken out
 /// first by a coarse correction with the Galerkin matrix PᵀAP ([`PhiCoarse::fourth_order`]);
-/// Q⁻¹ is applied by [`PHI_INNER_MAX`] CG iterations preconditioned by a two-level cycle for Q.
+/// Q⁻¹ is applied by [`PHI_INNER_MAX`] CG iterations preconditioned by a cycle for Q
+/// ([`PhiQCycle`]).
 /// A step whose FGMRES fails is solved on the whole grid.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -165,6 +173,21 @@ pub enum PhiSolver {
     Full,
     #[default]
     Band,
+}
+
+/// The cycle that preconditions the inner CG on Q of the band φ solve (`phi_solver` = band).
+/// `TwoLevel` (default): damped Jacobi, a coarse correction with PᵀQP on blocks of 4³ cells
+/// (factorised), damped Jacobi. `ThreeLevel`: the same on blocks of 2³ cells, with P₁ᵀQP₁ solved
+/// by one two-level cycle of its own on 2³ groups of blocks ([`PhiCoarse::three_level`]): its
+/// FGMRES count does not grow when κ = h is halved (7.0 → 7.7 iterations per step against
+/// 8.0 → 12.3) and a step costs 14–25 % less on Figs 7.1 and 7.3, but at the same `solver_tol`
+/// its error can be larger (docs/performance.md).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PhiQCycle {
+    #[default]
+    TwoLevel,
+    ThreeLevel,
 }
 
 /// Preconditioner of the φ–ω GMRES solve: the DCT inverse of the constant-coefficient operator
@@ -1044,15 +1067,27 @@ impl Morph {
             let q_residual = |x: &[f64], r: &[f64], out: &mut [f64]| {
                 band.second_order_residual(-sk, &q_mass, x, r, out)
             };
-            let coarse = PhiCoarse::new(
-                &band,
-                grid,
-                PHI_COARSE_BLOCK,
-                &near_null,
-                &q_mass,
-                sk * inv_h2,
-            );
-            // CG preconditioner for Q: the two-level cycle, Jacobi without a coarse space.
+            let coarse = match p.phi_q_cycle {
+                PhiQCycle::TwoLevel => PhiCoarse::new(
+                    &band,
+                    grid,
+                    PHI_COARSE_BLOCK,
+                    &near_null,
+                    &q_mass,
+                    sk * inv_h2,
+                ),
+                PhiQCycle::ThreeLevel => PhiCoarse::three_level(
+                    &band,
+                    grid,
+                    PHI_Q_BLOCK,
+                    &near_null,
+                    &q_mass,
+                    sk * inv_h2,
+                    (PHI_SMOOTHER_WEIGHT, PHI_Q_LOWER_SWEEPS),
+                ),
+            };
+            // CG preconditioner for Q: the two- or three-level cycle, Jacobi without a coarse
+            // space.
             let q_precond = |r: &[f64], z: &mut [f64]| match &coarse {
                 Some(cs) => cs.cycle(
                     &q_apply,

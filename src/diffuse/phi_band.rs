@@ -282,17 +282,165 @@ pub struct FourthOrder<'a> {
 /// For the band operator Q = κ^{-½}(−κΔ + κ⁻¹G''(φ_m)) + √c₀K^{-½} these slow modes are the
 /// shape modes φ_m'·f: n = φ_m(1 − φ_m), proportional to φ' for the tanh profile. The Galerkin
 /// matrix PᵀQP is factorised once per step (sparse Cholesky), so the two-level cycle of
-/// [`CoarseSpace::cycle`] removes them exactly in the coarse space whatever their number.
+/// [`CoarseSpace::cycle`] removes them exactly in the coarse space whatever their number; or,
+/// built by [`CoarseSpace::three_level`], PᵀQP is itself solved by one symmetric two-level cycle
+/// ([`Lower`]), so that the fine blocks can be small.
 pub struct CoarseSpace {
     /// Block of each core cell, `u32::MAX` where it carries no coarse function.
     agg: Vec<u32>,
     /// n on each core cell.
     basis: Vec<f64>,
     n_coarse: usize,
-    chol: crate::solvers::direct::Cholesky,
+    coarse: CoarseSolve,
     /// Scratch of [`CoarseSpace::cycle`] and [`CoarseSpace::correct`] (Qz, residual, coarse
     /// vector), kept across applications.
     scratch: RefCell<[Vec<f64>; 3]>,
+}
+
+/// How the coarse problem PᵀQP of a [`CoarseSpace`] is solved.
+enum CoarseSolve {
+    /// Sparse Cholesky: the two-level cycle.
+    Exact(crate::solvers::direct::Cholesky),
+    /// One symmetric two-level cycle: the three-level cycle.
+    Cycle(Box<Lower>),
+}
+
+/// The coarse level of the three-level cycle: A₁ = PᵀQP (CSR, columns ascending), its damped
+/// Jacobi smoother, and the exact correction on groups of coarse functions
+/// (A₂ = RA₁Rᵀ, R summing each group).
+pub struct Lower {
+    a1: crate::assembly::Csr,
+    inv_diag: Vec<f64>,
+    /// Group of each coarse function.
+    group: Vec<u32>,
+    n_groups: usize,
+    chol: crate::solvers::direct::Cholesky,
+    omega: f64,
+    sweeps: usize,
+    /// Right-hand side, iterate, A₁ times the iterate, group vector; kept across solves.
+    scratch: RefCell<[Vec<f64>; 4]>,
+}
+
+impl Lower {
+    /// `None` when A₁ has a diagonal entry that is not positive and finite, or A₂ is not
+    /// positive definite.
+    fn new(
+        rows: Vec<std::collections::BTreeMap<usize, f64>>,
+        group: Vec<u32>,
+        n_groups: usize,
+        (omega, sweeps): (f64, usize),
+    ) -> Option<Self> {
+        let n = rows.len();
+        let mut rows2: Vec<std::collections::BTreeMap<usize, f64>> =
+            vec![Default::default(); n_groups];
+        let (mut row_ptr, mut col_idx, mut val) = (vec![0usize], Vec::new(), Vec::new());
+        let mut inv_diag = vec![0.0; n];
+        for (a, r) in rows.iter().enumerate() {
+            for (&b, &v) in r {
+                col_idx.push(b);
+                val.push(v);
+                if b == a {
+                    inv_diag[a] = 1.0 / v;
+                }
+                *rows2[group[a] as usize]
+                    .entry(group[b] as usize)
+                    .or_insert(0.0) += v;
+            }
+            row_ptr.push(col_idx.len());
+        }
+        if inv_diag.iter().any(|d| !(d.is_finite() && *d > 0.0)) {
+            return None;
+        }
+        let (mut rp2, mut ci2, mut v2) = (vec![0usize], Vec::new(), Vec::new());
+        for r in &rows2 {
+            for (&b, &v) in r {
+                ci2.push(b);
+                v2.push(v);
+            }
+            rp2.push(ci2.len());
+        }
+        let a2 = crate::assembly::Csr {
+            n: n_groups,
+            row_ptr: rp2,
+            col_idx: ci2,
+            val: v2,
+        };
+        let chol = crate::solvers::direct::Cholesky::new(&a2).ok()?;
+        Some(Lower {
+            a1: crate::assembly::Csr {
+                n,
+                row_ptr,
+                col_idx,
+                val,
+            },
+            inv_diag,
+            group,
+            n_groups,
+            chol,
+            omega,
+            sweeps,
+            scratch: RefCell::new(Default::default()),
+        })
+    }
+
+    /// y = A₁x, in parallel chunks of rows on large levels (bitwise the serial product).
+    fn apply(&self, x: &[f64], y: &mut [f64]) {
+        let a = &self.a1;
+        let body = |(c, o): (usize, &mut [f64])| {
+            for (t, v) in o.iter_mut().enumerate() {
+                let i = c * CHUNK + t;
+                let mut s = 0.0;
+                for k in a.row_ptr[i]..a.row_ptr[i + 1] {
+                    s += a.val[k] * x[a.col_idx[k]];
+                }
+                *v = s;
+            }
+        };
+        if y.len() >= PAR_MIN {
+            y.par_chunks_mut(CHUNK).enumerate().for_each(body);
+        } else {
+            y.chunks_mut(CHUNK).enumerate().for_each(body);
+        }
+    }
+
+    /// rc ← C rc, C one symmetric two-level cycle for A₁ from 0.
+    fn solve(&self, rc: &mut [f64]) {
+        let n = rc.len();
+        let [mut r, mut z, mut t, mut r2] = std::mem::take(&mut *self.scratch.borrow_mut());
+        r.clear();
+        r.extend_from_slice(rc);
+        z.resize(n, 0.0);
+        t.resize(n, 0.0);
+        let (w, d) = (self.omega, &self.inv_diag);
+        for i in 0..n {
+            z[i] = w * d[i] * r[i];
+        }
+        let sweep = |z: &mut [f64], t: &mut [f64]| {
+            self.apply(z, t);
+            for i in 0..n {
+                z[i] += w * d[i] * (r[i] - t[i]);
+            }
+        };
+        for _ in 1..self.sweeps {
+            sweep(&mut z, &mut t);
+        }
+        self.apply(&z, &mut t);
+        r2.clear();
+        r2.resize(self.n_groups, 0.0);
+        for i in 0..n {
+            r2[self.group[i] as usize] += r[i] - t[i];
+        }
+        if self.chol.solve_in_place(&mut r2).is_ok() {
+            for i in 0..n {
+                z[i] += r2[self.group[i] as usize];
+            }
+        }
+        for _ in 0..self.sweeps {
+            sweep(&mut z, &mut t);
+        }
+        rc.copy_from_slice(&z);
+        *self.scratch.borrow_mut() = [r, z, t, r2];
+    }
 }
 
 impl CoarseSpace {
@@ -364,7 +512,7 @@ impl CoarseSpace {
             agg,
             basis: near_null.to_vec(),
             n_coarse,
-            chol,
+            coarse: CoarseSolve::Exact(chol),
             scratch: RefCell::new([Vec::new(), Vec::new(), Vec::new()]),
         })
     }
@@ -381,6 +529,65 @@ impl CoarseSpace {
         mass: &[f64],
         diff: f64,
     ) -> Option<Self> {
+        let (agg, rows) = Self::second_order_rows(band, grid, block, near_null, mass, diff);
+        Self::from_rows(agg, near_null, rows)
+    }
+
+    /// The coarse space of [`CoarseSpace::new`] with its Galerkin matrix A₁ = PᵀQP solved not
+    /// exactly but by one symmetric two-level cycle ([`Lower`]): `sweeps` damped Jacobi sweeps
+    /// (weight `omega`) on A₁, an exact correction on the 2³ groups of blocks (piecewise-constant
+    /// transfer, A₂ factorised), `sweeps` sweeps back. The cycle of [`CoarseSpace::cycle`] stays
+    /// symmetric, and positive definite when the sweeps converge. `None` as for `new`.
+    pub fn three_level(
+        band: &PhiBand,
+        grid: &Grid,
+        block: usize,
+        near_null: &[f64],
+        mass: &[f64],
+        diff: f64,
+        smoother: (f64, usize),
+    ) -> Option<Self> {
+        let (agg, rows) = Self::second_order_rows(band, grid, block, near_null, mass, diff);
+        let n1 = rows.len();
+        if n1 == 0 {
+            return None;
+        }
+        // Group of each coarse function: its block's coordinates halved, numbered in grid order.
+        let mut group_key = vec![0usize; n1];
+        let bn2 = grid.n.map(|m| m.div_ceil(2 * block));
+        for (l, &a) in agg.iter().enumerate() {
+            if a != u32::MAX {
+                let [i, j, k] = grid.ijk(band.cells[l]).map(|v| v / (2 * block));
+                group_key[a as usize] = i + bn2[0] * (j + bn2[1] * k);
+            }
+        }
+        let mut keys = group_key.clone();
+        keys.sort_unstable();
+        keys.dedup();
+        let group: Vec<u32> = group_key
+            .iter()
+            .map(|k| keys.binary_search(k).unwrap() as u32)
+            .collect();
+        let lower = Lower::new(rows, group, keys.len(), smoother)?;
+        Some(CoarseSpace {
+            agg,
+            basis: near_null.to_vec(),
+            n_coarse: n1,
+            coarse: CoarseSolve::Cycle(Box::new(lower)),
+            scratch: RefCell::new([Vec::new(), Vec::new(), Vec::new()]),
+        })
+    }
+
+    /// The blocks of [`CoarseSpace::aggregates`] and the rows of PᵀQP for the 7-point operator
+    /// of [`CoarseSpace::new`].
+    fn second_order_rows(
+        band: &PhiBand,
+        grid: &Grid,
+        block: usize,
+        near_null: &[f64],
+        mass: &[f64],
+        diff: f64,
+    ) -> (Vec<u32>, Vec<std::collections::BTreeMap<usize, f64>>) {
         let nc = band.n_core;
         assert_eq!(near_null.len(), nc);
         assert_eq!(mass.len(), nc);
@@ -404,7 +611,7 @@ impl CoarseSpace {
                 *rows[a as usize].entry(agg[q] as usize).or_insert(0.0) -= nl * diff * near_null[q];
             }
         }
-        Self::from_rows(agg, near_null, rows)
+        (agg, rows)
     }
 
     /// The Galerkin coarse matrix of the fourth-order band operator c₀ + κ⁻¹ L K L,
@@ -491,8 +698,13 @@ impl CoarseSpace {
                 rc[a as usize] += self.basis[l] * r[l];
             }
         }
-        if self.chol.solve_in_place(rc).is_err() {
-            return;
+        match &self.coarse {
+            CoarseSolve::Exact(chol) => {
+                if chol.solve_in_place(rc).is_err() {
+                    return;
+                }
+            }
+            CoarseSolve::Cycle(lower) => lower.solve(rc),
         }
         for (l, &a) in self.agg.iter().enumerate() {
             if a != u32::MAX {
@@ -604,6 +816,81 @@ mod tests {
         for l in 0..nc {
             assert_eq!(y[l], -0.7 * lap[l] + m[l] * x[l], "cell {l}");
         }
+    }
+
+    /// The three-level cycle for Q = −dΔ + m on the core is symmetric and positive definite
+    /// (so it can precondition CG), and closer to Q⁻¹ than Jacobi alone: one cycle reduces the
+    /// error of Qz = r in the Q-norm by a factor well below 1.
+    #[test]
+    fn three_level_cycle_is_spd_and_contracts() {
+        let (g, phi) = sphere(24, 0.6, 5.0);
+        let b = PhiBand::new(&g, &phi, 1e-4, 2);
+        let nc = b.n_core;
+        let f: Vec<f64> = b.cells[..nc].iter().map(|&c| phi[c]).collect();
+        let near_null: Vec<f64> = f.iter().map(|f| f * (1.0 - f)).collect();
+        let d = 0.8;
+        let mass: Vec<f64> = (0..nc).map(|l| 0.05 + 0.02 * (l % 5) as f64).collect();
+        let inv_h2 = 1.0 / (0.6 * 0.6);
+        let cs =
+            CoarseSpace::three_level(&b, &g, 2, &near_null, &mass, d * inv_h2, (0.7, 2)).unwrap();
+        assert!(matches!(cs.coarse, CoarseSolve::Cycle(_)));
+        let inv_diag: Vec<f64> = (0..nc)
+            .map(|l| 1.0 / (d * b.faces(l) * inv_h2 + mass[l]))
+            .collect();
+        let q = |x: &[f64], y: &mut [f64]| b.second_order(-d, &mass, x, y);
+        let qr =
+            |x: &[f64], r: &[f64], out: &mut [f64]| b.second_order_residual(-d, &mass, x, r, out);
+        let c = |r: &[f64]| {
+            let mut z = vec![0.0; nc];
+            cs.cycle(&q, &qr, &inv_diag, 0.7, r, &mut z);
+            z
+        };
+        let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
+        let mut rng = crate::rng::SplitMix64::new(3);
+        let mut vecs: Vec<Vec<f64>> = (0..3)
+            .map(|_| (0..nc).map(|_| rng.range(-1.0, 1.0)).collect())
+            .collect();
+        // A shape mode n·f, f varying slowly along the interface: what Jacobi cannot reduce.
+        let shape: Vec<f64> = (0..nc)
+            .map(|l| {
+                let [i, j, k] = g.ijk(b.cells[l]);
+                let x = g.centre(i, j, k);
+                near_null[l] * (1.0 + 0.5 * x[0] / 5.0 + 0.3 * x[1] * x[2] / 25.0)
+            })
+            .collect();
+        vecs.push(shape.clone());
+        // ‖u − C Q u‖_Q / ‖u‖_Q: the error left by one application of C to Qz = Qu from 0.
+        let rate = |c: &dyn Fn(&[f64]) -> Vec<f64>, u: &[f64]| {
+            let mut qu = vec![0.0; nc];
+            q(u, &mut qu);
+            let e: Vec<f64> = u.iter().zip(c(&qu)).map(|(x, z)| x - z).collect();
+            let mut qe = vec![0.0; nc];
+            q(&e, &mut qe);
+            (dot(&e, &qe) / dot(u, &qu)).sqrt()
+        };
+        for u in &vecs {
+            let cu = c(u);
+            assert!(dot(u, &cu) > 0.0);
+            for v in &vecs {
+                let (a, bb) = (dot(v, &cu), dot(u, &c(v)));
+                assert!(
+                    (a - bb).abs() <= 1e-12 * (a.abs() + bb.abs()),
+                    "{a} vs {bb}"
+                );
+            }
+            assert!(rate(&c, u) < 0.3, "{}", rate(&c, u));
+        }
+        // Two Jacobi sweeps alone leave most of the shape mode (0.78 measured; the cycle 0.12).
+        let jacobi = |r: &[f64]| {
+            let mut z: Vec<f64> = (0..nc).map(|l| 0.7 * inv_diag[l] * r[l]).collect();
+            let mut qz = vec![0.0; nc];
+            q(&z, &mut qz);
+            for l in 0..nc {
+                z[l] += 0.7 * inv_diag[l] * (r[l] - qz[l]);
+            }
+            z
+        };
+        assert!(rate(&jacobi, &shape) > 0.6, "{}", rate(&jacobi, &shape));
     }
 
     #[test]

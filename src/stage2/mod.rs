@@ -234,6 +234,7 @@ impl Setup {
             tension: scene.tension,
             phi_solver: scene.phi_solver,
             phi_band_tol: scene.phi_band_tol,
+            phi_q_cycle: scene.phi_q_cycle,
             preconditioner: scene.phi_preconditioner,
             density_preconditioner: scene.density_preconditioner,
             printed_signs: false,

@@ -3,7 +3,7 @@
 use super::adaptive::Adaptive;
 use super::steady::Steady;
 use crate::diffuse::evolution::{
-    layer_width, DensityPreconditioner, PhiPreconditioner, PhiSolver, TensionScheme,
+    layer_width, DensityPreconditioner, PhiPreconditioner, PhiQCycle, PhiSolver, TensionScheme,
 };
 use crate::scene::{positive as pos, SceneError, Validate};
 use serde::{Deserialize, Serialize};
@@ -130,6 +130,10 @@ pub struct MorphScene {
     /// The band core holds the cells with min(|φ|, |1 − φ|) > tol (plus a pad); the others are held.
     #[serde(default = "d_phi_band_tol")]
     pub phi_band_tol: f64,
+    /// The cycle of the band solve's inner Q solves: "two_level" (default) or "three_level"
+    /// (h-independent iteration counts, cheaper steps; see `PhiQCycle`).
+    #[serde(default)]
+    pub phi_q_cycle: PhiQCycle,
     /// Preconditioner of the full-grid φ solve: "scaled" (default) or "mean".
     #[serde(default)]
     pub phi_preconditioner: PhiPreconditioner,
