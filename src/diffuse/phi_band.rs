@@ -323,13 +323,15 @@ pub struct Lower {
 
 impl Lower {
     /// `None` when A₁ has a diagonal entry that is not positive and finite, or A₂ is not
-    /// positive definite.
+    /// positive definite. `sweeps` ≥ 1 (the cycle is symmetric only with as many sweeps after
+    /// the correction as before).
     fn new(
         rows: Vec<std::collections::BTreeMap<usize, f64>>,
         group: Vec<u32>,
         n_groups: usize,
         (omega, sweeps): (f64, usize),
     ) -> Option<Self> {
+        assert!(sweeps >= 1, "the lower cycle needs at least one sweep");
         let n = rows.len();
         let mut rows2: Vec<std::collections::BTreeMap<usize, f64>> =
             vec![Default::default(); n_groups];
