@@ -297,6 +297,25 @@ pub struct CoarseSpace {
     scratch: RefCell<[Vec<f64>; 3]>,
 }
 
+/// The CSR matrix of rows given as (column → value) maps, columns ascending.
+fn csr_of_rows(rows: &[std::collections::BTreeMap<usize, f64>]) -> crate::assembly::Csr {
+    let mut row_ptr = vec![0usize];
+    let (mut col_idx, mut val) = (Vec::new(), Vec::new());
+    for r in rows {
+        for (&c, &v) in r {
+            col_idx.push(c);
+            val.push(v);
+        }
+        row_ptr.push(col_idx.len());
+    }
+    crate::assembly::Csr {
+        n: rows.len(),
+        row_ptr,
+        col_idx,
+        val,
+    }
+}
+
 /// How the coarse problem PᵀQP of a [`CoarseSpace`] is solved.
 enum CoarseSolve {
     /// Sparse Cholesky: the two-level cycle.
@@ -332,15 +351,11 @@ impl Lower {
         (omega, sweeps): (f64, usize),
     ) -> Option<Self> {
         assert!(sweeps >= 1, "the lower cycle needs at least one sweep");
-        let n = rows.len();
         let mut rows2: Vec<std::collections::BTreeMap<usize, f64>> =
             vec![Default::default(); n_groups];
-        let (mut row_ptr, mut col_idx, mut val) = (vec![0usize], Vec::new(), Vec::new());
-        let mut inv_diag = vec![0.0; n];
+        let mut inv_diag = vec![0.0; rows.len()];
         for (a, r) in rows.iter().enumerate() {
             for (&b, &v) in r {
-                col_idx.push(b);
-                val.push(v);
                 if b == a {
                     inv_diag[a] = 1.0 / v;
                 }
@@ -348,33 +363,13 @@ impl Lower {
                     .entry(group[b] as usize)
                     .or_insert(0.0) += v;
             }
-            row_ptr.push(col_idx.len());
         }
         if inv_diag.iter().any(|d| !(d.is_finite() && *d > 0.0)) {
             return None;
         }
-        let (mut rp2, mut ci2, mut v2) = (vec![0usize], Vec::new(), Vec::new());
-        for r in &rows2 {
-            for (&b, &v) in r {
-                ci2.push(b);
-                v2.push(v);
-            }
-            rp2.push(ci2.len());
-        }
-        let a2 = crate::assembly::Csr {
-            n: n_groups,
-            row_ptr: rp2,
-            col_idx: ci2,
-            val: v2,
-        };
-        let chol = crate::solvers::direct::Cholesky::new(&a2).ok()?;
+        let chol = crate::solvers::direct::Cholesky::new(&csr_of_rows(&rows2)).ok()?;
         Some(Lower {
-            a1: crate::assembly::Csr {
-                n,
-                row_ptr,
-                col_idx,
-                val,
-            },
+            a1: csr_of_rows(&rows),
             inv_diag,
             group,
             n_groups,
@@ -494,22 +489,7 @@ impl CoarseSpace {
         if n_coarse == 0 {
             return None;
         }
-        let mut row_ptr = vec![0usize];
-        let (mut col_idx, mut val) = (Vec::new(), Vec::new());
-        for r in &rows {
-            for (&c, &v) in r {
-                col_idx.push(c);
-                val.push(v);
-            }
-            row_ptr.push(col_idx.len());
-        }
-        let csr = crate::assembly::Csr {
-            n: n_coarse,
-            row_ptr,
-            col_idx,
-            val,
-        };
-        let chol = crate::solvers::direct::Cholesky::new(&csr).ok()?;
+        let chol = crate::solvers::direct::Cholesky::new(&csr_of_rows(&rows)).ok()?;
         Some(CoarseSpace {
             agg,
             basis: near_null.to_vec(),
