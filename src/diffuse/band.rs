@@ -9,11 +9,8 @@
 //! of [`Grid::div_a_grad`] restricted to the band (test `matches_the_full_grid_operator`).
 
 use super::grid::{FaceMean, Grid};
+use super::par::for_each_indexed;
 use rayon::prelude::*;
-
-/// Band vectors at least this long are swept in parallel.
-const PAR_MIN: usize = 1 << 14;
-const CHUNK: usize = 4096;
 
 pub struct Band {
     /// Grid index of each band cell, ascending.
@@ -102,24 +99,15 @@ impl Band {
     pub fn k_apply(&self, u: &[f64], out: &mut [f64]) {
         assert_eq!(u.len(), self.len());
         assert_eq!(out.len(), self.len());
-        let body = |(c, o): (usize, &mut [f64])| {
-            let off = c * CHUNK;
-            for (t, v) in o.iter_mut().enumerate() {
-                let l = off + t;
-                let up = u[l];
-                let (nb, cf) = (&self.nbr[l], &self.coef[l]);
-                let mut s = 0.0;
-                for f in 0..6 {
-                    s += cf[f] * (u[nb[f] as usize] - up);
-                }
-                *v = -(s * self.inv_h2);
+        for_each_indexed(out, |l, v| {
+            let up = u[l];
+            let (nb, cf) = (&self.nbr[l], &self.coef[l]);
+            let mut s = 0.0;
+            for f in 0..6 {
+                s += cf[f] * (u[nb[f] as usize] - up);
             }
-        };
-        if self.len() >= PAR_MIN {
-            out.par_chunks_mut(CHUNK).enumerate().for_each(body);
-        } else {
-            out.chunks_mut(CHUNK).enumerate().for_each(body);
-        }
+            *v = -(s * self.inv_h2);
+        });
     }
 
     /// K u as a new vector.

@@ -15,12 +15,8 @@
 
 use super::band::Band;
 use super::grid::Grid;
-use rayon::prelude::*;
+use super::par::for_each_indexed;
 use std::cell::RefCell;
-
-/// Levels at least this long are swept in parallel (as [`Band`] does).
-const PAR_MIN: usize = 1 << 14;
-const CHUNK: usize = 4096;
 
 /// Jacobi weight of the smoother (D⁻¹A has its spectrum in (0, 2): Gershgorin).
 const OMEGA: f64 = 0.85;
@@ -53,24 +49,15 @@ impl Level {
     }
 
     fn apply(&self, x: &[f64], y: &mut [f64]) {
-        let body = |(c, out): (usize, &mut [f64])| {
-            let off = c * CHUNK;
-            for (t, v) in out.iter_mut().enumerate() {
-                let l = off + t;
-                let (nb, cf) = (&self.nbr[l], &self.coef[l]);
-                let xl = x[l];
-                let mut s = self.mass[l] * xl;
-                for f in 0..6 {
-                    s += cf[f] * (xl - x[nb[f] as usize]);
-                }
-                *v = s;
+        for_each_indexed(y, |l, v| {
+            let (nb, cf) = (&self.nbr[l], &self.coef[l]);
+            let xl = x[l];
+            let mut s = self.mass[l] * xl;
+            for f in 0..6 {
+                s += cf[f] * (xl - x[nb[f] as usize]);
             }
-        };
-        if self.len() >= PAR_MIN {
-            y.par_chunks_mut(CHUNK).enumerate().for_each(body);
-        } else {
-            y.chunks_mut(CHUNK).enumerate().for_each(body);
-        }
+            *v = s;
+        });
     }
 
     fn finish(mass: Vec<f64>, nbr: Vec<[u32; 6]>, coef: Vec<[f64; 6]>, ijk: Vec<[u32; 3]>) -> Self {

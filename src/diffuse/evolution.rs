@@ -1089,14 +1089,7 @@ impl Morph {
             // CG preconditioner for Q: the two- or three-level cycle, Jacobi without a coarse
             // space.
             let q_precond = |r: &[f64], z: &mut [f64]| match &coarse {
-                Some(cs) => cs.cycle(
-                    &q_apply,
-                    &q_residual,
-                    &q_inv_diag,
-                    PHI_SMOOTHER_WEIGHT,
-                    r,
-                    z,
-                ),
+                Some(cs) => cs.cycle(&q_residual, &q_inv_diag, PHI_SMOOTHER_WEIGHT, r, z),
                 None => {
                     for l in 0..nc {
                         z[l] = r[l] * q_inv_diag[l];
@@ -1468,15 +1461,8 @@ impl Drop for Scratch<'_> {
 
 /// y_i = f(y_i, x_i) for every i, in parallel chunks for long vectors (bitwise the serial loop).
 fn elementwise(y: &mut [f64], x: &[f64], f: impl Fn(&mut f64, f64) + Sync) {
-    const PAR_MIN: usize = 1 << 14;
     assert_eq!(y.len(), x.len());
-    if y.len() >= PAR_MIN {
-        y.par_chunks_mut(4096)
-            .zip(x.par_chunks(4096))
-            .for_each(|(y, x)| y.iter_mut().zip(x).for_each(|(y, &x)| f(y, x)));
-    } else {
-        y.iter_mut().zip(x).for_each(|(y, &x)| f(y, x));
-    }
+    super::par::for_each_indexed(y, |i, y| f(y, x[i]));
 }
 
 /// When [`conjugate_gradient`] stops: relative residual `tol`, or `max_iters` iterations.

@@ -44,5 +44,6 @@ pub mod evolution;
 pub mod grid;
 pub mod init;
 pub mod isosurface;
+pub(crate) mod par;
 pub mod phi_band;
 pub mod spectral;

@@ -19,11 +19,9 @@
 //! `band_laplacian_matches_the_grid`).
 
 use super::grid::Grid;
+use super::par::for_each_indexed;
 use rayon::prelude::*;
 use std::cell::RefCell;
-
-const PAR_MIN: usize = 1 << 14;
-const CHUNK: usize = 4096;
 
 /// `f(x, r, out)`: out = r − Qx for the operator Q a cycle smooths.
 pub type ResidualFn<'a> = dyn Fn(&[f64], &[f64], &mut [f64]) + 'a;
@@ -171,24 +169,14 @@ impl PhiBand {
     pub fn laplacian(&self, u: &[f64], out: &mut [f64]) {
         assert_eq!(u.len(), self.len() + 1);
         assert!(out.len() <= self.len());
-        let body = |(c, o): (usize, &mut [f64])| {
-            let off = c * CHUNK;
-            for (t, v) in o.iter_mut().enumerate() {
-                let l = off + t;
-                let up = u[l];
-                let nb = &self.nbr[l];
-                let mut s = 0.0;
-                for &q in nb {
-                    s += u[q as usize] - up;
-                }
-                *v = s * self.inv_h2;
+        for_each_indexed(out, |l, v| {
+            let up = u[l];
+            let mut s = 0.0;
+            for &q in &self.nbr[l] {
+                s += u[q as usize] - up;
             }
-        };
-        if out.len() >= PAR_MIN {
-            out.par_chunks_mut(CHUNK).enumerate().for_each(body);
-        } else {
-            out.chunks_mut(CHUNK).enumerate().for_each(body);
-        }
+            *v = s * self.inv_h2;
+        });
     }
 
     /// y = a Δx + m x on the core, x a core vector (zero outside the core).
@@ -215,24 +203,15 @@ impl PhiBand {
     ) {
         let nc = self.n_core;
         assert!(x.len() == nc && out.len() == nc && m.len() == nc);
-        let body = |(c, o): (usize, &mut [f64])| {
-            let off = c * CHUNK;
-            for (t, v) in o.iter_mut().enumerate() {
-                let l = off + t;
-                let up = x[l];
-                let mut s = 0.0;
-                for &q in &self.nbr[l] {
-                    let q = q as usize;
-                    s += if q < nc { x[q] } else { 0.0 } - up;
-                }
-                *v = f(l, a * (s * self.inv_h2) + m[l] * up);
+        for_each_indexed(out, |l, v| {
+            let up = x[l];
+            let mut s = 0.0;
+            for &q in &self.nbr[l] {
+                let q = q as usize;
+                s += if q < nc { x[q] } else { 0.0 } - up;
             }
-        };
-        if nc >= PAR_MIN {
-            out.par_chunks_mut(CHUNK).enumerate().for_each(body);
-        } else {
-            out.chunks_mut(CHUNK).enumerate().for_each(body);
-        }
+            *v = f(l, a * (s * self.inv_h2) + m[l] * up);
+        });
     }
 
     /// The listed cells' values of a grid vector.
@@ -292,9 +271,9 @@ pub struct CoarseSpace {
     basis: Vec<f64>,
     n_coarse: usize,
     coarse: CoarseSolve,
-    /// Scratch of [`CoarseSpace::cycle`] and [`CoarseSpace::correct`] (Qz, residual, coarse
+    /// Scratch of [`CoarseSpace::cycle`] and [`CoarseSpace::correct`] (residual, coarse
     /// vector), kept across applications.
-    scratch: RefCell<[Vec<f64>; 3]>,
+    scratch: RefCell<[Vec<f64>; 2]>,
 }
 
 /// The CSR matrix of rows given as (column → value) maps, columns ascending.
@@ -383,21 +362,13 @@ impl Lower {
     /// y = A₁x, in parallel chunks of rows on large levels (bitwise the serial product).
     fn apply(&self, x: &[f64], y: &mut [f64]) {
         let a = &self.a1;
-        let body = |(c, o): (usize, &mut [f64])| {
-            for (t, v) in o.iter_mut().enumerate() {
-                let i = c * CHUNK + t;
-                let mut s = 0.0;
-                for k in a.row_ptr[i]..a.row_ptr[i + 1] {
-                    s += a.val[k] * x[a.col_idx[k]];
-                }
-                *v = s;
+        for_each_indexed(y, |i, v| {
+            let mut s = 0.0;
+            for k in a.row_ptr[i]..a.row_ptr[i + 1] {
+                s += a.val[k] * x[a.col_idx[k]];
             }
-        };
-        if y.len() >= PAR_MIN {
-            y.par_chunks_mut(CHUNK).enumerate().for_each(body);
-        } else {
-            y.chunks_mut(CHUNK).enumerate().for_each(body);
-        }
+            *v = s;
+        });
     }
 
     /// rc ← C rc, C one symmetric two-level cycle for A₁ from 0.
@@ -495,7 +466,7 @@ impl CoarseSpace {
             basis: near_null.to_vec(),
             n_coarse,
             coarse: CoarseSolve::Exact(chol),
-            scratch: RefCell::new([Vec::new(), Vec::new(), Vec::new()]),
+            scratch: RefCell::new([Vec::new(), Vec::new()]),
         })
     }
 
@@ -556,7 +527,7 @@ impl CoarseSpace {
             basis: near_null.to_vec(),
             n_coarse: n1,
             coarse: CoarseSolve::Cycle(Box::new(lower)),
-            scratch: RefCell::new([Vec::new(), Vec::new(), Vec::new()]),
+            scratch: RefCell::new([Vec::new(), Vec::new()]),
         })
     }
 
@@ -667,9 +638,9 @@ impl CoarseSpace {
 
     /// z += P (PᵀQP)⁻¹ Pᵀ r.
     pub fn correct(&self, r: &[f64], z: &mut [f64]) {
-        let mut rc = std::mem::take(&mut self.scratch.borrow_mut()[2]);
+        let mut rc = std::mem::take(&mut self.scratch.borrow_mut()[1]);
         self.correct_with(r, z, &mut rc);
-        self.scratch.borrow_mut()[2] = rc;
+        self.scratch.borrow_mut()[1] = rc;
     }
 
     fn correct_with(&self, r: &[f64], z: &mut [f64], rc: &mut Vec<f64>) {
@@ -695,12 +666,12 @@ impl CoarseSpace {
         }
     }
 
-    /// One symmetric two-level cycle for Qz = r from z = 0: damped Jacobi (weight ω, inverse
-    /// diagonal `inv_diag`), coarse correction, damped Jacobi. Symmetric positive definite for
-    /// SPD Q when the smoother converges, so it can precondition CG.
+    /// One symmetric two-level cycle for Qz = r from z = 0 (`q_residual(x, r, out)`:
+    /// out = r − Qx): damped Jacobi (weight ω, inverse diagonal `inv_diag`), coarse correction,
+    /// damped Jacobi. Symmetric positive definite for SPD Q when the smoother converges, so it
+    /// can precondition CG.
     pub fn cycle(
         &self,
-        q_apply: &dyn Fn(&[f64], &mut [f64]),
         q_residual: &ResidualFn,
         inv_diag: &[f64],
         omega: f64,
@@ -708,28 +679,14 @@ impl CoarseSpace {
         z: &mut [f64],
     ) {
         let n = r.len();
-        // Elementwise passes, in parallel chunks on large bands (bitwise the serial loop).
-        let each = |z: &mut [f64], f: &(dyn Fn(usize, &mut f64) + Sync)| {
-            let body = |(c, o): (usize, &mut [f64])| {
-                for (t, v) in o.iter_mut().enumerate() {
-                    f(c * CHUNK + t, v);
-                }
-            };
-            if z.len() >= PAR_MIN {
-                z.par_chunks_mut(CHUNK).enumerate().for_each(body);
-            } else {
-                z.chunks_mut(CHUNK).enumerate().for_each(body);
-            }
-        };
-        each(z, &|l, v| *v = omega * inv_diag[l] * r[l]);
-        let [mut qz, mut res, mut rc] = std::mem::take(&mut *self.scratch.borrow_mut());
-        qz.resize(n, 0.0);
+        for_each_indexed(z, |l, v| *v = omega * inv_diag[l] * r[l]);
+        let [mut res, mut rc] = std::mem::take(&mut *self.scratch.borrow_mut());
         res.resize(n, 0.0);
         q_residual(z, r, &mut res);
         self.correct_with(&res, z, &mut rc);
-        q_apply(z, &mut qz);
-        each(z, &|l, v| *v += omega * inv_diag[l] * (r[l] - qz[l]));
-        *self.scratch.borrow_mut() = [qz, res, rc];
+        q_residual(z, r, &mut res);
+        for_each_indexed(z, |l, v| *v += omega * inv_diag[l] * res[l]);
+        *self.scratch.borrow_mut() = [res, rc];
     }
 }
 
@@ -824,7 +781,7 @@ mod tests {
             |x: &[f64], r: &[f64], out: &mut [f64]| b.second_order_residual(-d, &mass, x, r, out);
         let c = |r: &[f64]| {
             let mut z = vec![0.0; nc];
-            cs.cycle(&q, &qr, &inv_diag, 0.7, r, &mut z);
+            cs.cycle(&qr, &inv_diag, 0.7, r, &mut z);
             z
         };
         let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
