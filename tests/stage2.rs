@@ -1078,7 +1078,8 @@ fn scaled_preconditioner_needs_fewer_iterations() {
 }
 
 /// The spectral density preconditioner E^½F(−Δ_h)E^½ keeps the density CG convergent where the
-/// Jacobi one stalls: the diffuse-PFC relaxation step at τ = 1 (the scene default relax_tau).
+/// Jacobi one stalls: the diffuse-PFC relaxation step at τ = 2 (at the scene default relax_tau 1
+/// Jacobi needs over 4× the spectral count, near its limit).
 /// Where both converge (τ = 0.01, solver tolerance 1e-12) they give the same ρ, and the spectral
 /// one in fewer iterations.
 #[test]
@@ -1095,19 +1096,29 @@ fn spectral_density_preconditioner_converges_where_jacobi_stalls() {
         let res = m.relax_density(tau, 1);
         (res, m.state.rho)
     };
-    let (jac, _) = run(DensityPreconditioner::Jacobi, 1.0);
-    let (spec, _) = run(DensityPreconditioner::Spectral, 1.0);
-    println!("tau = 1: jacobi {jac:?}, spectral {spec:?}");
+    // τ = 2: Jacobi stalls. At the scene default τ = 1 it needs 953 of the 1000 allowed
+    // iterations (it stalled there with the closest-point ρ extension of numerics version ≤ 2),
+    // the spectral CG 195.
+    let (jac, _) = run(DensityPreconditioner::Jacobi, 2.0);
+    let (spec, _) = run(DensityPreconditioner::Spectral, 2.0);
+    println!("tau = 2: jacobi {jac:?}, spectral {spec:?}");
     match jac {
         Err(MorphError::Solver {
             system: "rho",
             err: KrylovError::NoConvergence { .. },
             ..
         }) => {}
-        other => panic!("Jacobi at τ = 1 was expected to stall: {other:?}"),
+        other => panic!("Jacobi at τ = 2 was expected to stall: {other:?}"),
     }
-    let its = spec.expect("spectral converges at τ = 1 within max_iters = 1000");
-    println!("spectral at tau = 1: {} CG iterations", its[0]);
+    let its = spec.expect("spectral converges at τ = 2 within max_iters = 1000");
+    println!("spectral at tau = 2: {} CG iterations", its[0]);
+    let (jac, _) = run(DensityPreconditioner::Jacobi, 1.0);
+    let (spec, _) = run(DensityPreconditioner::Spectral, 1.0);
+    println!("tau = 1: jacobi {jac:?}, spectral {spec:?}");
+    let spec = spec.expect("spectral converges at τ = 1")[0];
+    if let Ok(j) = jac {
+        assert!(4 * spec < j[0], "spectral {spec} vs jacobi {}", j[0]);
+    }
     let (j, rho_j) = run(DensityPreconditioner::Jacobi, 0.01);
     let (s, rho_s) = run(DensityPreconditioner::Spectral, 0.01);
     let (j, s) = (j.unwrap()[0], s.unwrap()[0]);
@@ -1368,15 +1379,14 @@ fn band_phi_solver_matches_the_full_grid() {
 
 /// The box changes nothing once the band is off its walls: the artifact's scene (R = 6.3, DDL,
 /// ρ coupled, 4 steps, solved to 1e-11 as in `band_phi_solver_matches_the_full_grid`) with the
-/// margin L − R = 8.1 (the band reaches 7.7 from the interface at the defaults: core 5.9, pad and
+/// margin L − R = 8.4 (the band reaches 7.7 from the interface at the defaults: core 5.9, pad and
 /// ghost 1.8) and with it doubled (cell counts of the same parity, so the cell centres are the
-/// same points) ends in the same shape and energies to round-off: measured Hausdorff 4e-10,
-/// every energy, the ρ mass and the asphericity within 3e-12 relative. The cell counts are even
-/// (48³ → 76³), so no cell centre lies on the stage-one mesh's mirror planes x, y, z = 0. With
-/// odd counts (49³ → 77³) some do, and there the closest point of the ρ extension is a tie
-/// between two mirror facets, broken by the last bits of the centre's other coordinates, which
-/// differ between the boxes: F_PFC then differs by 1.4e-4 and the ρ mass by 1.3e-5 (at t = 0
-/// already), the asphericity by 9e-6, the φ side by < 1e-7 (docs/performance.md). At the
+/// same points up to the last bits) ends in the same shape and energies to round-off. The cell
+/// counts are odd (49³ → 77³), so some cell centres lie on the stage-one mesh's mirror planes
+/// x, y, z = 0. There the closest-point ρ extension used before was a tie between two mirror
+/// facets, broken by the last bits of the centre's other coordinates, which differ between the
+/// boxes: F_PFC then differed by 1.4e-4 and the ρ mass by 1.3e-5 (at t = 0 already), the
+/// asphericity by 9e-6; the radial extension is continuous there (docs/performance.md). At the
 /// scene's own margin 3.0 the band and the profile's tail reach the walls (φ ≈ 10⁻³ there) and
 /// doubling it changed F_Helfrich by 2e-5.
 #[test]
@@ -1389,8 +1399,8 @@ fn doubling_the_box_margin_changes_neither_shape_nor_energies() {
         (s, mesh)
     };
     let h = 0.6;
-    // 48 cells: L = 14.4.
-    let half0 = 0.5 * (48.0 - 1e-6) * h;
+    // 49 cells: L = 14.7.
+    let half0 = 0.5 * (49.0 - 1e-6) * h;
     let (s0, m0) = run(
         serde_json::json!({ "solver_tol": 1e-11, "box_half_width": half0 }),
         "margin1",

@@ -176,17 +176,16 @@ pub enum PhiSolver {
 }
 
 /// The cycle that preconditions the inner CG on Q of the band φ solve (`phi_solver` = band).
-/// `TwoLevel` (default): damped Jacobi, a coarse correction with PᵀQP on blocks of 4³ cells
-/// (factorised), damped Jacobi. `ThreeLevel`: the same on blocks of 2³ cells, with P₁ᵀQP₁ solved
-/// by one two-level cycle of its own on 2³ groups of blocks ([`PhiCoarse::three_level`]): its
-/// FGMRES count does not grow when κ = h is halved (7.0 → 7.7 iterations per step against
-/// 8.0 → 12.3) and a step costs 14–25 % less on Figs 7.1 and 7.3, but at the same `solver_tol`
-/// its error can be larger (docs/performance.md).
+/// `ThreeLevel` (default): damped Jacobi, a coarse correction on blocks of 2³ cells whose
+/// Galerkin matrix P₁ᵀQP₁ is solved by one two-level cycle of its own on 2³ groups of blocks
+/// ([`PhiCoarse::three_level`]), damped Jacobi: its FGMRES count does not grow when κ = h is
+/// halved. `TwoLevel` (the default up to numerics version 2): the same with PᵀQP on blocks of
+/// 4³ cells, factorised; its count grows as h falls (docs/performance.md).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PhiQCycle {
-    #[default]
     TwoLevel,
+    #[default]
     ThreeLevel,
 }
 

@@ -3,13 +3,20 @@
 //!
 //! # Density extension
 //! [`DensityExtension`]: `ρ(x) = Σ_k λ_k ρ(v_k)`, the P1 (barycentric) interpolation of the
-//! mesh's vertex field at the closest point of the mesh to `x`, `λ_k` the barycentric
-//! coordinates of that point in its triangle `(v_0, v_1, v_2)`. For a smooth closed surface this
-//! is ρ constant along the normal lines, the natural extension of a surface field into the
-//! interface band. The closest-point query is parry3d-f64's BVH point projection. On a polyhedral
-//! mesh of a sphere the closest point differs from the radial projection by about
-//! (distance off the surface) × (facet tilt ≈ h/R), so at a distance δ from the surface the
-//! extension differs from the exact normal extension by O(h δ / R) besides the O(h²) of P1.
+//! mesh's vertex field at the closest mesh point to `y = R_out x/|x|`, the radial projection of
+//! `x` onto the sphere through the mesh's outermost vertex, `λ_k` the barycentric coordinates of
+//! that point in its triangle `(v_0, v_1, v_2)`. Stage one centres its sphere at the origin, so
+//! this is ρ constant along the sphere's normal lines, the natural extension of a surface field
+//! into the interface band; against the exact normal extension it errs by the P1 error and the
+//! facets' sagitta, O(h²) (test `extension_is_constant_along_the_normal`). It is continuous in
+//! `x` away from the origin: `y` lies on or outside the (convex) mesh, where the closest point is
+//! unique and moves continuously. The closest point to `x` itself, used before, is not: inside a
+//! convex polyhedron it jumps between the two facets of an edge on the plane that bisects their
+//! angle, so ρ was discontinuous there, and cell centres on such a plane (the coordinate planes
+//! of the icosahedral mesh, in boxes of odd cell counts) took whichever facet the last bits of
+//! their coordinates chose (test `extension_is_continuous_across_mirror_planes`). A ray cast from
+//! the origin would give the exact radial crossing, but parry's misses rays through edges and
+//! vertices. The closest-point query is parry3d-f64's BVH point projection.
 //! Points outside an optional band mask get a fill value, by default the area-weighted mean
 //! `ρ̄ = ∫_Γ ρ / |Γ|` of the P1 field on the mesh (the value far from the layer does not enter the
 //! dynamics, which is weighted by e_κ, but keeps the field bounded and smooth).
@@ -61,13 +68,16 @@ pub enum InitError {
     ZeroArea,
 }
 
-/// ρ extended off a triangle mesh by closest-point P1 interpolation (see the module doc).
+/// ρ extended off a triangle mesh by P1 interpolation on the radial projection (see the module
+/// doc).
 pub struct DensityExtension {
     mesh: TriMesh,
     triangles: Vec<[usize; 3]>,
     values: Vec<f64>,
     mean: f64,
     fill: f64,
+    /// Largest distance of a (scaled) mesh point from the origin.
+    r_out: f64,
 }
 
 impl std::fmt::Debug for DensityExtension {
@@ -161,12 +171,17 @@ impl DensityExtension {
         // `new` keeps vertex and index order (no flags), so parry's triangle ids are ours.
         let tri_mesh = TriMesh::new(vertices, indices)
             .map_err(|_| InitError::EmptyMesh { what: "triangles" })?;
+        let r_out = points
+            .iter()
+            .map(|&p| crate::mesh::norm(p))
+            .fold(0.0, f64::max);
         Ok(DensityExtension {
             mesh: tri_mesh,
             triangles: mesh.triangles.clone(),
             values: values.to_vec(),
             mean,
             fill: mean,
+            r_out,
         })
     }
 
@@ -193,12 +208,25 @@ impl DensityExtension {
         self.fill
     }
 
-    /// ρ at `x`: P1 interpolation at the closest mesh point (NaN for a non-finite `x`).
+    /// ρ at `x`: P1 interpolation at the closest mesh point to the radial projection of `x` onto
+    /// the sphere through the outermost vertex (at the closest mesh point to `x` itself at the
+    /// origin; NaN for a non-finite `x`).
     pub fn value_at(&self, x: [f64; 3]) -> f64 {
         if x.iter().any(|v| !v.is_finite()) {
             return f64::NAN;
         }
         let q = Vector::new(x[0], x[1], x[2]);
+        let len = q.length();
+        let y = if len > 0.0 && len.is_finite() {
+            q * (self.r_out / len)
+        } else {
+            q
+        };
+        self.closest_point_value(y)
+    }
+
+    /// P1 value at the closest mesh point to `q`.
+    fn closest_point_value(&self, q: Vector) -> f64 {
         let (proj, (tri, loc)) = self.mesh.project_local_point_and_get_location(q, false);
         let Some(t) = self.triangles.get(tri as usize) else {
             return self.fill;
@@ -298,15 +326,45 @@ mod tests {
                 err
             })
             .collect();
-        // Two error sources: P1 interpolation, O(h²), and the closest point on the flat facets
-        // differing from the radial projection by ~ (distance off the surface) × (facet tilt ~ h/R),
-        // O(h) at a fixed distance. So: small, and decreasing at least about linearly in h.
+        println!(
+            "max error against the normal extension, n = 8, 16, 32: {:.2e}, {:.2e}, {:.2e}",
+            errors[0], errors[1], errors[2]
+        );
+        // P1 interpolates z exactly, so the error is the crossing point's distance below the
+        // sphere, z(1 − s/R): the facets' sagitta, O(h²). (The closest point made it O(h) at a
+        // fixed distance off the surface: distance × facet tilt.)
         assert!(errors[1] < 1e-2, "{errors:?}");
-        assert!(errors[2] < 0.6 * errors[1], "{errors:?}");
-        assert!(errors[1] < 0.6 * errors[0], "{errors:?}");
+        assert!(errors[2] < 0.3 * errors[1], "{errors:?}");
+        assert!(errors[1] < 0.3 * errors[0], "{errors:?}");
         // Mean of z/R over the sphere is 0 by symmetry.
         let data = sphere_data(16, r, |p| p[2] / r);
         assert!(DensityExtension::new(&data, 1.0).unwrap().mean().abs() < 1e-12);
+    }
+
+    /// Inside the mesh, on a coordinate plane (a mirror plane of the icosahedral mesh with mesh
+    /// edges in it), the closest point is a tie between two mirror facets and jumps across the
+    /// plane; the radial crossing does not.
+    #[test]
+    fn extension_is_continuous_across_mirror_planes() {
+        let r = 6.0;
+        let data = sphere_data(16, r, |p| p[0] / r + 0.3 * p[1] / r);
+        let ext = DensityExtension::new(&data, 1.0).unwrap();
+        let eps = 1e-9 * r;
+        let (mut radial, mut closest) = (0.0f64, 0.0f64);
+        for i in 0..64 {
+            let t = std::f64::consts::TAU * (i as f64 + 0.5) / 64.0;
+            for rr in [0.8 * r, 0.95 * r] {
+                let (y, z) = (rr * t.cos(), rr * t.sin());
+                let (a, b) = ([-eps, y, z], [eps, y, z]);
+                radial = radial.max((ext.value_at(a) - ext.value_at(b)).abs());
+                let at = |x: [f64; 3]| ext.closest_point_value(Vector::new(x[0], x[1], x[2]));
+                closest = closest.max((at(a) - at(b)).abs());
+            }
+        }
+        println!("jump across x = 0: radial {radial:.2e}, closest point {closest:.2e}");
+        // ∂ρ/∂x = 1/R: across 2ε the jump of a continuous extension is ≈ 2ε/R.
+        assert!(radial < 1e-8, "radial jump {radial:e}");
+        assert!(closest > 1e-3, "closest-point jump {closest:e}");
     }
 
     #[test]
