@@ -127,7 +127,7 @@ fn fig7_1(tmp: &Path, opts: &Stage2Options) {
         sc.phi_preconditioner = pc;
         let label = match solver {
             PhiSolver::Full => format!("full, DCT {pc:?}"),
-            PhiSolver::Band => "band, FGMRES two-level".to_string(),
+            PhiSolver::Band => format!("band, FGMRES, Q cycle {:?}", sc.phi_q_cycle),
         };
         let t0 = std::time::Instant::now();
         let out = stage2::run(&sc, &tmp.join("s1/defects.json"), &tmp.join("s2"), opts)
@@ -186,7 +186,7 @@ fn sphere_scaling() {
     let mut base = None;
     for scale in [1.0, 2.0, 3.0] {
         let r = 11.5 * scale;
-        let row = phi_sphere(r, 0.6, 0.6, 15.0 / 11.5 * r, PhiQCycle::TwoLevel);
+        let row = phi_sphere(r, 0.6, 0.6, 15.0 / 11.5 * r, PhiQCycle::default());
         let b = *base.get_or_insert(row.sps);
         println!(
             "| {r:.1} | {} | {} | {:.3} | {:.2} | {:.0} | {:.2} | {:.1} | {:.1} |",

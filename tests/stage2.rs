@@ -2153,8 +2153,9 @@ fn three_level_q_cycle_keeps_the_count_when_kappa_and_h_halve() {
     );
 }
 
-/// A run with `"phi_q_cycle": "three_level"` ends where the default run does, to the solves'
-/// tolerance (both at solver_tol 1e-11), with fewer FGMRES iterations.
+/// A run with `"phi_q_cycle": "three_level"` (the default) ends where the two-level run (the
+/// default up to numerics version 2) does, to the solves' tolerance (both at solver_tol 1e-11),
+/// with fewer FGMRES iterations.
 #[test]
 fn three_level_q_cycle_run_matches_the_two_level_run() {
     let run = |cycle: &str| {
