@@ -330,9 +330,9 @@ mod tests {
             "max error against the normal extension, n = 8, 16, 32: {:.2e}, {:.2e}, {:.2e}",
             errors[0], errors[1], errors[2]
         );
-        // P1 interpolates z exactly, so the error is the crossing point's distance below the
-        // sphere, z(1 − s/R): the facets' sagitta, O(h²). (The closest point made it O(h) at a
-        // fixed distance off the surface: distance × facet tilt.)
+        // P1 interpolates z exactly, so the error comes from the interpolation point lying below
+        // the sphere by up to the facets' sagitta, O(h²). (The closest point to x itself made it
+        // O(h) at a fixed distance off the surface: distance × facet tilt.)
         assert!(errors[1] < 1e-2, "{errors:?}");
         assert!(errors[2] < 0.3 * errors[1], "{errors:?}");
         assert!(errors[1] < 0.3 * errors[0], "{errors:?}");
@@ -343,7 +343,7 @@ mod tests {
 
     /// Inside the mesh, on a coordinate plane (a mirror plane of the icosahedral mesh with mesh
     /// edges in it), the closest point is a tie between two mirror facets and jumps across the
-    /// plane; the radial crossing does not.
+    /// plane; the extension through the radial projection does not.
     #[test]
     fn extension_is_continuous_across_mirror_planes() {
         let r = 6.0;
