@@ -211,7 +211,11 @@ fn thin_interface() {
     println!("| box half-width | Q cycle | κ = h | grid cells | φ core cells | s/step | GMRES it/step | inner CG it/step | µs per core cell per GMRES it. |");
     println!("|---|---|---|---|---|---|---|---|---|");
     for half in [15.0, 20.0] {
-        for cycle in [PhiQCycle::TwoLevel, PhiQCycle::ThreeLevel] {
+        for cycle in [
+            PhiQCycle::TwoLevel,
+            PhiQCycle::ThreeLevel,
+            PhiQCycle::RedBlack,
+        ] {
             let rows: Vec<PhiSphere> = [0.6, 0.3]
                 .iter()
                 .map(|&k| phi_sphere(11.5, k, k, half, cycle))

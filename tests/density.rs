@@ -1,7 +1,7 @@
 //! The factored multigrid density preconditioner (`src/diffuse/density_mg.rs`): its CG iteration
-//! count at most doubles when h is halved (with κ = h, the thin-interface case, and at fixed κ)
-//! or τ grows tenfold, and grows by a smaller factor than Jacobi's; and it gives the Jacobi
-//! solution.
+//! count grows by at most 1.6× when h is halved (with κ = h, the thin-interface case, down to
+//! h = 0.15, and at fixed κ) or τ grows tenfold, and by a smaller factor than Jacobi's; and it
+//! gives the Jacobi solution.
 
 use capsid::diffuse::evolution::{profile, DensityPreconditioner, Morph, MorphParams};
 use capsid::diffuse::grid::Grid;
@@ -71,13 +71,14 @@ fn factored_cg_grows_slower_than_jacobi() {
         println!("κ = {kappa}, h = {h}, τ = {tau}: CG factored {f}, jacobi {j}");
         its.push((f, j));
     }
-    // Bound: halving h (at κ = h or at fixed κ) or τ × 10 at most doubles the count (not flat:
-    // 12 → 22 measured); Jacobi's grows 8× when h is halved ((τλ_max³)^½, λ_max ∝ h⁻²; 9–11×
-    // measured) and 1.7–3.4× for τ × 10, and the factored count grows by less in every pair.
+    // Bound: halving h (at κ = h or at fixed κ) or τ × 10 grows the count by at most 1.6× (not
+    // flat: 12 → 18 measured, ×1.28–1.50; the Jacobi-smoothed, Galerkin multigrid of numerics
+    // version 3 grew ×1.45–1.83); Jacobi's grows 8× when h is halved ((τλ_max³)^½, λ_max ∝ h⁻²;
+    // 9–11× measured) and 1.7–3.4× for τ × 10, and the factored count grows by less in every pair.
     let pairs = [(0, 1), (0, 2), (0, 3), (3, 4), (1, 4)];
     for (a, b) in pairs {
         assert!(
-            its[b].0 <= 2 * its[a].0,
+            10 * its[b].0 <= 16 * its[a].0,
             "factored CG: {} iterations at {:?} against {} at {:?}",
             its[b].0,
             cases[b],
@@ -99,6 +100,21 @@ fn factored_cg_grows_slower_than_jacobi() {
     }
     // Jacobi is not flat (so the bound above is a property of the preconditioner).
     assert!(its[1].1 > 3 * its[0].1, "{its:?}");
+}
+
+/// κ = h halved twice (0.6 → 0.3 → 0.15, τ = 10⁻³): the factored count grows by at most 1.6×
+/// at each halving (12 → 18 → 23 measured; version 3's multigrid 12 → 22 → 49, where the
+/// Jacobi smoother and the Galerkin coarse levels lose the high-wave-number stiffness τK³).
+#[test]
+fn factored_cg_count_stays_nearly_flat_down_to_h_0_15() {
+    let its: Vec<usize> = [0.6, 0.3, 0.15]
+        .iter()
+        .map(|&h| density_step(h, h, 1e-3, DensityPreconditioner::Factored).0)
+        .collect();
+    println!("κ = h = 0.6, 0.3, 0.15: CG factored {its:?}");
+    for w in its.windows(2) {
+        assert!(10 * w[1] <= 16 * w[0], "{its:?}");
+    }
 }
 
 #[test]

@@ -2130,32 +2130,45 @@ fn thin_sphere_iterations(kappa: f64, cycle: capsid::diffuse::evolution::PhiQCyc
     its as f64 / 3.0
 }
 
-/// Halving κ = h (the thin-interface limit) leaves the three-level cycle's FGMRES count within
-/// 25 % of itself, where the two-level cycle's grows by more.
+/// Halving κ = h (the thin-interface limit) leaves the FGMRES count of the three-level cycles
+/// (Jacobi and red–black) within 25 % of itself, where the two-level cycle's grows by more; the
+/// red–black cycle needs no more iterations than the Jacobi one at κ = h = 0.3.
 #[test]
 fn three_level_q_cycle_keeps_the_count_when_kappa_and_h_halve() {
     use capsid::diffuse::evolution::PhiQCycle;
-    let mut ratio = Vec::new();
-    for cycle in [PhiQCycle::TwoLevel, PhiQCycle::ThreeLevel] {
+    let (mut ratio, mut thin) = (Vec::new(), Vec::new());
+    for cycle in [
+        PhiQCycle::TwoLevel,
+        PhiQCycle::ThreeLevel,
+        PhiQCycle::RedBlack,
+    ] {
         let (a, b) = (
             thin_sphere_iterations(0.6, cycle),
             thin_sphere_iterations(0.3, cycle),
         );
         println!("{cycle:?}: κ = h = 0.6 {a:.1}, 0.3 {b:.1} FGMRES iterations per step");
         ratio.push(b / a);
+        thin.push(b);
     }
     assert!(ratio[1] <= 1.25, "three-level: {}", ratio[1]);
+    assert!(ratio[2] <= 1.25, "red–black: {}", ratio[2]);
     assert!(
         ratio[0] > ratio[1],
         "two-level {} against three-level {}",
         ratio[0],
         ratio[1]
     );
+    assert!(
+        thin[2] <= thin[1],
+        "red–black {} against Jacobi {}",
+        thin[2],
+        thin[1]
+    );
 }
 
-/// A run with `"phi_q_cycle": "three_level"` (the default) ends where the two-level run (the
-/// default up to numerics version 2) does, to the solves' tolerance (both at solver_tol 1e-11),
-/// with fewer FGMRES iterations.
+/// Runs with `"phi_q_cycle": "three_level"` and `"red_black"` (the default) end where the
+/// two-level run (the default up to numerics version 2) does, to the solves' tolerance (all at
+/// solver_tol 1e-11), with fewer FGMRES iterations.
 #[test]
 fn three_level_q_cycle_run_matches_the_two_level_run() {
     let run = |cycle: &str| {
@@ -2165,27 +2178,30 @@ fn three_level_q_cycle_run_matches_the_two_level_run() {
         let _ = std::fs::remove_dir_all(out);
         s
     };
-    let (two, three) = (run("two_level"), run("three_level"));
-    let rel = |a: f64, b: f64| (a - b).abs() / a.abs().max(1e-300);
-    let (e2, e3) = (&two.final_energies, &three.final_energies);
-    println!(
-        "FGMRES per step {:.1} -> {:.1}; asphericity {:.3e} rel {:.1e}, F_H rel {:.1e}, F_PFC rel {:.1e}",
-        two.mean_phi_iterations,
-        three.mean_phi_iterations,
-        two.asphericity,
-        rel(two.asphericity, three.asphericity),
-        rel(e2.helfrich, e3.helfrich),
-        rel(e2.pfc, e3.pfc)
-    );
-    assert_eq!(two.steps, three.steps);
-    assert!(three.mean_phi_iterations < two.mean_phi_iterations);
-    for (a, b) in [
-        (e2.a_kappa, e3.a_kappa),
-        (e2.v_kappa, e3.v_kappa),
-        (e2.helfrich, e3.helfrich),
-        (e2.pfc, e3.pfc),
-        (two.asphericity, three.asphericity),
-    ] {
-        assert!(rel(a, b) < 1e-8, "{a} vs {b}");
+    let two = run("two_level");
+    for cycle in ["three_level", "red_black"] {
+        let three = run(cycle);
+        let rel = |a: f64, b: f64| (a - b).abs() / a.abs().max(1e-300);
+        let (e2, e3) = (&two.final_energies, &three.final_energies);
+        println!(
+            "{cycle}: FGMRES per step {:.1} -> {:.1}; asphericity {:.3e} rel {:.1e}, F_H rel {:.1e}, F_PFC rel {:.1e}",
+            two.mean_phi_iterations,
+            three.mean_phi_iterations,
+            two.asphericity,
+            rel(two.asphericity, three.asphericity),
+            rel(e2.helfrich, e3.helfrich),
+            rel(e2.pfc, e3.pfc)
+        );
+        assert_eq!(two.steps, three.steps);
+        assert!(three.mean_phi_iterations < two.mean_phi_iterations);
+        for (a, b) in [
+            (e2.a_kappa, e3.a_kappa),
+            (e2.v_kappa, e3.v_kappa),
+            (e2.helfrich, e3.helfrich),
+            (e2.pfc, e3.pfc),
+            (two.asphericity, three.asphericity),
+        ] {
+            assert!(rel(a, b) < 1e-8, "{cycle}: {a} vs {b}");
+        }
     }
 }

@@ -9,8 +9,9 @@
 //! 6.9 at τ = 1).
 //! A⁻¹ is one symmetric V-cycle on the band: A = E + aK is a second-order operator, so
 //! aggregation of 2³ cells with piecewise-constant transfer keeps the 7-point structure on every
-//! level (Galerkin: masses and face coefficients summed), and damped Jacobi smooths what the
-//! coarse level cannot see. The cycle is a fixed symmetric positive definite operator, so
+//! level (masses summed, face coefficients summed and scaled by [`COARSE_STIFFNESS`]), and
+//! red–black Gauss–Seidel smooths what the coarse level cannot see (forward before, backward
+//! after the coarse correction). The cycle is a fixed symmetric positive definite operator, so
 //! P⁻¹ = C E C E C is one too and plain CG applies.
 
 use super::band::Band;
@@ -18,25 +19,34 @@ use super::grid::Grid;
 use super::par::for_each_indexed;
 use std::cell::RefCell;
 
-/// Jacobi weight of the smoother (D⁻¹A has its spectrum in (0, 2): Gershgorin).
-const OMEGA: f64 = 0.85;
-/// Smoothing sweeps before and after the coarse correction.
+/// Symmetric red–black Gauss–Seidel sweeps before and after the coarse correction.
 const SWEEPS: usize = 2;
+/// The coarse face coefficients are this times the Galerkin sums of 2³ aggregates. With
+/// piecewise-constant transfer the Galerkin coarse Laplacian is twice the rediscretised one, so
+/// the coarse correction of the smooth, stiffness-dominated error is too small; scaling the
+/// stiffness (not the mass) makes it about right. 0.4 was the best of 0.25–1 on the density step
+/// of tests/density.rs (docs/performance.md).
+const COARSE_STIFFNESS: f64 = 0.4;
 /// Coarsening stops below this many cells, or when the mass dominates the level
 /// (Σ face coefficients ≤ `MASS_DOMINATED` · mass on every cell), and then the coarsest level
-/// is smoothed `COARSE_SWEEPS` times.
+/// gets `COARSE_SWEEPS` symmetric sweeps forward and as many backward.
 const MIN_CELLS: usize = 64;
 const MASS_DOMINATED: f64 = 0.25;
-const COARSE_SWEEPS: usize = 4;
+const COARSE_SWEEPS: usize = 2;
 const MAX_LEVELS: usize = 12;
 
-/// One level: (Ax)_l = mass_l x_l + Σ_f coef_lf (x_l − x_nbr(l,f)).
+/// One level: (Ax)_l = mass_l x_l + Σ_f coef_lf (x_l − x_nbr(l,f)). Its cells are in colour
+/// order, the red ones (i + j + k even) first, so that a Gauss–Seidel half-sweep writes one
+/// slice while it reads the other: a face always joins a red and a black cell.
 struct Level {
     mass: Vec<f64>,
-    /// Neighbour per face; the cell itself where there is none (coefficient 0).
+    /// Neighbour per face, a cell of the other colour; where there is no face, the first cell
+    /// of the other colour with coefficient 0 (the cell itself when there is none).
     nbr: Vec<[u32; 6]>,
     coef: Vec<[f64; 6]>,
     inv_diag: Vec<f64>,
+    /// Number of red cells: they are `0..n_red`.
+    n_red: usize,
     /// Coarse cell of each cell (empty on the coarsest level).
     parent: Vec<u32>,
     /// Grid coordinates of each cell at this level's resolution.
@@ -48,31 +58,100 @@ impl Level {
         self.mass.len()
     }
 
-    fn apply(&self, x: &[f64], y: &mut [f64]) {
-        for_each_indexed(y, |l, v| {
-            let (nb, cf) = (&self.nbr[l], &self.coef[l]);
-            let xl = x[l];
-            let mut s = self.mass[l] * xl;
-            for f in 0..6 {
-                s += cf[f] * (xl - x[nb[f] as usize]);
-            }
-            *v = s;
-        });
-    }
-
-    fn finish(mass: Vec<f64>, nbr: Vec<[u32; 6]>, coef: Vec<[f64; 6]>, ijk: Vec<[u32; 3]>) -> Self {
+    /// The level of the cells `(mass, nbr, coef, ijk)` in any order (missing faces: the cell
+    /// itself, coefficient 0), reordered by colour; returns it and `perm`, the old index of
+    /// each new position.
+    fn colored(
+        mass: Vec<f64>,
+        nbr: Vec<[u32; 6]>,
+        coef: Vec<[f64; 6]>,
+        ijk: Vec<[u32; 3]>,
+    ) -> (Self, Vec<u32>) {
+        let red = |c: &[u32; 3]| (c[0] + c[1] + c[2]).is_multiple_of(2);
+        let n = mass.len();
+        let mut perm: Vec<u32> = (0..n as u32).filter(|&l| red(&ijk[l as usize])).collect();
+        let n_red = perm.len();
+        perm.extend((0..n as u32).filter(|&l| !red(&ijk[l as usize])));
+        let mut pos = vec![0u32; n];
+        for (p, &l) in perm.iter().enumerate() {
+            pos[l as usize] = p as u32;
+        }
+        let mut new_nbr = Vec::with_capacity(n);
+        for (p, &l) in perm.iter().enumerate() {
+            let l = l as usize;
+            let missing = if p < n_red {
+                if n_red < n {
+                    n_red
+                } else {
+                    p
+                }
+            } else if n_red > 0 {
+                0
+            } else {
+                p
+            };
+            new_nbr.push(std::array::from_fn(|f| {
+                let b = nbr[l][f] as usize;
+                if b == l {
+                    debug_assert_eq!(coef[l][f], 0.0);
+                    missing as u32
+                } else {
+                    debug_assert_ne!(red(&ijk[b]), p < n_red, "a face joins two colours");
+                    pos[b]
+                }
+            }));
+        }
+        let mass: Vec<f64> = perm.iter().map(|&l| mass[l as usize]).collect();
+        let coef: Vec<[f64; 6]> = perm.iter().map(|&l| coef[l as usize]).collect();
+        let ijk = perm.iter().map(|&l| ijk[l as usize]).collect();
         let inv_diag = mass
             .iter()
             .zip(&coef)
             .map(|(m, c)| 1.0 / (m + c.iter().sum::<f64>()))
             .collect();
-        Level {
+        let level = Level {
             mass,
-            nbr,
+            nbr: new_nbr,
             coef,
             inv_diag,
+            n_red,
             parent: Vec::new(),
             ijk,
+        };
+        (level, perm)
+    }
+
+    /// One Gauss–Seidel half-sweep over the red (`red`) or the black cells for A z = r: each
+    /// is solved for with its neighbours, all of the other colour, held.
+    fn half_sweep(&self, red: bool, r: &[f64], z: &mut [f64]) {
+        let (zr, zb) = z.split_at_mut(self.n_red);
+        let (mine, other, start, off) = if red {
+            (zr, &*zb, 0, self.n_red)
+        } else {
+            (zb, &*zr, self.n_red, 0)
+        };
+        if other.is_empty() {
+            for_each_indexed(mine, |j, v| *v = r[start + j] * self.inv_diag[start + j]);
+            return;
+        }
+        for_each_indexed(mine, |j, v| {
+            let l = start + j;
+            let (nb, cf) = (&self.nbr[l], &self.coef[l]);
+            let mut s = r[l];
+            for f in 0..6 {
+                s += cf[f] * other[nb[f] as usize - off];
+            }
+            *v = s * self.inv_diag[l];
+        });
+    }
+
+    /// `sweeps` forward sweeps (red, black) or backward ones (black, red): the backward sweep
+    /// is the adjoint of the forward one, so forward before and backward after the coarse
+    /// correction make the cycle symmetric.
+    fn smooth(&self, forward: bool, sweeps: usize, r: &[f64], z: &mut [f64]) {
+        for _ in 0..sweeps {
+            self.half_sweep(forward, r, z);
+            self.half_sweep(!forward, r, z);
         }
     }
 
@@ -83,13 +162,14 @@ impl Level {
             .all(|(m, c)| c.iter().sum::<f64>() <= MASS_DOMINATED * m)
     }
 
-    /// The Galerkin level of 2³ aggregates: sets `self.parent` and returns the coarse level.
+    /// The coarse level of 2³ aggregates (masses summed, face coefficients summed and scaled by
+    /// [`COARSE_STIFFNESS`]): sets `self.parent` and returns the coarse level.
     fn coarsen(&mut self) -> Level {
         let key = |c: &[u32; 3]| [c[2] / 2, c[1] / 2, c[0] / 2];
         let mut keys: Vec<[u32; 3]> = self.ijk.iter().map(key).collect();
         keys.sort_unstable();
         keys.dedup();
-        self.parent = self
+        let parent: Vec<u32> = self
             .ijk
             .iter()
             .map(|c| keys.binary_search(&key(c)).expect("own key") as u32)
@@ -99,24 +179,32 @@ impl Level {
         let mut nbr: Vec<[u32; 6]> = (0..nc as u32).map(|a| [a; 6]).collect();
         let mut coef = vec![[0.0; 6]; nc];
         for l in 0..self.len() {
-            let a = self.parent[l] as usize;
+            let a = parent[l] as usize;
             mass[a] += self.mass[l];
             for f in 0..6 {
-                let b = self.parent[self.nbr[l][f] as usize];
-                if b as usize != a {
+                let b = parent[self.nbr[l][f] as usize];
+                if b as usize != a && self.coef[l][f] != 0.0 {
                     nbr[a][f] = b;
-                    coef[a][f] += self.coef[l][f];
+                    coef[a][f] += COARSE_STIFFNESS * self.coef[l][f];
                 }
             }
         }
         let ijk = keys.iter().map(|k| [k[2], k[1], k[0]]).collect();
-        Level::finish(mass, nbr, coef, ijk)
+        let (coarse, perm) = Level::colored(mass, nbr, coef, ijk);
+        let mut pos = vec![0u32; nc];
+        for (p, &a) in perm.iter().enumerate() {
+            pos[a as usize] = p as u32;
+        }
+        self.parent = parent.iter().map(|&a| pos[a as usize]).collect();
+        coarse
     }
 }
 
 /// The multigrid hierarchy of A = E + aK on the band and the preconditioner C E C E C.
 pub struct Factored {
     levels: Vec<Level>,
+    /// Band index of each level-0 position (level 0 is the band in colour order).
+    perm: Vec<u32>,
     e: Vec<f64>,
     /// The shift a.
     pub shift: f64,
@@ -144,7 +232,8 @@ impl Factored {
             .iter()
             .map(|&c| grid.ijk(c).map(|v| v as u32))
             .collect();
-        let mut levels = vec![Level::finish(band.e.clone(), nbr, coef, ijk)];
+        let (finest, perm) = Level::colored(band.e.clone(), nbr, coef, ijk);
+        let mut levels = vec![finest];
         while levels.len() < MAX_LEVELS {
             let last = levels.last_mut().expect("a level");
             if last.len() < MIN_CELLS || last.mass_dominated() {
@@ -161,6 +250,7 @@ impl Factored {
         let work = [zeros(), zeros(), zeros()];
         Factored {
             levels,
+            perm,
             e: band.e.clone(),
             shift,
             work: RefCell::new(work),
@@ -182,49 +272,49 @@ impl Factored {
     pub fn cycle(&self, r: &[f64], z: &mut [f64]) {
         let mut work = self.work.borrow_mut();
         let [rs, zs, az] = &mut *work;
-        rs[0].copy_from_slice(r);
+        for (v, &l) in rs[0].iter_mut().zip(&self.perm) {
+            *v = r[l as usize];
+        }
         self.cycle_at(0, rs, zs, az);
-        z.copy_from_slice(&zs[0]);
+        for (&v, &l) in zs[0].iter().zip(&self.perm) {
+            z[l as usize] = v;
+        }
     }
 
     /// zs[0] = C_k rs[0] on level k; the slices start at level k.
     fn cycle_at(&self, k: usize, rs: &mut [Vec<f64>], zs: &mut [Vec<f64>], az: &mut [Vec<f64>]) {
         let lv = &self.levels[k];
-        let n = lv.len();
         let (r, rs_below) = rs.split_first_mut().expect("level");
         let (z, zs_below) = zs.split_first_mut().expect("level");
         let (az, az_below) = az.split_first_mut().expect("level");
-        let smooth = |z: &mut [f64], az: &mut [f64]| {
-            lv.apply(z, az);
-            for l in 0..n {
-                z[l] += OMEGA * lv.inv_diag[l] * (r[l] - az[l]);
-            }
-        };
-        for l in 0..n {
-            z[l] = OMEGA * lv.inv_diag[l] * r[l];
-        }
-        let coarsest = k + 1 == self.levels.len();
-        let sweeps = if coarsest { COARSE_SWEEPS } else { SWEEPS };
-        for _ in 1..sweeps {
-            smooth(z, az);
-        }
-        if coarsest {
+        z.iter_mut().for_each(|v| *v = 0.0);
+        if k + 1 == self.levels.len() {
+            lv.smooth(true, COARSE_SWEEPS, r, z);
+            lv.smooth(false, COARSE_SWEEPS, r, z);
             return;
         }
-        lv.apply(z, az);
+        lv.smooth(true, SWEEPS, r, z);
+        // The forward sweep ends on the black cells, where the residual is now zero (up to
+        // rounding): restrict the red residual only.
+        let nr = lv.n_red;
+        for_each_indexed(&mut az[..nr], |l, v| {
+            let (nb, cf) = (&lv.nbr[l], &lv.coef[l]);
+            let zl = z[l];
+            let mut s = lv.mass[l] * zl;
+            for f in 0..6 {
+                s += cf[f] * (zl - z[nb[f] as usize]);
+            }
+            *v = r[l] - s;
+        });
         let rc = &mut rs_below[0];
         rc.iter_mut().for_each(|v| *v = 0.0);
-        for l in 0..n {
-            rc[lv.parent[l] as usize] += r[l] - az[l];
+        for l in 0..nr {
+            rc[lv.parent[l] as usize] += az[l];
         }
         self.cycle_at(k + 1, rs_below, zs_below, az_below);
         let zc = &zs_below[0];
-        for l in 0..n {
-            z[l] += zc[lv.parent[l] as usize];
-        }
-        for _ in 0..SWEEPS {
-            smooth(z, az);
-        }
+        for_each_indexed(z, |l, v| *v += zc[lv.parent[l] as usize]);
+        lv.smooth(false, SWEEPS, r, z);
     }
 
     /// z = C E C E C r ≈ B⁻¹r up to the factor q(Λ)/(1 + aΛ)³.

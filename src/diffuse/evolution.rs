@@ -26,7 +26,7 @@
 use super::band::Band;
 use super::density_mg::Factored;
 use super::grid::{Grid, GridError};
-use super::phi_band::{CoarseSpace as PhiCoarse, FourthOrder, PhiBand, PhiBandMaps};
+use super::phi_band::{CoarseSpace as PhiCoarse, FourthOrder, LowerCycle, PhiBand, PhiBandMaps};
 use super::spectral::NeumannSpectral;
 use crate::solvers::krylov::{
     fgmres, gmres, FnOperator, FnPrecond, KrylovError, KrylovParams, LinearOperator, Preconditioner,
@@ -148,10 +148,15 @@ const PHI_BAND_MAX_ITERS: usize = 300;
 /// cycle for Q, and the Jacobi weight of the cycles for Q.
 const PHI_COARSE_BLOCK: usize = 4;
 const PHI_SMOOTHER_WEIGHT: f64 = 0.7;
-/// Blocks of the three-level cycle for Q (grid cells per side) and the Jacobi sweeps on its
-/// coarse level ([`PhiQCycle::ThreeLevel`]).
+/// Blocks of the three-level cycles for Q (grid cells per side) and the Jacobi sweeps on their
+/// coarse level ([`PhiQCycle::RedBlack`], [`PhiQCycle::ThreeLevel`]).
 const PHI_Q_BLOCK: usize = 2;
 const PHI_Q_LOWER_SWEEPS: usize = 2;
+/// Scale of the couplings between groups in the coarsest matrix of the red–black cycle for Q
+/// ([`PhiQCycle::RedBlack`]): piecewise-constant groups (2³ blocks, about 2 × 2 along the
+/// interface) overestimate the stiffness of smooth modes about twofold; 0.5 was the best of
+/// 0.25–1 (docs/performance.md).
+const PHI_Q_LOWER_STIFFNESS: f64 = 0.5;
 
 /// Where and how the φ–w system of a step is solved.
 ///
@@ -176,17 +181,22 @@ pub enum PhiSolver {
 }
 
 /// The cycle that preconditions the inner CG on Q of the band φ solve (`phi_solver` = band).
-/// `ThreeLevel` (default): damped Jacobi, a coarse correction on blocks of 2³ cells whose
-/// Galerkin matrix P₁ᵀQP₁ is solved by one two-level cycle of its own on 2³ groups of blocks
-/// ([`PhiCoarse::three_level`]), damped Jacobi: its FGMRES count does not grow when κ = h is
-/// halved. `TwoLevel` (the default up to numerics version 2): the same with PᵀQP on blocks of
-/// 4³ cells, factorised; its count grows as h falls (docs/performance.md).
+/// `RedBlack` (default): one red–black Gauss–Seidel sweep, a coarse correction on blocks of 2³
+/// cells whose Galerkin matrix P₁ᵀQP₁ is solved by one two-level cycle of its own on 2³ groups
+/// of blocks, the couplings between groups scaled by [`PHI_Q_LOWER_STIFFNESS`]
+/// ([`PhiCoarse::three_level`]), one sweep back (black, red). `ThreeLevel` (the cycle of
+/// numerics version 3; the density solve of version 4 makes a run differ from version 3 at the
+/// solver tolerance): the same with damped Jacobi and the Galerkin coarsest matrix; both counts
+/// grow by about 10 % when κ = h is halved, the red–black one's from fewer (docs/performance.md). `TwoLevel` (the default up
+/// to numerics version 2): damped Jacobi and PᵀQP on blocks of 4³ cells, factorised; its count
+/// grows as h falls.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PhiQCycle {
     TwoLevel,
-    #[default]
     ThreeLevel,
+    #[default]
+    RedBlack,
 }
 
 /// Preconditioner of the φ–ω GMRES solve: the DCT inverse of the constant-coefficient operator
@@ -219,11 +229,12 @@ pub enum PhiPreconditioner {
 /// `auto_density_preconditioner_follows_the_stiffness_rule`.
 ///
 /// `Factored` ([`super::density_mg`]): P⁻¹ = C E C E C, C one V-cycle on the band for
-/// E + aK (aggregation multigrid, a ≈ τ^⅓), so that P⁻¹B = q(Λ)/(1 + aΛ)³ for exact C: its
-/// cost follows the band and its count grows far slower than Jacobi's (one density step on a
-/// sphere, tests/density.rs: 12 → 22 iterations when κ = h is halved, Jacobi 35 → 323; 19 at
-/// τ × 10, Jacobi 119). `Auto` runs it where [`DensityPreconditioner::by_stiffness`] says it
-/// wins (not on Fig 7.1 at κ = h = 0.6, where Jacobi is cheaper).
+/// E + aK (aggregation multigrid with red–black Gauss–Seidel, a ≈ τ^⅓), so that
+/// P⁻¹B = q(Λ)/(1 + aΛ)³ for exact C: its cost follows the band and its count grows far slower
+/// than Jacobi's (one density step on a sphere, tests/density.rs: 12 → 18 → 23 iterations when
+/// κ = h is halved twice, Jacobi 35 → 323 at the first halving; 16 at τ × 10, Jacobi 119).
+/// `Auto` runs it where [`DensityPreconditioner::by_stiffness`] says it wins (not on Fig 7.1 at
+/// κ = h = 0.6, where Jacobi is cheaper).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DensityPreconditioner {
@@ -1075,19 +1086,30 @@ impl Morph {
                     &q_mass,
                     sk * inv_h2,
                 ),
-                PhiQCycle::ThreeLevel => PhiCoarse::three_level(
+                PhiQCycle::ThreeLevel | PhiQCycle::RedBlack => PhiCoarse::three_level(
                     &band,
                     grid,
                     PHI_Q_BLOCK,
                     &near_null,
                     &q_mass,
                     sk * inv_h2,
-                    (PHI_SMOOTHER_WEIGHT, PHI_Q_LOWER_SWEEPS),
+                    LowerCycle {
+                        omega: PHI_SMOOTHER_WEIGHT,
+                        sweeps: PHI_Q_LOWER_SWEEPS,
+                        stiffness: if p.phi_q_cycle == PhiQCycle::RedBlack {
+                            PHI_Q_LOWER_STIFFNESS
+                        } else {
+                            1.0
+                        },
+                    },
                 ),
             };
             // CG preconditioner for Q: the two- or three-level cycle, Jacobi without a coarse
             // space.
             let q_precond = |r: &[f64], z: &mut [f64]| match &coarse {
+                Some(cs) if p.phi_q_cycle == PhiQCycle::RedBlack => {
+                    cs.cycle_red_black(&band, sk * inv_h2, &q_residual, &q_inv_diag, r, z)
+                }
                 Some(cs) => cs.cycle(&q_residual, &q_inv_diag, PHI_SMOOTHER_WEIGHT, r, z),
                 None => {
                     for l in 0..nc {

@@ -36,6 +36,9 @@ pub struct PhiBand {
     nbr: Vec<[u32; 6]>,
     /// Number of faces (non-wall neighbours) of each core cell.
     faces: Vec<u8>,
+    /// Colour of each core cell for red–black Gauss–Seidel: i + j + k even (face neighbours
+    /// have the other colour).
+    red: Vec<bool>,
     inv_h2: f64,
     grid_len: usize,
 }
@@ -135,6 +138,10 @@ impl PhiBand {
         let faces = (0..n_core)
             .map(|l| nbr[l].iter().filter(|&&q| q as usize != l).count() as u8)
             .collect();
+        let red = cells[..n_core]
+            .iter()
+            .map(|&c| grid.ijk(c).iter().sum::<usize>().is_multiple_of(2))
+            .collect();
         // Every cell marked or indexed is listed.
         for &c in &cells {
             maps.mark[c] = 0;
@@ -145,6 +152,7 @@ impl PhiBand {
             n_core,
             nbr,
             faces,
+            red,
             inv_h2: 1.0 / (grid.h * grid.h),
             grid_len: n,
         }
@@ -214,6 +222,37 @@ impl PhiBand {
         });
     }
 
+    /// One red–black Gauss–Seidel half-sweep for Qz = r, Q = m + d Σ_faces (z_l − z_q) on the
+    /// core (d the face coefficient, `inv_diag` 1/(m + d·faces)): out_l = (r_l + d Σ z_q)·inv_diag_l
+    /// on the cells of colour `red`, z_l on the others. Every face neighbour of an updated cell has
+    /// the other colour, so this is the in-place sweep, computed in parallel into `out`.
+    fn rb_half_sweep(
+        &self,
+        d: f64,
+        inv_diag: &[f64],
+        red: bool,
+        r: &[f64],
+        z: &[f64],
+        out: &mut [f64],
+    ) {
+        let nc = self.n_core;
+        assert!(r.len() == nc && z.len() == nc && out.len() == nc && inv_diag.len() == nc);
+        for_each_indexed(out, |l, v| {
+            if self.red[l] != red {
+                *v = z[l];
+                return;
+            }
+            let mut s = 0.0;
+            for &q in &self.nbr[l] {
+                let q = q as usize;
+                if q < nc && q != l {
+                    s += z[q];
+                }
+            }
+            *v = (r[l] + d * s) * inv_diag[l];
+        });
+    }
+
     /// The listed cells' values of a grid vector.
     pub fn gather(&self, full: &[f64]) -> Vec<f64> {
         assert_eq!(full.len(), self.grid_len);
@@ -271,9 +310,9 @@ pub struct CoarseSpace {
     basis: Vec<f64>,
     n_coarse: usize,
     coarse: CoarseSolve,
-    /// Scratch of [`CoarseSpace::cycle`] and [`CoarseSpace::correct`] (residual, coarse
-    /// vector), kept across applications.
-    scratch: RefCell<[Vec<f64>; 2]>,
+    /// Scratch of [`CoarseSpace::cycle`], [`CoarseSpace::cycle_red_black`] and
+    /// [`CoarseSpace::correct`] (residual, coarse vector, sweep vector), kept across applications.
+    scratch: RefCell<[Vec<f64>; 3]>,
 }
 
 /// The CSR matrix of rows given as (column → value) maps, columns ascending.
@@ -304,8 +343,10 @@ enum CoarseSolve {
 }
 
 /// The coarse level of the three-level cycle: A₁ = PᵀQP (CSR, columns ascending), its damped
-/// Jacobi smoother, and the exact correction on groups of coarse functions
-/// (A₂ = RA₁Rᵀ, R summing each group).
+/// Jacobi smoother, and the exact correction on groups of coarse functions: A₂ = R Ã₁ Rᵀ, R
+/// summing each group, Ã₁ = A₁ with its couplings between groups scaled by `stiffness` and the
+/// rest of them moved onto the diagonal (row sums kept; Ã₁ = A₁ at `stiffness` = 1, the
+/// Galerkin matrix).
 pub struct Lower {
     a1: crate::assembly::Csr,
     inv_diag: Vec<f64>,
@@ -315,38 +356,69 @@ pub struct Lower {
     chol: crate::solvers::direct::Cholesky,
     omega: f64,
     sweeps: usize,
+    /// The scale of the couplings between groups in A₂ (1 where the scaled A₂ was not positive
+    /// definite); read by the tests.
+    #[cfg_attr(not(test), allow(dead_code))]
+    stiffness: f64,
     /// Right-hand side, iterate, A₁ times the iterate, group vector; kept across solves.
     scratch: RefCell<[Vec<f64>; 4]>,
 }
 
+/// The smoother and coarsest matrix of a [`Lower`] cycle: `sweeps` damped Jacobi sweeps of
+/// weight `omega`, the couplings between groups scaled by `stiffness` in A₂.
+#[derive(Clone, Copy, Debug)]
+pub struct LowerCycle {
+    pub omega: f64,
+    pub sweeps: usize,
+    pub stiffness: f64,
+}
+
 impl Lower {
     /// `None` when A₁ has a diagonal entry that is not positive and finite, or A₂ is not
-    /// positive definite. `sweeps` ≥ 1 (the cycle is symmetric only with as many sweeps after
-    /// the correction as before).
+    /// positive definite. A scaled A₂ (`stiffness` < 1) is positive definite where the row sums
+    /// of A₁ are not negative; where it is not, the Galerkin A₂ (`stiffness` 1) is used instead.
+    /// `sweeps` ≥ 1 (the cycle is symmetric only with as many sweeps after the correction as
+    /// before).
     fn new(
         rows: Vec<std::collections::BTreeMap<usize, f64>>,
         group: Vec<u32>,
         n_groups: usize,
-        (omega, sweeps): (f64, usize),
+        LowerCycle {
+            omega,
+            sweeps,
+            stiffness,
+        }: LowerCycle,
     ) -> Option<Self> {
         assert!(sweeps >= 1, "the lower cycle needs at least one sweep");
-        let mut rows2: Vec<std::collections::BTreeMap<usize, f64>> =
-            vec![Default::default(); n_groups];
         let mut inv_diag = vec![0.0; rows.len()];
         for (a, r) in rows.iter().enumerate() {
-            for (&b, &v) in r {
-                if b == a {
-                    inv_diag[a] = 1.0 / v;
-                }
-                *rows2[group[a] as usize]
-                    .entry(group[b] as usize)
-                    .or_insert(0.0) += v;
-            }
+            inv_diag[a] = 1.0 / r.get(&a).copied().unwrap_or(0.0);
         }
         if inv_diag.iter().any(|d| !(d.is_finite() && *d > 0.0)) {
             return None;
         }
-        let chol = crate::solvers::direct::Cholesky::new(&csr_of_rows(&rows2)).ok()?;
+        // A₂ = R Ã₁ Rᵀ: the couplings between groups times `s`, the rest onto the diagonal.
+        let coarsest = |s: f64| {
+            let mut rows2: Vec<std::collections::BTreeMap<usize, f64>> =
+                vec![Default::default(); n_groups];
+            for (a, r) in rows.iter().enumerate() {
+                for (&b, &v) in r {
+                    let (ga, gb) = (group[a] as usize, group[b] as usize);
+                    if ga == gb || s == 1.0 {
+                        *rows2[ga].entry(gb).or_insert(0.0) += v;
+                    } else {
+                        *rows2[ga].entry(gb).or_insert(0.0) += s * v;
+                        *rows2[ga].entry(ga).or_insert(0.0) += (1.0 - s) * v;
+                    }
+                }
+            }
+            crate::solvers::direct::Cholesky::new(&csr_of_rows(&rows2)).ok()
+        };
+        let (chol, stiffness) = match coarsest(stiffness) {
+            Some(c) => (c, stiffness),
+            None if stiffness != 1.0 => (coarsest(1.0)?, 1.0),
+            None => return None,
+        };
         Some(Lower {
             a1: csr_of_rows(&rows),
             inv_diag,
@@ -355,6 +427,7 @@ impl Lower {
             chol,
             omega,
             sweeps,
+            stiffness,
             scratch: RefCell::new(Default::default()),
         })
     }
@@ -466,7 +539,7 @@ impl CoarseSpace {
             basis: near_null.to_vec(),
             n_coarse,
             coarse: CoarseSolve::Exact(chol),
-            scratch: RefCell::new([Vec::new(), Vec::new()]),
+            scratch: RefCell::new(Default::default()),
         })
     }
 
@@ -487,9 +560,9 @@ impl CoarseSpace {
     }
 
     /// The coarse space of [`CoarseSpace::new`] with its Galerkin matrix A₁ = PᵀQP solved not
-    /// exactly but by one symmetric two-level cycle ([`Lower`]): `sweeps` damped Jacobi sweeps
-    /// (weight `omega`) on A₁, an exact correction on the 2³ groups of blocks (piecewise-constant
-    /// transfer, A₂ factorised), `sweeps` sweeps back. The cycle of [`CoarseSpace::cycle`] stays
+    /// exactly but by one symmetric two-level cycle ([`Lower`], parameters `lower`): damped
+    /// Jacobi sweeps on A₁, an exact correction on the 2³ groups of blocks (piecewise-constant
+    /// transfer, A₂ factorised), as many sweeps back. The cycle of [`CoarseSpace::cycle`] stays
     /// symmetric, and positive definite when the sweeps converge. `None` as for `new`.
     pub fn three_level(
         band: &PhiBand,
@@ -498,7 +571,7 @@ impl CoarseSpace {
         near_null: &[f64],
         mass: &[f64],
         diff: f64,
-        smoother: (f64, usize),
+        lower: LowerCycle,
     ) -> Option<Self> {
         let (agg, rows) = Self::second_order_rows(band, grid, block, near_null, mass, diff);
         let n1 = rows.len();
@@ -521,13 +594,13 @@ impl CoarseSpace {
             .iter()
             .map(|k| keys.binary_search(k).unwrap() as u32)
             .collect();
-        let lower = Lower::new(rows, group, keys.len(), smoother)?;
+        let lower = Lower::new(rows, group, keys.len(), lower)?;
         Some(CoarseSpace {
             agg,
             basis: near_null.to_vec(),
             n_coarse: n1,
             coarse: CoarseSolve::Cycle(Box::new(lower)),
-            scratch: RefCell::new([Vec::new(), Vec::new()]),
+            scratch: RefCell::new(Default::default()),
         })
     }
 
@@ -680,13 +753,41 @@ impl CoarseSpace {
     ) {
         let n = r.len();
         for_each_indexed(z, |l, v| *v = omega * inv_diag[l] * r[l]);
-        let [mut res, mut rc] = std::mem::take(&mut *self.scratch.borrow_mut());
+        let [mut res, mut rc, b] = std::mem::take(&mut *self.scratch.borrow_mut());
         res.resize(n, 0.0);
         q_residual(z, r, &mut res);
         self.correct_with(&res, z, &mut rc);
         q_residual(z, r, &mut res);
         for_each_indexed(z, |l, v| *v += omega * inv_diag[l] * res[l]);
-        *self.scratch.borrow_mut() = [res, rc];
+        *self.scratch.borrow_mut() = [res, rc, b];
+    }
+
+    /// As [`CoarseSpace::cycle`] with one red–black Gauss–Seidel sweep for the 7-point Q of
+    /// `band` (face coefficient `d`) in place of each Jacobi sweep: red then black before the
+    /// coarse correction, black then red after it, so that the cycle stays symmetric.
+    pub fn cycle_red_black(
+        &self,
+        band: &PhiBand,
+        d: f64,
+        q_residual: &ResidualFn,
+        inv_diag: &[f64],
+        r: &[f64],
+        z: &mut [f64],
+    ) {
+        let n = r.len();
+        let [mut res, mut rc, mut b] = std::mem::take(&mut *self.scratch.borrow_mut());
+        res.resize(n, 0.0);
+        b.resize(n, 0.0);
+        // Red from z = 0 (its neighbours are black and still 0), then black.
+        for_each_indexed(&mut b, |l, v| {
+            *v = if band.red[l] { r[l] * inv_diag[l] } else { 0.0 }
+        });
+        band.rb_half_sweep(d, inv_diag, false, r, &b, z);
+        q_residual(z, r, &mut res);
+        self.correct_with(&res, z, &mut rc);
+        band.rb_half_sweep(d, inv_diag, false, r, z, &mut b);
+        band.rb_half_sweep(d, inv_diag, true, r, &b, z);
+        *self.scratch.borrow_mut() = [res, rc, b];
     }
 }
 
@@ -757,11 +858,12 @@ mod tests {
         }
     }
 
-    /// The three-level cycle for Q = −dΔ + m on the core is symmetric and positive definite
-    /// (so it can precondition CG), and closer to Q⁻¹ than Jacobi alone: one cycle reduces the
-    /// error of Qz = r in the Q-norm by a factor well below 1.
+    /// The three-level cycles for Q = −dΔ + m on the core (damped Jacobi with the Galerkin A₂,
+    /// red–black Gauss–Seidel with the scaled A₂) are symmetric and positive definite (so they
+    /// can precondition CG), and closer to Q⁻¹ than Jacobi alone: one cycle reduces the error of
+    /// Qz = r in the Q-norm by a factor well below 1.
     #[test]
-    fn three_level_cycle_is_spd_and_contracts() {
+    fn three_level_cycles_are_spd_and_contract() {
         let (g, phi) = sphere(24, 0.6, 5.0);
         let b = PhiBand::new(&g, &phi, 1e-4, 2);
         let nc = b.n_core;
@@ -770,20 +872,12 @@ mod tests {
         let d = 0.8;
         let mass: Vec<f64> = (0..nc).map(|l| 0.05 + 0.02 * (l % 5) as f64).collect();
         let inv_h2 = 1.0 / (0.6 * 0.6);
-        let cs =
-            CoarseSpace::three_level(&b, &g, 2, &near_null, &mass, d * inv_h2, (0.7, 2)).unwrap();
-        assert!(matches!(cs.coarse, CoarseSolve::Cycle(_)));
         let inv_diag: Vec<f64> = (0..nc)
             .map(|l| 1.0 / (d * b.faces(l) * inv_h2 + mass[l]))
             .collect();
         let q = |x: &[f64], y: &mut [f64]| b.second_order(-d, &mass, x, y);
         let qr =
             |x: &[f64], r: &[f64], out: &mut [f64]| b.second_order_residual(-d, &mass, x, r, out);
-        let c = |r: &[f64]| {
-            let mut z = vec![0.0; nc];
-            cs.cycle(&qr, &inv_diag, 0.7, r, &mut z);
-            z
-        };
         let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
         let mut rng = crate::rng::SplitMix64::new(3);
         let mut vecs: Vec<Vec<f64>> = (0..3)
@@ -807,17 +901,36 @@ mod tests {
             q(&e, &mut qe);
             (dot(&e, &qe) / dot(u, &qu)).sqrt()
         };
-        for u in &vecs {
-            let cu = c(u);
-            assert!(dot(u, &cu) > 0.0);
-            for v in &vecs {
-                let (a, bb) = (dot(v, &cu), dot(u, &c(v)));
-                assert!(
-                    (a - bb).abs() <= 1e-12 * (a.abs() + bb.abs()),
-                    "{a} vs {bb}"
-                );
+        for red_black in [false, true] {
+            let lower = LowerCycle {
+                omega: 0.7,
+                sweeps: 2,
+                stiffness: if red_black { 0.5 } else { 1.0 },
+            };
+            let cs =
+                CoarseSpace::three_level(&b, &g, 2, &near_null, &mass, d * inv_h2, lower).unwrap();
+            assert!(matches!(cs.coarse, CoarseSolve::Cycle(_)));
+            let c = |r: &[f64]| {
+                let mut z = vec![0.0; nc];
+                if red_black {
+                    cs.cycle_red_black(&b, d * inv_h2, &qr, &inv_diag, r, &mut z);
+                } else {
+                    cs.cycle(&qr, &inv_diag, 0.7, r, &mut z);
+                }
+                z
+            };
+            for u in &vecs {
+                let cu = c(u);
+                assert!(dot(u, &cu) > 0.0);
+                for v in &vecs {
+                    let (a, bb) = (dot(v, &cu), dot(u, &c(v)));
+                    assert!(
+                        (a - bb).abs() <= 1e-12 * (a.abs() + bb.abs()),
+                        "red–black {red_black}: {a} vs {bb}"
+                    );
+                }
+                assert!(rate(&c, u) < 0.3, "red–black {red_black}: {}", rate(&c, u));
             }
-            assert!(rate(&c, u) < 0.3, "{}", rate(&c, u));
         }
         // Two Jacobi sweeps alone leave most of the shape mode (0.78 measured; the cycle 0.12).
         let jacobi = |r: &[f64]| {
@@ -830,6 +943,48 @@ mod tests {
             z
         };
         assert!(rate(&jacobi, &shape) > 0.6, "{}", rate(&jacobi, &shape));
+    }
+
+    /// The scaled coarsest matrix of [`Lower`] is kept where it is positive definite and
+    /// replaced by the Galerkin one where a negative row sum of A₁ makes it indefinite: A₁ the
+    /// path [[1, −c, 0], [−c, 1, −c], [0, −c, 1]], each function its own group, stiffness 0.1.
+    /// At c = 0.6 A₁ is positive definite (smallest eigenvalue 1 − 0.6√2) but its middle row sum
+    /// is −0.2, so Ã₁ has −0.2 + 1.2·0.1 < 0 on its diagonal; at c = 0.3 every row sum is positive.
+    #[test]
+    fn lower_cycle_falls_back_to_galerkin_where_the_scaled_matrix_is_indefinite() {
+        let path = |c: f64| {
+            let mut rows: Vec<std::collections::BTreeMap<usize, f64>> = vec![Default::default(); 3];
+            for (a, row) in rows.iter_mut().enumerate() {
+                row.insert(a, 1.0);
+                if a > 0 {
+                    row.insert(a - 1, -c);
+                }
+                if a < 2 {
+                    row.insert(a + 1, -c);
+                }
+            }
+            rows
+        };
+        let lower = LowerCycle {
+            omega: 0.7,
+            sweeps: 1,
+            stiffness: 0.1,
+        };
+        let kept = Lower::new(path(0.3), vec![0, 1, 2], 3, lower).unwrap();
+        assert_eq!(kept.stiffness, 0.1);
+        let fell_back = Lower::new(path(0.6), vec![0, 1, 2], 3, lower).unwrap();
+        assert_eq!(fell_back.stiffness, 1.0);
+        // With the Galerkin A₂ = A₁ the cycle solves A₁z = r exactly.
+        let mut z = vec![1.0, 2.0, 3.0];
+        fell_back.solve(&mut z);
+        let r = [
+            z[0] - 0.6 * z[1],
+            -0.6 * z[0] + z[1] - 0.6 * z[2],
+            -0.6 * z[1] + z[2],
+        ];
+        for (a, b) in r.iter().zip([1.0, 2.0, 3.0]) {
+            assert!((a - b).abs() < 1e-12, "{r:?}");
+        }
     }
 
     #[test]

@@ -121,8 +121,10 @@ pub struct SurfaceRef {
 /// change of the code changes its results beyond the solver tolerance, so that `make` reruns
 /// results an older build made (`capsid check-run`). 1: summaries without the field; 2: the VBS
 /// density relaxation by default and `auto`'s factored density CG (18 Dec 2026); 3: the
-/// three-level cycle for Q by default and the radial ρ extension (22 Dec 2026).
-pub const NUMERICS_VERSION: u32 = 3;
+/// three-level cycle for Q by default and the radial ρ extension (22 Dec 2026); 4: the
+/// red–black cycle for Q by default and red–black Gauss–Seidel in the factored density CG
+/// (22 Dec 2026).
+pub const NUMERICS_VERSION: u32 = 4;
 
 fn numerics_v1() -> u32 {
     1

@@ -130,8 +130,9 @@ pub struct MorphScene {
     /// The band core holds the cells with min(|φ|, |1 − φ|) > tol (plus a pad); the others are held.
     #[serde(default = "d_phi_band_tol")]
     pub phi_band_tol: f64,
-    /// The cycle of the band solve's inner Q solves: "three_level" (default; h-independent
-    /// iteration counts) or "two_level" (the default up to numerics version 2; see `PhiQCycle`).
+    /// The cycle of the band solve's inner Q solves: "red_black" (default), "three_level" (the
+    /// cycle of numerics version 3) or "two_level" (the default up to version 2; see
+    /// `PhiQCycle`).
     #[serde(default)]
     pub phi_q_cycle: PhiQCycle,
     /// Preconditioner of the full-grid φ solve: "scaled" (default) or "mean".
