@@ -154,8 +154,8 @@ const PHI_Q_BLOCK: usize = 2;
 const PHI_Q_LOWER_SWEEPS: usize = 2;
 /// Scale of the couplings between groups in the coarsest matrix of the red–black cycle for Q
 /// ([`PhiQCycle::RedBlack`]): piecewise-constant groups (2³ blocks, about 2 × 2 along the
-/// interface) overestimate the stiffness of smooth modes about twofold; 0.5 was the best of
-/// 0.25–1 (docs/performance.md).
+/// interface) overestimate the stiffness of smooth modes about twofold; 0.25–0.5 gave the same
+/// FGMRES counts, fewer than 0.7 and 1, and 0.5 is the mildest of them (docs/performance.md).
 const PHI_Q_LOWER_STIFFNESS: f64 = 0.5;
 
 /// Where and how the φ–w system of a step is solved.
@@ -187,9 +187,9 @@ pub enum PhiSolver {
 /// ([`PhiCoarse::three_level`]), one sweep back (black, red). `ThreeLevel` (the cycle of
 /// numerics version 3; the density solve of version 4 makes a run differ from version 3 at the
 /// solver tolerance): the same with damped Jacobi and the Galerkin coarsest matrix; both counts
-/// grow by about 10 % when κ = h is halved, the red–black one's from fewer (docs/performance.md). `TwoLevel` (the default up
-/// to numerics version 2): damped Jacobi and PᵀQP on blocks of 4³ cells, factorised; its count
-/// grows as h falls.
+/// grow by about 10 % when κ = h is halved, the red–black one's from fewer
+/// (docs/performance.md). `TwoLevel` (the default up to numerics version 2): damped Jacobi and
+/// PᵀQP on blocks of 4³ cells, factorised; its count grows as h falls.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PhiQCycle {
