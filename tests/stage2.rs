@@ -2180,26 +2180,26 @@ fn three_level_q_cycle_run_matches_the_two_level_run() {
     };
     let two = run("two_level");
     for cycle in ["three_level", "red_black"] {
-        let three = run(cycle);
+        let other = run(cycle);
         let rel = |a: f64, b: f64| (a - b).abs() / a.abs().max(1e-300);
-        let (e2, e3) = (&two.final_energies, &three.final_energies);
+        let (e2, e3) = (&two.final_energies, &other.final_energies);
         println!(
             "{cycle}: FGMRES per step {:.1} -> {:.1}; asphericity {:.3e} rel {:.1e}, F_H rel {:.1e}, F_PFC rel {:.1e}",
             two.mean_phi_iterations,
-            three.mean_phi_iterations,
+            other.mean_phi_iterations,
             two.asphericity,
-            rel(two.asphericity, three.asphericity),
+            rel(two.asphericity, other.asphericity),
             rel(e2.helfrich, e3.helfrich),
             rel(e2.pfc, e3.pfc)
         );
-        assert_eq!(two.steps, three.steps);
-        assert!(three.mean_phi_iterations < two.mean_phi_iterations);
+        assert_eq!(two.steps, other.steps);
+        assert!(other.mean_phi_iterations < two.mean_phi_iterations);
         for (a, b) in [
             (e2.a_kappa, e3.a_kappa),
             (e2.v_kappa, e3.v_kappa),
             (e2.helfrich, e3.helfrich),
             (e2.pfc, e3.pfc),
-            (two.asphericity, three.asphericity),
+            (two.asphericity, other.asphericity),
         ] {
             assert!(rel(a, b) < 1e-8, "{cycle}: {a} vs {b}");
         }

@@ -33,6 +33,7 @@ const COARSE_STIFFNESS: f64 = 0.4;
 const MIN_CELLS: usize = 64;
 const MASS_DOMINATED: f64 = 0.25;
 const COARSE_SWEEPS: usize = 2;
+const _: () = assert!(COARSE_SWEEPS >= 1);
 const MAX_LEVELS: usize = 12;
 
 /// One level: (Ax)_l = mass_l x_l + Σ_f coef_lf (x_l − x_nbr(l,f)). Its cells are in colour
@@ -72,10 +73,7 @@ impl Level {
         let mut perm: Vec<u32> = (0..n as u32).filter(|&l| red(&ijk[l as usize])).collect();
         let n_red = perm.len();
         perm.extend((0..n as u32).filter(|&l| !red(&ijk[l as usize])));
-        let mut pos = vec![0u32; n];
-        for (p, &l) in perm.iter().enumerate() {
-            pos[l as usize] = p as u32;
-        }
+        let pos = inverse(&perm);
         let mut new_nbr = Vec::with_capacity(n);
         for (p, &l) in perm.iter().enumerate() {
             let l = l as usize;
@@ -155,6 +153,15 @@ impl Level {
         }
     }
 
+    /// `sweeps` forward sweeps then as many backward, without the second of the two black
+    /// half-sweeps that meet in the middle: it would recompute the same values from the same
+    /// red cells.
+    fn smooth_symmetric(&self, sweeps: usize, r: &[f64], z: &mut [f64]) {
+        self.smooth(true, sweeps, r, z);
+        self.half_sweep(true, r, z);
+        self.smooth(false, sweeps - 1, r, z);
+    }
+
     fn mass_dominated(&self) -> bool {
         self.mass
             .iter()
@@ -191,13 +198,19 @@ impl Level {
         }
         let ijk = keys.iter().map(|k| [k[2], k[1], k[0]]).collect();
         let (coarse, perm) = Level::colored(mass, nbr, coef, ijk);
-        let mut pos = vec![0u32; nc];
-        for (p, &a) in perm.iter().enumerate() {
-            pos[a as usize] = p as u32;
-        }
+        let pos = inverse(&perm);
         self.parent = parent.iter().map(|&a| pos[a as usize]).collect();
         coarse
     }
+}
+
+/// The inverse of a permutation: the position of each index.
+fn inverse(perm: &[u32]) -> Vec<u32> {
+    let mut pos = vec![0u32; perm.len()];
+    for (p, &l) in perm.iter().enumerate() {
+        pos[l as usize] = p as u32;
+    }
+    pos
 }
 
 /// The multigrid hierarchy of A = E + aK on the band and the preconditioner C E C E C.
@@ -289,8 +302,7 @@ impl Factored {
         let (az, az_below) = az.split_first_mut().expect("level");
         z.iter_mut().for_each(|v| *v = 0.0);
         if k + 1 == self.levels.len() {
-            lv.smooth(true, COARSE_SWEEPS, r, z);
-            lv.smooth(false, COARSE_SWEEPS, r, z);
+            lv.smooth_symmetric(COARSE_SWEEPS, r, z);
             return;
         }
         lv.smooth(true, SWEEPS, r, z);

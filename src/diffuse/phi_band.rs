@@ -404,6 +404,7 @@ impl Lower {
             for (a, r) in rows.iter().enumerate() {
                 for (&b, &v) in r {
                     let (ga, gb) = (group[a] as usize, group[b] as usize);
+                    // At s = 1 exactly the Galerkin sums, in the order of version 3.
                     if ga == gb || s == 1.0 {
                         *rows2[ga].entry(gb).or_insert(0.0) += v;
                     } else {
