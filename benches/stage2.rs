@@ -280,6 +280,7 @@ fn phi_sphere(r: f64, h: f64, kappa: f64, half: f64, cycle: PhiQCycle) -> PhiSph
         phi_solver: PhiSolver::Band,
         phi_band_tol: capsid::diffuse::evolution::DEFAULT_PHI_BAND_TOL,
         phi_q_cycle: cycle,
+        phi_guess: Default::default(),
         preconditioner: Default::default(),
         density_preconditioner: Default::default(),
         printed_signs: false,

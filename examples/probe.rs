@@ -43,6 +43,7 @@ fn main() {
         phi_solver: Default::default(),
         phi_band_tol: capsid::diffuse::evolution::DEFAULT_PHI_BAND_TOL,
         phi_q_cycle: Default::default(),
+        phi_guess: Default::default(),
         preconditioner: Default::default(),
         density_preconditioner: Default::default(),
         printed_signs: a.get(6).is_some_and(|v| *v > 0.0),

@@ -25,6 +25,7 @@ fn params(kappa: f64, tau: f64, pc: DensityPreconditioner) -> MorphParams {
         phi_solver: Default::default(),
         phi_band_tol: capsid::diffuse::evolution::DEFAULT_PHI_BAND_TOL,
         phi_q_cycle: Default::default(),
+        phi_guess: Default::default(),
         preconditioner: Default::default(),
         density_preconditioner: pc,
         printed_signs: false,

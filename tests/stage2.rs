@@ -86,6 +86,7 @@ fn params(m_a: f64, m_v: f64, tau: f64, couple_density: bool) -> MorphParams {
         phi_solver: Default::default(),
         phi_band_tol: capsid::diffuse::evolution::DEFAULT_PHI_BAND_TOL,
         phi_q_cycle: Default::default(),
+        phi_guess: Default::default(),
         preconditioner: Default::default(),
         density_preconditioner: Default::default(),
         printed_signs: false,
@@ -1318,15 +1319,18 @@ fn iso_hausdorff(a: &Morph, b: &Morph) -> f64 {
 }
 
 /// The band solve is the whole-grid solve up to the band tolerance: on the artifact's scene with
-/// ρ coupled (DDL, 12 defects), 8 steps with both, solved to 1e-11, agree to 1e-9 in φ at every
-/// cell (the held cells sit within tol = 10⁻⁶ of bulk and move by far less), and the shapes
-/// and energies agree accordingly.
+/// ρ coupled (DDL, 12 defects), 8 steps with both, solved to 1e-11, agree to below tol in φ at
+/// every cell (the held cells sit within tol = 10⁻⁵ of bulk and move by far less), and the shapes
+/// and energies agree to 1e-6. The band's error falls like tol²: the held cells' e_κ and their
+/// pull on the core are O(tol²), so at tol = 10⁻³ and 10⁻⁴ the differences from the whole grid
+/// in the asphericity and the energies shrink by ≥ 30× (order ≥ 1.5) per decade of tol.
 #[test]
 fn band_phi_solver_matches_the_full_grid() {
-    use capsid::diffuse::evolution::PhiSolver;
-    let run = |solver: PhiSolver| {
+    use capsid::diffuse::evolution::{PhiSolver, DEFAULT_PHI_BAND_TOL};
+    let run = |solver: PhiSolver, tol: f64| {
         let mut p = params(15.0, 0.0, 0.01, true);
         p.phi_solver = solver;
+        p.phi_band_tol = tol;
         p.solver_tol = 1e-11;
         let (mut m, art) = morph_from_artifact(p, 0.6);
         m.kappa_n = ico_ddl(art.resolved.radius, 120.0).kappa_many(&cell_centres(&m.grid));
@@ -1339,8 +1343,25 @@ fn band_phi_solver_matches_the_full_grid() {
         }
         (m, its, cells)
     };
-    let (full, its_full, cells_full) = run(PhiSolver::Full);
-    let (band, its_band, cells_band) = run(PhiSolver::Band);
+    let rel = |a: f64, b: f64| (a - b).abs() / a.abs().max(1e-300);
+    let (full, its_full, cells_full) = run(PhiSolver::Full, DEFAULT_PHI_BAND_TOL);
+    let ef = full.energies().unwrap();
+    let af = iso_radius(&full).1;
+    // The largest relative difference from the whole grid over asphericity and energies.
+    let errors = |band: &Morph| {
+        let eb = band.energies().unwrap();
+        let ab = iso_radius(band).1;
+        let e = [
+            rel(af, ab),
+            rel(ef.a_kappa, eb.a_kappa),
+            rel(ef.v_kappa, eb.v_kappa),
+            rel(ef.helfrich, eb.helfrich),
+            rel(ef.pfc, eb.pfc),
+            rel(ef.rho_mass, eb.rho_mass),
+        ];
+        e.into_iter().fold(0.0f64, f64::max)
+    };
+    let (band, its_band, cells_band) = run(PhiSolver::Band, DEFAULT_PHI_BAND_TOL);
     println!("full: {its_full:?} on {cells_full} cells; band: {its_band:?} on {cells_band} cells");
     assert!(cells_band < cells_full);
     let dphi = full
@@ -1349,9 +1370,8 @@ fn band_phi_solver_matches_the_full_grid() {
         .iter()
         .zip(&band.state.phi)
         .fold(0.0f64, |a, (x, y)| a.max((x - y).abs()));
-    let (ef, eb) = (full.energies().unwrap(), band.energies().unwrap());
-    let rel = |a: f64, b: f64| (a - b).abs() / a.abs().max(1e-300);
-    let (af, ab) = (iso_radius(&full).1, iso_radius(&band).1);
+    let eb = band.energies().unwrap();
+    let ab = iso_radius(&band).1;
     let hd = iso_hausdorff(&full, &band);
     println!(
         "max |Δφ| {dphi:.3e}; Hausdorff {hd:.3e}; asphericity {af:.6e} vs {ab:.6e}; \
@@ -1360,10 +1380,7 @@ fn band_phi_solver_matches_the_full_grid() {
         rel(ef.helfrich, eb.helfrich),
         rel(ef.pfc, eb.pfc)
     );
-    assert!(
-        dphi < capsid::diffuse::evolution::DEFAULT_PHI_BAND_TOL,
-        "{dphi}"
-    );
+    assert!(dphi < DEFAULT_PHI_BAND_TOL, "{dphi}");
     assert!(hd <= 0.01 * 0.6, "{hd}");
     assert!(rel(af, ab) < 1e-6, "{af} {ab}");
     for (a, b) in [
@@ -1375,11 +1392,73 @@ fn band_phi_solver_matches_the_full_grid() {
     ] {
         assert!(rel(a, b) < 1e-6, "{a} vs {b}");
     }
+    let err3 = errors(&run(PhiSolver::Band, 1e-3).0);
+    let err4 = errors(&run(PhiSolver::Band, 1e-4).0);
+    let err5 = errors(&band);
+    println!(
+        "largest relative difference from the whole grid: tol 1e-3 {err3:.2e}, 1e-4 {err4:.2e}, \
+         1e-5 {err5:.2e}"
+    );
+    assert!(err3 >= 30.0 * err4, "{err3:.3e} vs {err4:.3e}");
+}
+
+/// The band solve's start changes only how it gets there: on the artifact's scene (8 steps,
+/// ρ coupled, τ = 10⁻³ as in Fig 7.1), starting each step from the last step's increment ends
+/// within 1e-8 of the zero start in φ and 1e-9 in the energies when both are solved to 1e-11, and
+/// at the default `solver_tol` 1e-8 it takes at least 15 % fewer FGMRES iterations from the
+/// second step on (the first has no increment). The state carries the increment, so a resumed
+/// run repeats the straight one (the resume tests run with it).
+#[test]
+fn phi_guess_saves_iterations_and_ends_where_the_zero_start_does() {
+    use capsid::diffuse::evolution::PhiGuess;
+    let run = |guess: PhiGuess, solver_tol: f64, steps: usize| {
+        let mut p = params(15.0, 0.0, 0.001, true);
+        p.phi_guess = guess;
+        p.solver_tol = solver_tol;
+        let (mut m, art) = morph_from_artifact(p, 0.6);
+        m.kappa_n = ico_ddl(art.resolved.radius, 120.0).kappa_many(&cell_centres(&m.grid));
+        let its: Vec<usize> = (0..steps)
+            .map(|_| m.step().unwrap().phi_iterations)
+            .collect();
+        assert!(m.state.phi_increment.is_some());
+        (m, its)
+    };
+    let (zero, its_zero) = run(PhiGuess::Zero, 1e-11, 8);
+    let (last, its_last) = run(PhiGuess::LastStep, 1e-11, 8);
+    let dphi = zero
+        .state
+        .phi
+        .iter()
+        .zip(&last.state.phi)
+        .fold(0.0f64, |a, (x, y)| a.max((x - y).abs()));
+    let (ez, el) = (zero.energies().unwrap(), last.energies().unwrap());
+    let rel = |a: f64, b: f64| (a - b).abs() / a.abs().max(1e-300);
+    println!(
+        "FGMRES per step at 1e-11: zero {its_zero:?}, last step {its_last:?}; max |Δφ| {dphi:.2e}"
+    );
+    assert!(dphi < 1e-8, "{dphi}");
+    for (a, b) in [
+        (ez.a_kappa, el.a_kappa),
+        (ez.helfrich, el.helfrich),
+        (ez.pfc, el.pfc),
+        (ez.rho_mass, el.rho_mass),
+    ] {
+        assert!(rel(a, b) < 1e-9, "{a} vs {b}");
+    }
+    let (_, its_zero) = run(PhiGuess::Zero, 1e-8, 40);
+    let (_, its_last) = run(PhiGuess::LastStep, 1e-8, 40);
+    println!("FGMRES per step at 1e-8: zero {its_zero:?}, last step {its_last:?}");
+    assert_eq!(its_zero[0], its_last[0]);
+    let (sz, sl) = (
+        its_zero[1..].iter().sum::<usize>(),
+        its_last[1..].iter().sum::<usize>(),
+    );
+    assert!(sl as f64 <= 0.85 * sz as f64, "{sl} vs {sz}");
 }
 
 /// The box changes nothing once the band is off its walls: the artifact's scene (R = 6.3, DDL,
 /// ρ coupled, 4 steps, solved to 1e-11 as in `band_phi_solver_matches_the_full_grid`) with the
-/// margin L − R = 8.4 (the band reaches 7.7 from the interface at the defaults: core 5.9, pad and
+/// margin L − R = 8.4 (the band reaches 6.7 from the interface at the defaults: core 4.9, pad and
 /// ghost 1.8) and with it doubled (cell counts of the same parity, so the cell centres are the
 /// same points up to the last bits) ends in the same shape and energies to round-off. The cell
 /// counts are odd (49³ → 77³), so some cell centres lie on the stage-one mesh's mirror planes
@@ -1754,12 +1833,12 @@ fn band_phi_solver_matches_the_full_grid_where_phi_overshoots() {
     assert!(rel(af, ab) < 1e-6, "{af} {ab}");
 }
 
-/// A checkpoint of version 3 (before the κ_N neighbour-ratio floor and the band core change),
-/// checksum intact, is refused on resume, naming the version.
+/// A checkpoint of version 4 (before the band step's increment, numerics version 5), checksum
+/// intact, is refused on resume, naming the version.
 #[test]
-fn version_3_checkpoint_is_refused() {
+fn version_4_checkpoint_is_refused() {
     let sc = morph_scene(serde_json::json!({}));
-    let out = tmpdir("ckpt-v3");
+    let out = tmpdir("ckpt-v4");
     let stop = Stage2Options {
         stop_after: Some(1),
         ..quiet()
@@ -1771,8 +1850,8 @@ fn version_3_checkpoint_is_refused() {
         .iter()
         .map(|(n, a)| (n.as_str(), a.as_slice()))
         .collect();
-    assert_eq!(stage2::CHECKPOINT_VERSION, 4);
-    capsid::io::write_checked_binary(&ck, stage2::CHECKPOINT_SCHEMA, 3, &meta, &named).unwrap();
+    assert_eq!(stage2::CHECKPOINT_VERSION, 5);
+    capsid::io::write_checked_binary(&ck, stage2::CHECKPOINT_SCHEMA, 4, &meta, &named).unwrap();
     let resume = Stage2Options {
         resume: true,
         ..quiet()
@@ -1782,8 +1861,70 @@ fn version_3_checkpoint_is_refused() {
         .expect("must fail")
         .to_string();
     println!("{msg}");
-    assert!(msg.contains("schema_version") && msg.contains('3'), "{msg}");
+    assert!(msg.contains("schema_version") && msg.contains('4'), "{msg}");
     assert!(!out.join("summary.json").exists());
+    std::fs::remove_dir_all(out).unwrap();
+}
+
+/// The checkpoint carries the band step's increment after a band step; one whose increment
+/// arrays are missing, of unequal length or not increasing cells of the grid (checksum intact)
+/// is refused on resume, naming the array.
+#[test]
+fn checkpoint_with_a_broken_phi_increment_is_refused() {
+    let sc = morph_scene(serde_json::json!({}));
+    let out = tmpdir("ckpt-increment");
+    let stop = Stage2Options {
+        stop_after: Some(2),
+        ..quiet()
+    };
+    stage2::run(&sc, stage_one(), &out, &stop).unwrap();
+    let ck = out.join(stage2::CHECKPOINT_FILE);
+    let (meta, arrays) = read_ckpt(&out);
+    assert!(meta["state"]["phi_increment_tau"].as_f64().unwrap() > 0.0);
+    let (cells, values) = ("state.phi_increment.cells", "state.phi_increment.values");
+    let n_inc = arrays.iter().find(|(n, _)| n == cells).unwrap().1.len();
+    assert!(n_inc > 0);
+    let resume = Stage2Options {
+        resume: true,
+        ..quiet()
+    };
+    for (what, named) in [("missing", values), ("short", values), ("unsorted", cells)] {
+        let mut arrays = arrays.clone();
+        match what {
+            "missing" => arrays.retain(|(n, _)| n != values),
+            "short" => arrays
+                .iter_mut()
+                .find(|(n, _)| n == values)
+                .unwrap()
+                .1
+                .truncate(n_inc - 1),
+            _ => arrays
+                .iter_mut()
+                .find(|(n, _)| n == cells)
+                .unwrap()
+                .1
+                .swap(0, 1),
+        }
+        let named_arrays: Vec<(&str, &[f64])> = arrays
+            .iter()
+            .map(|(n, a)| (n.as_str(), a.as_slice()))
+            .collect();
+        capsid::io::write_checked_binary(
+            &ck,
+            stage2::CHECKPOINT_SCHEMA,
+            stage2::CHECKPOINT_VERSION,
+            &meta,
+            &named_arrays,
+        )
+        .unwrap();
+        let msg = stage2::run(&sc, stage_one(), &out, &resume)
+            .err()
+            .expect("must fail")
+            .to_string();
+        println!("{what}: {msg}");
+        assert!(msg.contains(named), "{what}: {msg}");
+        assert!(!out.join("summary.json").exists());
+    }
     std::fs::remove_dir_all(out).unwrap();
 }
 

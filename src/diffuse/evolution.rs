@@ -91,6 +91,8 @@ pub struct MorphParams {
     pub phi_band_tol: f64,
     /// The cycle of the band solve's inner Q solves.
     pub phi_q_cycle: PhiQCycle,
+    /// Where the band solve's FGMRES starts.
+    pub phi_guess: PhiGuess,
     /// Preconditioner of the whole-grid φ solve (`phi_solver` = full).
     pub preconditioner: PhiPreconditioner,
     /// Preconditioner of the density CG.
@@ -120,13 +122,55 @@ pub enum TensionScheme {
     Split,
 }
 
+/// The start of the band φ solve's FGMRES for the correction δ = φ − φ_m on the core.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PhiGuess {
+    /// The last band step's increment φ_m − φ_{m−1}, scaled by τ/τ_last (0 off its core): for a
+    /// smoothly moving interface its residual is O(τ²) against O(τ) from 0. Kept only where it
+    /// leaves a smaller residual than 0 (default since numerics version 5).
+    #[default]
+    LastStep,
+    /// δ = 0 (numerics version 4 and before).
+    Zero,
+}
+
+/// The last band step's increment φ − φ_m on its core cells (sorted) and its τ: the start of the
+/// next band solve ([`PhiGuess::LastStep`]).
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct PhiIncrement {
+    pub tau: f64,
+    pub cells: Vec<usize>,
+    pub values: Vec<f64>,
+}
+
+impl PhiIncrement {
+    /// The increment scaled by τ/τ_last on the sorted cells `core` (0 where it has none).
+    fn on(&self, core: &[usize], tau: f64) -> Vec<f64> {
+        let scale = tau / self.tau;
+        let mut out = vec![0.0; core.len()];
+        let mut j = 0;
+        for (o, &c) in out.iter_mut().zip(core) {
+            while j < self.cells.len() && self.cells[j] < c {
+                j += 1;
+            }
+            if j < self.cells.len() && self.cells[j] == c {
+                *o = scale * self.values[j];
+            }
+        }
+        out
+    }
+}
+
 /// Face layers added around the φ band's core {min(|φ_m|, |1 − φ_m|) > tol}: the interface moves less
 /// than a cell per step in every scene, and the pad keeps the cells it reaches inside the core.
 pub const PHI_BAND_PAD: usize = 2;
 
-/// Default band tolerance: the held cells are within 10⁻⁶ of bulk, the band's half-width at
-/// κ = 0.6 is κ ln(10⁶)/√2 ≈ 5.9 plus the pad.
-pub const DEFAULT_PHI_BAND_TOL: f64 = 1e-6;
+/// Default band tolerance: the held cells are within 10⁻⁵ of bulk, the band's half-width at
+/// κ = 0.6 is κ ln(10⁵)/√2 ≈ 4.9 plus the pad. The band's error falls like tol² (test
+/// `band_error_falls_like_the_square_of_the_tolerance`); at 10⁻⁵ it is below the solver's at the
+/// default `solver_tol` (docs/performance.md, numerics version 5).
+pub const DEFAULT_PHI_BAND_TOL: f64 = 1e-5;
 
 /// Relative residual at which each inner CG solve with Q of the band preconditioner stops, and
 /// its iteration limit: the outer FGMRES accepts an inexact, varying preconditioner, and two
@@ -352,6 +396,11 @@ pub struct MorphState {
     /// so that a resumed run repeats the straight one.
     #[serde(default)]
     pub density_spectral_tau: Option<f64>,
+    /// The last band step's increment, the next band solve's start ([`PhiGuess::LastStep`]);
+    /// `None` at the start and after a whole-grid step. Part of the state so that a resumed run
+    /// repeats the straight one.
+    #[serde(default)]
+    pub phi_increment: Option<PhiIncrement>,
 }
 
 /// Per-cell coefficients of the linearised φ step ([`Morph::phi_coefs`]): G''(φ_m), the affine
@@ -407,6 +456,8 @@ struct BandStep {
     e_pooled: bool,
     /// The cells φ changed on (the core), `None` after the whole-grid fallback.
     changed: Option<Vec<usize>>,
+    /// φ − φ_m on `changed` (empty after the fallback).
+    delta: Vec<f64>,
 }
 
 /// Result of one density step.
@@ -508,6 +559,7 @@ impl Morph {
                 time: 0.0,
                 step: 0,
                 density_spectral_tau: None,
+                phi_increment: None,
             },
             last_profile_margin: f64::INFINITY,
             pool: Pool::default(),
@@ -696,14 +748,14 @@ impl Morph {
         let phi_m = &self.state.phi;
         let mut phi = self.pool.copy(phi_m);
         // The cells the step changed (None: possibly all).
-        let (stats, e_m, e_pooled, changed) = match self.p.phi_solver {
+        let (stats, e_m, e_pooled, changed, delta) = match self.p.phi_solver {
             PhiSolver::Full => {
                 let (stats, e_m) = self.phi_step_full(phi_m, &mut phi, margin_out)?;
-                (stats, e_m, false, None)
+                (stats, e_m, false, None, Vec::new())
             }
             PhiSolver::Band => {
                 let b = self.phi_step_band(phi_m, &mut phi, margin_out)?;
-                (b.stats, b.e_m, b.e_pooled, b.changed)
+                (b.stats, b.e_m, b.e_pooled, b.changed, b.delta)
             }
         };
         let margin = *margin_out;
@@ -752,6 +804,11 @@ impl Morph {
         }
         let old = std::mem::replace(&mut self.state.phi, phi);
         self.pool.put(old);
+        self.state.phi_increment = changed.map(|cells| PhiIncrement {
+            tau,
+            cells,
+            values: delta,
+        });
         self.state.time += tau;
         self.state.step += 1;
         Ok(stats)
@@ -1061,6 +1118,21 @@ impl Morph {
         };
         let (sk, sc0) = (k.sqrt(), c0.sqrt());
         let inv_h2 = 1.0 / (grid.h * grid.h);
+        // The last step's increment where it leaves a smaller residual than δ = 0 (one operator
+        // application; the first step, a whole-grid fallback or a jump of κ_N can make it worse).
+        let guess = match (&p.phi_guess, &self.state.phi_increment) {
+            (PhiGuess::LastStep, Some(inc)) => {
+                let d = inc.on(&cells[..nc], p.tau);
+                let mut ad = pool.scratch(nc);
+                op_band.apply(&d, &mut ad);
+                let norm2 = |v: &mut dyn Iterator<Item = f64>| v.map(|x| x * x).sum::<f64>();
+                let r_guess = norm2(&mut res.iter().zip(ad.iter()).map(|(r, a)| r - a));
+                let r_zero = norm2(&mut res.iter().copied());
+                (r_guess < r_zero).then_some(d)
+            }
+            _ => None,
+        };
+        let mut delta_out = Vec::new();
         let inner = Cell::new(0usize);
         let mut outer = 0usize;
         let mut floor = PHI_Q_FLOOR / (k * sk);
@@ -1160,10 +1232,11 @@ impl Morph {
                 q_solve(&t, &mut z2);
                 z.iter_mut().zip(z2.iter()).for_each(|(a, b)| *a += b);
             });
-            let mut delta = vec![0.0; nc];
+            let mut delta = guess.clone().unwrap_or_else(|| vec![0.0; nc]);
             match fgmres(&op_band, &pre_band, &res, &mut delta, &band_params) {
                 Ok(info) => {
                     band.add_core(&delta, phi);
+                    delta_out = delta;
                     outer += info.iterations;
                     solved = true;
                     break;
@@ -1190,9 +1263,11 @@ impl Morph {
                 e_m,
                 e_pooled: false,
                 changed: None,
+                delta: Vec::new(),
             });
         }
         band.cells.truncate(nc);
+        let delta = delta_out;
         Ok(BandStep {
             stats: StepStats {
                 phi_iterations: outer,
@@ -1204,6 +1279,7 @@ impl Morph {
             e_m,
             e_pooled,
             changed: Some(band.cells),
+            delta,
         })
     }
 

@@ -7,7 +7,7 @@
 use super::adaptive::{History, StepControl};
 use super::outputs::{SurfaceRef, TimeSeries};
 use super::Stage2Error;
-use crate::diffuse::evolution::{Morph, MorphState, StepStats};
+use crate::diffuse::evolution::{Morph, MorphState, PhiIncrement, StepStats};
 use crate::io::{read_checked_binary, write_checked_binary, IoError};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -18,9 +18,10 @@ pub const CHECKPOINT_FILE: &str = "checkpoint.bin";
 pub const OLD_CHECKPOINT_FILE: &str = "checkpoint.json";
 /// Schema of the stage-two checkpoint.
 pub const CHECKPOINT_SCHEMA: &str = "capsid-morph-checkpoint";
-/// 4: κ_N with the neighbour-ratio floor and the band core {min(|φ|, |1 − φ|) > tol}; 3 (the
-/// binary form before them) is refused, 2 was checked JSON.
-pub const CHECKPOINT_VERSION: u32 = 4;
+/// 5: the band step's increment (`state.phi_increment`, the next solve's start); 4: κ_N with the
+/// neighbour-ratio floor and the band core {min(|φ|, |1 − φ|) > tol}; older binary forms are
+/// refused, 2 was checked JSON.
+pub const CHECKPOINT_VERSION: u32 = 5;
 
 /// [`StepStats`] in a checkpoint (the profile margin is ∞ without negative tension, which JSON
 /// cannot hold: `None` there).
@@ -82,7 +83,15 @@ struct StateMeta {
     time: f64,
     step: usize,
     density_spectral_tau: Option<f64>,
+    /// τ of `state.phi_increment` (absent: no increment; its cells and values are arrays).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    phi_increment_tau: Option<f64>,
 }
+
+/// The arrays of [`crate::diffuse::evolution::PhiIncrement`]: its cells (as f64, exact below
+/// 2⁵³) and values.
+const INCREMENT_CELLS: &str = "state.phi_increment.cells";
+const INCREMENT_VALUES: &str = "state.phi_increment.values";
 
 fn numerics_v1() -> u32 {
     1
@@ -149,6 +158,7 @@ impl Checkpointer {
                 time: m.state.time,
                 step: m.state.step,
                 density_spectral_tau: m.state.density_spectral_tau,
+                phi_increment_tau: m.state.phi_increment.as_ref().map(|i| i.tau),
             },
             a0: m.a0,
             v0: m.v0,
@@ -163,6 +173,12 @@ impl Checkpointer {
         ];
         if let Some(h) = &record.history {
             arrays.push((HISTORY_ARRAY, &h.phi));
+        }
+        let increment_cells: Vec<f64>;
+        if let Some(inc) = &m.state.phi_increment {
+            increment_cells = inc.cells.iter().map(|&c| c as f64).collect();
+            arrays.push((INCREMENT_CELLS, &increment_cells));
+            arrays.push((INCREMENT_VALUES, &inc.values));
         }
         write_checked_binary(
             &self.path,
@@ -237,6 +253,10 @@ impl Checkpointer {
                 phi: take(HISTORY_ARRAY, why)?,
             });
         }
+        let phi_increment = match meta.state.phi_increment_tau {
+            None => None,
+            Some(tau) => Some(take_increment(&mut arrays, tau, cells).map_err(refuse)?),
+        };
         let rec = &record;
         let rows = rec.series.time.len();
         if rec.surface_vtu.len() != rec.surfaces.len() {
@@ -265,6 +285,7 @@ impl Checkpointer {
                 time: meta.state.time,
                 step: meta.state.step,
                 density_spectral_tau: meta.state.density_spectral_tau,
+                phi_increment,
             },
             kappa_n,
             a0: meta.a0,
@@ -273,6 +294,44 @@ impl Checkpointer {
             record,
         })
     }
+}
+
+/// The band step's increment from the checkpoint's arrays: cells increasing and inside the grid
+/// of `n` cells, one value per cell.
+fn take_increment(
+    arrays: &mut Vec<(String, Vec<f64>)>,
+    tau: f64,
+    n: usize,
+) -> Result<PhiIncrement, String> {
+    let why = " (field `state.phi_increment_tau` says there is an increment); remove it or run without --resume";
+    let mut take = |want: &str| match arrays.iter().position(|(name, _)| name == want) {
+        Some(i) => Ok(arrays.swap_remove(i).1),
+        None => Err(format!("array `{want}` is missing{why}")),
+    };
+    let cells = take(INCREMENT_CELLS)?;
+    let values = take(INCREMENT_VALUES)?;
+    if values.len() != cells.len() {
+        return Err(format!(
+            "array `{INCREMENT_VALUES}` has {} entries, {} expected (one per cell of `{INCREMENT_CELLS}`); remove it or run without --resume",
+            values.len(),
+            cells.len()
+        ));
+    }
+    let ok = |c: f64| c >= 0.0 && c < n as f64 && c.fract() == 0.0;
+    let valid = tau > 0.0
+        && tau.is_finite()
+        && cells.iter().all(|&c| ok(c))
+        && cells.windows(2).all(|w| w[0] < w[1]);
+    if !valid {
+        return Err(format!(
+            "array `{INCREMENT_CELLS}` or field `state.phi_increment_tau` is not an increment of this grid ({n} cells, increasing, τ > 0); remove it or run without --resume"
+        ));
+    }
+    Ok(PhiIncrement {
+        tau,
+        cells: cells.into_iter().map(|c| c as usize).collect(),
+        values,
+    })
 }
 
 /// A checkpoint's header and fields, for inspection (tests, scripts): the JSON header and the

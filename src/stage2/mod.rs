@@ -235,6 +235,7 @@ impl Setup {
             phi_solver: scene.phi_solver,
             phi_band_tol: scene.phi_band_tol,
             phi_q_cycle: scene.phi_q_cycle,
+            phi_guess: scene.phi_guess,
             preconditioner: scene.phi_preconditioner,
             density_preconditioner: scene.density_preconditioner,
             printed_signs: false,

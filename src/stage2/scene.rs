@@ -3,7 +3,8 @@
 use super::adaptive::Adaptive;
 use super::steady::Steady;
 use crate::diffuse::evolution::{
-    layer_width, DensityPreconditioner, PhiPreconditioner, PhiQCycle, PhiSolver, TensionScheme,
+    layer_width, DensityPreconditioner, PhiGuess, PhiPreconditioner, PhiQCycle, PhiSolver,
+    TensionScheme,
 };
 use crate::scene::{positive as pos, SceneError, Validate};
 use serde::{Deserialize, Serialize};
@@ -135,6 +136,10 @@ pub struct MorphScene {
     /// `PhiQCycle`).
     #[serde(default)]
     pub phi_q_cycle: PhiQCycle,
+    /// Where the band solve's FGMRES starts: "last_step" (default: the last step's increment,
+    /// scaled by τ/τ_last) or "zero" (numerics version 4 and before; see `PhiGuess`).
+    #[serde(default)]
+    pub phi_guess: PhiGuess,
     /// Preconditioner of the full-grid φ solve: "scaled" (default) or "mean".
     #[serde(default)]
     pub phi_preconditioner: PhiPreconditioner,
