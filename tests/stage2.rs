@@ -1322,8 +1322,8 @@ fn iso_hausdorff(a: &Morph, b: &Morph) -> f64 {
 /// ρ coupled (DDL, 12 defects), 8 steps with both, solved to 1e-11, agree to below tol in φ at
 /// every cell (the held cells sit within tol = 10⁻⁵ of bulk and move by far less), and the shapes
 /// and energies agree to 1e-6. The band's error falls like tol²: the held cells' e_κ and their
-/// pull on the core are O(tol²), so at tol = 10⁻³ and 10⁻⁴ the differences from the whole grid
-/// in the asphericity and the energies shrink by ≥ 30× (order ≥ 1.5) per decade of tol.
+/// pull on the core are O(tol²), so from tol = 10⁻³ to 10⁻⁴ to 10⁻⁵ the largest difference from
+/// the whole grid in the asphericity and the energies shrinks by ≥ 30× (order ≥ 1.5) per decade.
 #[test]
 fn band_phi_solver_matches_the_full_grid() {
     use capsid::diffuse::evolution::{PhiSolver, DEFAULT_PHI_BAND_TOL};
@@ -1400,6 +1400,7 @@ fn band_phi_solver_matches_the_full_grid() {
          1e-5 {err5:.2e}"
     );
     assert!(err3 >= 30.0 * err4, "{err3:.3e} vs {err4:.3e}");
+    assert!(err4 >= 30.0 * err5, "{err4:.3e} vs {err5:.3e}");
 }
 
 /// The band solve's start changes only how it gets there: on the artifact's scene (8 steps,
@@ -1420,7 +1421,7 @@ fn phi_guess_saves_iterations_and_ends_where_the_zero_start_does() {
         let its: Vec<usize> = (0..steps)
             .map(|_| m.step().unwrap().phi_iterations)
             .collect();
-        assert!(m.state.phi_increment.is_some());
+        assert_eq!(m.state.phi_increment.is_some(), guess == PhiGuess::LastStep);
         (m, its)
     };
     let (zero, its_zero) = run(PhiGuess::Zero, 1e-11, 8);
@@ -1867,8 +1868,8 @@ fn version_4_checkpoint_is_refused() {
 }
 
 /// The checkpoint carries the band step's increment after a band step; one whose increment
-/// arrays are missing, of unequal length or not increasing cells of the grid (checksum intact)
-/// is refused on resume, naming the array.
+/// arrays are missing, of unequal length, not increasing cells of the grid or not finite
+/// (checksum intact) is refused on resume, naming the array.
 #[test]
 fn checkpoint_with_a_broken_phi_increment_is_refused() {
     let sc = morph_scene(serde_json::json!({}));
@@ -1883,12 +1884,17 @@ fn checkpoint_with_a_broken_phi_increment_is_refused() {
     assert!(meta["state"]["phi_increment_tau"].as_f64().unwrap() > 0.0);
     let (cells, values) = ("state.phi_increment.cells", "state.phi_increment.values");
     let n_inc = arrays.iter().find(|(n, _)| n == cells).unwrap().1.len();
-    assert!(n_inc > 0);
+    assert!(n_inc > 1);
     let resume = Stage2Options {
         resume: true,
         ..quiet()
     };
-    for (what, named) in [("missing", values), ("short", values), ("unsorted", cells)] {
+    for (what, named) in [
+        ("missing", values),
+        ("short", values),
+        ("unsorted", cells),
+        ("non-finite", values),
+    ] {
         let mut arrays = arrays.clone();
         match what {
             "missing" => arrays.retain(|(n, _)| n != values),

@@ -127,8 +127,8 @@ pub enum TensionScheme {
 #[serde(rename_all = "snake_case")]
 pub enum PhiGuess {
     /// The last band step's increment φ_m − φ_{m−1}, scaled by τ/τ_last (0 off its core): for a
-    /// smoothly moving interface its residual is O(τ²) against O(τ) from 0. Kept only where it
-    /// leaves a smaller residual than 0 (default since numerics version 5).
+    /// smoothly moving interface its residual is O(τ²) against O(τ) from 0. Used only if its
+    /// residual norm is below that of 0 (default since numerics version 5).
     #[default]
     LastStep,
     /// δ = 0 (numerics version 4 and before).
@@ -168,8 +168,8 @@ pub const PHI_BAND_PAD: usize = 2;
 
 /// Default band tolerance: the held cells are within 10⁻⁵ of bulk, the band's half-width at
 /// κ = 0.6 is κ ln(10⁵)/√2 ≈ 4.9 plus the pad. The band's error falls like tol² (test
-/// `band_error_falls_like_the_square_of_the_tolerance`); at 10⁻⁵ it is below the solver's at the
-/// default `solver_tol` (docs/performance.md, numerics version 5).
+/// `band_phi_solver_matches_the_full_grid` asserts ≥ 30× per decade from 10⁻³ to 10⁻⁵); at 10⁻⁵
+/// it is below the solver's at the default `solver_tol` (docs/performance.md, numerics version 5).
 pub const DEFAULT_PHI_BAND_TOL: f64 = 1e-5;
 
 /// Relative residual at which each inner CG solve with Q of the band preconditioner stops, and
@@ -397,7 +397,7 @@ pub struct MorphState {
     #[serde(default)]
     pub density_spectral_tau: Option<f64>,
     /// The last band step's increment, the next band solve's start ([`PhiGuess::LastStep`]);
-    /// `None` at the start and after a whole-grid step. Part of the state so that a resumed run
+    /// `None` at the start, after a whole-grid step and with [`PhiGuess::Zero`]. Part of the state so that a resumed run
     /// repeats the straight one.
     #[serde(default)]
     pub phi_increment: Option<PhiIncrement>,
@@ -804,11 +804,17 @@ impl Morph {
         }
         let old = std::mem::replace(&mut self.state.phi, phi);
         self.pool.put(old);
-        self.state.phi_increment = changed.map(|cells| PhiIncrement {
-            tau,
-            cells,
-            values: delta,
-        });
+        // Kept for the next step's start only (not with the zero start).
+        self.state.phi_increment = changed
+            .filter(|_| self.p.phi_guess == PhiGuess::LastStep)
+            .map(|mut cells| {
+                cells.shrink_to_fit();
+                PhiIncrement {
+                    tau,
+                    cells,
+                    values: delta,
+                }
+            });
         self.state.time += tau;
         self.state.step += 1;
         Ok(stats)
@@ -1118,8 +1124,8 @@ impl Morph {
         };
         let (sk, sc0) = (k.sqrt(), c0.sqrt());
         let inv_h2 = 1.0 / (grid.h * grid.h);
-        // The last step's increment where it leaves a smaller residual than δ = 0 (one operator
-        // application; the first step, a whole-grid fallback or a jump of κ_N can make it worse).
+        // The last step's increment if its residual norm is below that of δ = 0 (one operator
+        // application; after a jump of κ_N it can be worse).
         let guess = match (&p.phi_guess, &self.state.phi_increment) {
             (PhiGuess::LastStep, Some(inc)) => {
                 let d = inc.on(&cells[..nc], p.tau);

@@ -6,7 +6,8 @@
 //! `tol`, overshoots below 0 or above 1 included; non-finite values too), dilated by `pad` face layers, and
 //! holds every other cell at its value: a cell outside C sits within `tol` of 0 or 1, and
 //! the linearised step changes such a cell by about its own distance from bulk, so holding it
-//! costs at most ≈ tol in φ there (tol = 10⁻⁶ at κ = 0.6: half-width d = κ ln(10⁶)/√2 ≈ 5.9).
+//! costs at most ≈ tol in φ there (tol = 10⁻⁵ by default: half-width d = κ ln(10⁵)/√2 ≈ 4.9
+//! at κ = 0.6).
 //! C is rebuilt from φ_m at every step, so it follows the interface; the values live in the
 //! grid vectors, so a rebuild carries them over exactly.
 //!

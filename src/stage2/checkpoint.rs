@@ -297,7 +297,7 @@ impl Checkpointer {
 }
 
 /// The band step's increment from the checkpoint's arrays: cells increasing and inside the grid
-/// of `n` cells, one value per cell.
+/// of `n` cells, one finite value per cell.
 fn take_increment(
     arrays: &mut Vec<(String, Vec<f64>)>,
     tau: f64,
@@ -321,10 +321,11 @@ fn take_increment(
     let valid = tau > 0.0
         && tau.is_finite()
         && cells.iter().all(|&c| ok(c))
-        && cells.windows(2).all(|w| w[0] < w[1]);
+        && cells.windows(2).all(|w| w[0] < w[1])
+        && values.iter().all(|v| v.is_finite());
     if !valid {
         return Err(format!(
-            "array `{INCREMENT_CELLS}` or field `state.phi_increment_tau` is not an increment of this grid ({n} cells, increasing, τ > 0); remove it or run without --resume"
+            "array `{INCREMENT_CELLS}`, `{INCREMENT_VALUES}` or field `state.phi_increment_tau` is not an increment of this grid ({n} cells, increasing, finite values, τ > 0); remove it or run without --resume"
         ));
     }
     Ok(PhiIncrement {
