@@ -397,8 +397,8 @@ pub struct MorphState {
     #[serde(default)]
     pub density_spectral_tau: Option<f64>,
     /// The last band step's increment, the next band solve's start ([`PhiGuess::LastStep`]);
-    /// `None` at the start, after a whole-grid step and with [`PhiGuess::Zero`]. Part of the state so that a resumed run
-    /// repeats the straight one.
+    /// `None` at the start, after a whole-grid step and with [`PhiGuess::Zero`]. Part of the
+    /// state so that a resumed run repeats the straight one.
     #[serde(default)]
     pub phi_increment: Option<PhiIncrement>,
 }

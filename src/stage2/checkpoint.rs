@@ -1,6 +1,7 @@
 //! The stage-two checkpoint, `<out>/checkpoint.bin` ([`crate::io::write_checked_binary`]): the
 //! fields φ, ρ, μ and κ_N as raw f64 (and `adaptive.phi_prev`, φ before the last accepted step,
-//! where an adaptive step has a history), everything else (scene, artifact checksum, step, the
+//! where an adaptive step has a history; `state.phi_increment.cells`/`.values`, the last band
+//! step's increment, where the state has one), everything else (scene, artifact checksum, step, the
 //! run's record so far, the adaptive step's controller) as JSON in its header. Schema version and SHA-256 are checked on reading, and
 //! the arrays against the grid.
 
