@@ -240,6 +240,23 @@ fn read_ckpt(dir: &Path) -> (serde_json::Value, Vec<(String, Vec<f64>)>) {
     stage2::read_checkpoint(&dir.join(stage2::CHECKPOINT_FILE)).unwrap()
 }
 
+/// Write a run's checkpoint from a header and arrays (as [`read_ckpt`] gives them), checksum
+/// intact, stamped with the checkpoint schema `version`.
+fn write_ckpt(dir: &Path, version: u32, head: &serde_json::Value, arrays: &[(String, Vec<f64>)]) {
+    let named: Vec<(&str, &[f64])> = arrays
+        .iter()
+        .map(|(n, a)| (n.as_str(), a.as_slice()))
+        .collect();
+    capsid::io::write_checked_binary(
+        &dir.join(stage2::CHECKPOINT_FILE),
+        stage2::CHECKPOINT_SCHEMA,
+        version,
+        head,
+        &named,
+    )
+    .unwrap();
+}
+
 // ---------------------------------------------------------------------------------------------
 // 1. A sphere with uniform κ_N stays a sphere.
 // ---------------------------------------------------------------------------------------------
@@ -1845,14 +1862,9 @@ fn version_4_checkpoint_is_refused() {
         ..quiet()
     };
     stage2::run(&sc, stage_one(), &out, &stop).unwrap();
-    let ck = out.join(stage2::CHECKPOINT_FILE);
     let (meta, arrays) = read_ckpt(&out);
-    let named: Vec<(&str, &[f64])> = arrays
-        .iter()
-        .map(|(n, a)| (n.as_str(), a.as_slice()))
-        .collect();
     assert_eq!(stage2::CHECKPOINT_VERSION, 5);
-    capsid::io::write_checked_binary(&ck, stage2::CHECKPOINT_SCHEMA, 4, &meta, &named).unwrap();
+    write_ckpt(&out, 4, &meta, &arrays);
     let resume = Stage2Options {
         resume: true,
         ..quiet()
@@ -1879,7 +1891,6 @@ fn checkpoint_with_a_broken_phi_increment_is_refused() {
         ..quiet()
     };
     stage2::run(&sc, stage_one(), &out, &stop).unwrap();
-    let ck = out.join(stage2::CHECKPOINT_FILE);
     let (meta, arrays) = read_ckpt(&out);
     assert!(meta["state"]["phi_increment_tau"].as_f64().unwrap() > 0.0);
     let (cells, values) = ("state.phi_increment.cells", "state.phi_increment.values");
@@ -1904,25 +1915,15 @@ fn checkpoint_with_a_broken_phi_increment_is_refused() {
                 .unwrap()
                 .1
                 .truncate(n_inc - 1),
-            _ => arrays
+            "unsorted" => arrays
                 .iter_mut()
                 .find(|(n, _)| n == cells)
                 .unwrap()
                 .1
                 .swap(0, 1),
+            _ => arrays.iter_mut().find(|(n, _)| n == values).unwrap().1[0] = f64::NAN,
         }
-        let named_arrays: Vec<(&str, &[f64])> = arrays
-            .iter()
-            .map(|(n, a)| (n.as_str(), a.as_slice()))
-            .collect();
-        capsid::io::write_checked_binary(
-            &ck,
-            stage2::CHECKPOINT_SCHEMA,
-            stage2::CHECKPOINT_VERSION,
-            &meta,
-            &named_arrays,
-        )
-        .unwrap();
+        write_ckpt(&out, stage2::CHECKPOINT_VERSION, &meta, &arrays);
         let msg = stage2::run(&sc, stage_one(), &out, &resume)
             .err()
             .expect("must fail")
@@ -2013,18 +2014,7 @@ fn check_run_refuses_results_of_older_numerics() {
     // resume is refused naming the field, with the checkpoint left as it was.
     let (mut head, arrays) = read_ckpt(&c);
     head["numerics_version"] = serde_json::json!(NUMERICS_VERSION - 1);
-    let named: Vec<(&str, &[f64])> = arrays
-        .iter()
-        .map(|(n, a)| (n.as_str(), a.as_slice()))
-        .collect();
-    capsid::io::write_checked_binary(
-        &ck,
-        stage2::CHECKPOINT_SCHEMA,
-        stage2::CHECKPOINT_VERSION,
-        &head,
-        &named,
-    )
-    .unwrap();
+    write_ckpt(&c, stage2::CHECKPOINT_VERSION, &head, &arrays);
     let before = std::fs::read(&ck).unwrap();
     let (ok, err) = check(&ck);
     assert!(!ok && err.contains("numerics_version"), "{err}");
@@ -2225,23 +2215,15 @@ fn checkpoint_with_a_missing_or_short_array_is_refused() {
         ("state.rho", "entries"),
     ];
     for (name, what) in cases {
-        let mut named: Vec<(&str, Vec<f64>)> = arrays
+        let mut named: Vec<(String, Vec<f64>)> = arrays
             .iter()
             .filter(|(n, _)| what != "is missing" || n != name)
-            .map(|(n, a)| (n.as_str(), a.clone()))
+            .cloned()
             .collect();
         if what == "entries" {
-            named.iter_mut().find(|(n, _)| *n == name).unwrap().1.pop();
+            named.iter_mut().find(|(n, _)| n == name).unwrap().1.pop();
         }
-        let slices: Vec<(&str, &[f64])> = named.iter().map(|(n, a)| (*n, a.as_slice())).collect();
-        capsid::io::write_checked_binary(
-            &ck,
-            stage2::CHECKPOINT_SCHEMA,
-            stage2::CHECKPOINT_VERSION,
-            &head,
-            &slices,
-        )
-        .unwrap();
+        write_ckpt(&d, stage2::CHECKPOINT_VERSION, &head, &named);
         let before = std::fs::read(&ck).unwrap();
         let e = stage2::run(&sc, stage_one(), &d, &resume)
             .err()

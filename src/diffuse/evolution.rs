@@ -1131,9 +1131,12 @@ impl Morph {
                 let d = inc.on(&cells[..nc], p.tau);
                 let mut ad = pool.scratch(nc);
                 op_band.apply(&d, &mut ad);
-                let norm2 = |v: &mut dyn Iterator<Item = f64>| v.map(|x| x * x).sum::<f64>();
-                let r_guess = norm2(&mut res.iter().zip(ad.iter()).map(|(r, a)| r - a));
-                let r_zero = norm2(&mut res.iter().copied());
+                let r_guess: f64 = res
+                    .iter()
+                    .zip(ad.iter())
+                    .map(|(r, a)| (r - a) * (r - a))
+                    .sum();
+                let r_zero: f64 = res.iter().map(|r| r * r).sum();
                 (r_guess < r_zero).then_some(d)
             }
             _ => None,
@@ -1273,7 +1276,6 @@ impl Morph {
             });
         }
         band.cells.truncate(nc);
-        let delta = delta_out;
         Ok(BandStep {
             stats: StepStats {
                 phi_iterations: outer,
@@ -1285,7 +1287,7 @@ impl Morph {
             e_m,
             e_pooled,
             changed: Some(band.cells),
-            delta,
+            delta: delta_out,
         })
     }
 
