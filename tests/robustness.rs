@@ -391,7 +391,12 @@ fn resume_after_a_kill_at_a_recording_step_repeats_the_straight_run() {
         let mut v: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(d.join("summary.json")).unwrap())
                 .unwrap();
-        for k in ["wall_time_s", "seconds_per_step", "peak_memory_mb"] {
+        for k in [
+            "wall_time_s",
+            "seconds_per_step",
+            "phase_seconds",
+            "peak_memory_mb",
+        ] {
             v.as_object_mut().unwrap().remove(k);
         }
         v

@@ -529,6 +529,14 @@ fn end_to_end_scene_writes_consistent_outputs() {
         s.final_energies
     );
     assert_eq!(s.steps, 4);
+    // Both halves of every step are timed, within the run's wall time.
+    let ph = s.phase_seconds.expect("phase_seconds");
+    assert!(ph.phi > 0.0 && ph.density > 0.0, "{ph:?}");
+    assert!(
+        ph.phi + ph.density <= s.wall_time_s,
+        "{ph:?} vs {}",
+        s.wall_time_s
+    );
     assert_eq!((s.particles_stage1, s.particles_initial), (12, 12));
     assert_eq!(s.defects_initial, 12);
     assert!(!out.join(stage2::CHECKPOINT_FILE).exists());

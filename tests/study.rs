@@ -299,6 +299,7 @@ fn summary(name: &str, k: f64, asph: f64, sha: &str) -> MorphSummary {
         mean_phi_iterations: 10.0,
         mean_rho_iterations: 20.0,
         seconds_per_step: 0.2,
+        phase_seconds: None,
         peak_memory_mb: 40.0,
         final_energies: Default::default(),
         final_particles: vec![],

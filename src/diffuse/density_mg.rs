@@ -50,6 +50,11 @@ struct Level {
     n_red: usize,
     /// Coarse cell of each cell (empty on the coarsest level).
     parent: Vec<u32>,
+    /// The red cells of each coarse cell, ascending: coarse cell a has
+    /// `red_children[red_start[a]..red_start[a + 1]]` (empty on the coarsest level). The
+    /// restriction sums them in this order, which is that of a serial pass over the red cells.
+    red_start: Vec<u32>,
+    red_children: Vec<u32>,
     /// Grid coordinates of each cell at this level's resolution.
     ijk: Vec<[u32; 3]>,
 }
@@ -114,6 +119,8 @@ impl Level {
             inv_diag,
             n_red,
             parent: Vec::new(),
+            red_start: Vec::new(),
+            red_children: Vec::new(),
             ijk,
         };
         (level, perm)
@@ -200,6 +207,21 @@ impl Level {
         let (coarse, perm) = Level::colored(mass, nbr, coef, ijk);
         let pos = inverse(&perm);
         self.parent = parent.iter().map(|&a| pos[a as usize]).collect();
+        let mut start = vec![0u32; coarse.len() + 1];
+        for &a in &self.parent[..self.n_red] {
+            start[a as usize + 1] += 1;
+        }
+        for a in 0..coarse.len() {
+            start[a + 1] += start[a];
+        }
+        let mut fill = start.clone();
+        let mut children = vec![0u32; self.n_red];
+        for (l, &a) in self.parent[..self.n_red].iter().enumerate() {
+            children[fill[a as usize] as usize] = l as u32;
+            fill[a as usize] += 1;
+        }
+        self.red_start = start;
+        self.red_children = children;
         coarse
     }
 }
@@ -218,13 +240,12 @@ pub struct Factored {
     levels: Vec<Level>,
     /// Band index of each level-0 position (level 0 is the band in colour order).
     perm: Vec<u32>,
+    /// E at each level-0 position.
     e: Vec<f64>,
     /// The shift a.
     pub shift: f64,
     /// Scratch vectors per level: right-hand sides, corrections, products.
     work: RefCell<[Vec<Vec<f64>>; 3]>,
-    /// Scratch of [`Factored::apply`].
-    t: RefCell<Vec<f64>>,
 }
 
 impl Factored {
@@ -255,19 +276,21 @@ impl Factored {
             let coarse = last.coarsen();
             if coarse.len() == last.len() {
                 last.parent.clear();
+                last.red_start.clear();
+                last.red_children.clear();
                 break;
             }
             levels.push(coarse);
         }
         let zeros = || levels.iter().map(|l| vec![0.0; l.len()]).collect();
         let work = [zeros(), zeros(), zeros()];
+        let e = perm.iter().map(|&l| band.e[l as usize]).collect();
         Factored {
             levels,
             perm,
-            e: band.e.clone(),
+            e,
             shift,
             work: RefCell::new(work),
-            t: RefCell::new(Vec::new()),
         }
     }
 
@@ -318,29 +341,41 @@ impl Factored {
             }
             *v = r[l] - s;
         });
-        let rc = &mut rs_below[0];
-        rc.iter_mut().for_each(|v| *v = 0.0);
-        for l in 0..nr {
-            rc[lv.parent[l] as usize] += az[l];
-        }
+        let az = &*az;
+        for_each_indexed(&mut rs_below[0], |a, v| {
+            let kids = &lv.red_children[lv.red_start[a] as usize..lv.red_start[a + 1] as usize];
+            let mut s = 0.0;
+            for &l in kids {
+                s += az[l as usize];
+            }
+            *v = s;
+        });
         self.cycle_at(k + 1, rs_below, zs_below, az_below);
         let zc = &zs_below[0];
         for_each_indexed(z, |l, v| *v += zc[lv.parent[l] as usize]);
         lv.smooth(false, SWEEPS, r, z);
     }
 
-    /// z = C E C E C r ≈ B⁻¹r up to the factor q(Λ)/(1 + aΛ)³.
+    /// z = C E C E C r ≈ B⁻¹r up to the factor q(Λ)/(1 + aΛ)³. The three cycles run in
+    /// colour order, so the band is permuted once in and once out.
     pub fn apply(&self, r: &[f64], z: &mut [f64]) {
-        let n = r.len();
-        let mut t = std::mem::take(&mut *self.t.borrow_mut());
-        t.resize(n, 0.0);
-        self.cycle(r, &mut t);
-        t.iter_mut().zip(&self.e).for_each(|(v, e)| *v *= e);
-        self.cycle(&t, z);
-        z.iter_mut().zip(&self.e).for_each(|(v, e)| *v *= e);
-        t.copy_from_slice(z);
-        self.cycle(&t, z);
-        *self.t.borrow_mut() = t;
+        let mut work = self.work.borrow_mut();
+        let [rs, zs, az] = &mut *work;
+        for (v, &l) in rs[0].iter_mut().zip(&self.perm) {
+            *v = r[l as usize];
+        }
+        for pass in 0..3 {
+            if pass > 0 {
+                let (r0, z0) = (&mut rs[0], &zs[0]);
+                r0.iter_mut()
+                    .zip(z0.iter().zip(&self.e))
+                    .for_each(|(v, (z, e))| *v = z * e);
+            }
+            self.cycle_at(0, rs, zs, az);
+        }
+        for (&v, &l) in zs[0].iter().zip(&self.perm) {
+            z[l as usize] = v;
+        }
     }
 }
 

@@ -336,6 +336,15 @@ pub enum MorphError {
     Parameter { field: &'static str, why: String },
 }
 
+/// Wall seconds in the two halves of the steps (see [`Morph::phase_seconds`]).
+#[derive(Clone, Copy, Debug, Default, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct PhaseSeconds {
+    /// The φ step: coefficients, band build, solve, fallback.
+    pub phi: f64,
+    /// The density step: band, source, preconditioner set-up, solve, ρ and μ.
+    pub density: f64,
+}
+
 /// Per-step solver statistics.
 #[derive(Clone, Copy, Debug, Default, serde::Serialize, serde::Deserialize, PartialEq)]
 pub struct StepStats {
@@ -514,6 +523,9 @@ pub struct Morph {
     pub state: MorphState,
     /// [`profile_margin`] of the last step attempted (also of one that failed).
     pub last_profile_margin: f64,
+    /// Wall seconds spent in the φ and in the density half of the steps this value ran:
+    /// where a run's time goes.
+    pub phase_seconds: PhaseSeconds,
     /// Scratch vectors of the solves, kept across steps.
     pool: Pool,
     /// Grid maps of the φ band and the density band builds, kept across steps.
@@ -562,6 +574,7 @@ impl Morph {
                 phi_increment: None,
             },
             last_profile_margin: f64::INFINITY,
+            phase_seconds: PhaseSeconds::default(),
             pool: Pool::default(),
             phi_maps: Mutex::default(),
             band_local: Mutex::default(),
@@ -745,6 +758,7 @@ impl Morph {
 
     fn step_inner(&mut self, margin_out: &mut f64) -> Result<StepStats, MorphError> {
         let tau = self.p.tau;
+        let clock = std::time::Instant::now();
         let phi_m = &self.state.phi;
         let mut phi = self.pool.copy(phi_m);
         // The cells the step changed (None: possibly all).
@@ -758,6 +772,7 @@ impl Morph {
                 (b.stats, b.e_m, b.e_pooled, b.changed, b.delta)
             }
         };
+        self.phase_seconds.phi += clock.elapsed().as_secs_f64();
         let margin = *margin_out;
         let mut stats = stats;
         // Only the changed cells need checking: the others kept φ_m, checked at its own step.
@@ -791,7 +806,10 @@ impl Morph {
             });
         }
         if self.p.couple_density {
-            let d = self.density_step(&self.state.phi, &phi, &e_m)?;
+            let clock = std::time::Instant::now();
+            let d = self.density_step(&self.state.phi, &phi, &e_m);
+            self.phase_seconds.density += clock.elapsed().as_secs_f64();
+            let d = d?;
             self.install_density(d.rho, d.mu);
             if d.used_spectral {
                 self.note_spectral_fallback();

@@ -837,6 +837,7 @@ fn summarise(
         mean_phi_iterations: rec.iter_sums.0 as f64 / steps,
         mean_rho_iterations: rec.iter_sums.1 as f64 / steps,
         seconds_per_step: wall / steps,
+        phase_seconds: Some(m.phase_seconds),
         peak_memory_mb: peak_memory_mb(),
         final_energies: m.energies().map_err(&evo)?,
         final_particles: parts,
