@@ -381,9 +381,16 @@ impl Factored {
 
 /// max r / min r over λ ≥ 0 for r(λ) = q(λ)/(1 + aλ)³ (sampled on a log grid).
 pub fn factor_ratio(tau: f64, s: f64, a: f64) -> f64 {
+    factor_ratio_upto(tau, s, a, f64::INFINITY)
+}
+
+/// As [`factor_ratio`] over 0 ≤ λ ≤ `lambda_max` only (the log grid from 10⁻⁶ to
+/// min(`lambda_max`, 10⁸)): the spectrum of Λ on a grid of spacing h ends near 12/h².
+pub fn factor_ratio_upto(tau: f64, s: f64, a: f64, lambda_max: f64) -> f64 {
+    let top = lambda_max.min(1e8).log10();
     let (mut lo, mut hi) = (1.0f64, 1.0f64);
     for i in 0..=600 {
-        let l = 10f64.powf(-6.0 + 14.0 * i as f64 / 600.0);
+        let l = 10f64.powf(-6.0 + (top + 6.0) * i as f64 / 600.0);
         let q = 1.0 + tau * l * (s - 2.0 * l + l * l);
         let r = q / (1.0 + a * l).powi(3);
         lo = lo.min(r);
@@ -461,6 +468,171 @@ mod tests {
             f.sizes()
         );
         check_spd(&f, band.len());
+    }
+
+    /// The density shell of a sphere of radius 4 at κ = h: E = e_κ of the tanh profile
+    /// (∝ sech⁴(d/(√2κ))/κ), cut at 10⁻³ of its peak, plus ξ = 10⁻⁶.
+    fn thin_shell(h: f64) -> (Grid, Band) {
+        let g = Grid::from_box([-6.0; 3], [6.0; 3], h).unwrap();
+        let e: Vec<f64> = g.sample(|x| {
+            let d = 4.0 - (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
+            let c = (d / (2f64.sqrt() * h)).cosh();
+            let v = 1.0 / (c * c * c * c);
+            if v > 1e-3 {
+                v / h + 1e-6
+            } else {
+                0.0
+            }
+        });
+        let band = Band::new(&g, &e);
+        (g, band)
+    }
+
+    /// Preconditioned CG iterations for B x = b to `tol` relative residual from x = 0.
+    fn cg_iterations(
+        b_op: &dyn Fn(&[f64], &mut [f64]),
+        pre: &dyn Fn(&[f64], &mut [f64]),
+        b: &[f64],
+        tol: f64,
+    ) -> usize {
+        let n = b.len();
+        let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
+        let (mut r, mut z, mut ap) = (b.to_vec(), vec![0.0; n], vec![0.0; n]);
+        pre(&r, &mut z);
+        let mut p = z.clone();
+        let mut rz = dot(&r, &z);
+        let bn = dot(b, b).sqrt();
+        for it in 1..=500 {
+            b_op(&p, &mut ap);
+            let alpha = rz / dot(&p, &ap);
+            r.iter_mut().zip(&ap).for_each(|(r, q)| *r -= alpha * q);
+            if dot(&r, &r).sqrt() <= tol * bn {
+                return it;
+            }
+            pre(&r, &mut z);
+            let rz_new = dot(&r, &z);
+            let beta = rz_new / rz;
+            rz = rz_new;
+            p.iter_mut().zip(&z).for_each(|(p, z)| *p = z + beta * *p);
+        }
+        500
+    }
+
+    /// The density matrix of κ = h shells at h = 0.6, 0.3, 0.15 (τ = 10⁻³), CG to 10⁻⁸ from
+    /// zero with P⁻¹ = C E C E C for C the V-cycle and for C = (E + aK)⁻¹ solved to 10⁻¹²: how
+    /// much of the growth of the iteration count with 1/h is the cycle's and how much the
+    /// spectrum's (`best_ratio_over_the_grids_spectrum_grows_as_h_falls`). Measured: V-cycle
+    /// 17, 20, 24; exact factor 17, 18, 20.
+    #[test]
+    fn v_cycle_costs_few_iterations_over_the_exact_factor() {
+        let (tau, s) = (1e-3, 1.6);
+        let mut counts = Vec::new();
+        for h in [0.6, 0.3, 0.15] {
+            let (g, band) = thin_shell(h);
+            let n = band.len();
+            let e = band.e.clone();
+            let b_op = |x: &[f64], y: &mut [f64]| {
+                let lx = band.lambda(x);
+                let llx = band.lambda(&lx);
+                let q: Vec<f64> = (0..n).map(|i| s * x[i] - 2.0 * lx[i] + llx[i]).collect();
+                band.k_apply(&q, y);
+                for i in 0..n {
+                    y[i] = e[i] * x[i] + tau * y[i];
+                }
+            };
+            let f = Factored::new(&g, &band, tau, s);
+            // A = E + aK, the operator the cycle approximates (level 0 of the hierarchy).
+            let a = f.shift;
+            let a_op = |x: &[f64], y: &mut [f64]| {
+                band.k_apply(x, y);
+                for i in 0..n {
+                    y[i] = e[i] * x[i] + a * y[i];
+                }
+            };
+            let exact_c = |r: &[f64], z: &mut [f64]| {
+                // CG for A z = r preconditioned by the V-cycle, to 10⁻¹².
+                let (mut x, mut rr, mut zz, mut ap) =
+                    (vec![0.0; n], r.to_vec(), vec![0.0; n], vec![0.0; n]);
+                let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
+                let rn0 = dot(r, r).sqrt();
+                f.cycle(&rr, &mut zz);
+                let mut p = zz.clone();
+                let mut rz = dot(&rr, &zz);
+                for _ in 0..200 {
+                    a_op(&p, &mut ap);
+                    let alpha = rz / dot(&p, &ap);
+                    x.iter_mut().zip(&p).for_each(|(x, p)| *x += alpha * p);
+                    rr.iter_mut().zip(&ap).for_each(|(r, q)| *r -= alpha * q);
+                    if dot(&rr, &rr).sqrt() <= 1e-12 * rn0 {
+                        break;
+                    }
+                    f.cycle(&rr, &mut zz);
+                    let rz_new = dot(&rr, &zz);
+                    let beta = rz_new / rz;
+                    rz = rz_new;
+                    p.iter_mut().zip(&zz).for_each(|(p, z)| *p = z + beta * *p);
+                }
+                z.copy_from_slice(&x);
+            };
+            let exact = |r: &[f64], z: &mut [f64]| {
+                let mut t = vec![0.0; n];
+                exact_c(r, &mut t);
+                t.iter_mut().zip(&e).for_each(|(v, e)| *v *= e);
+                exact_c(&t, z);
+                z.iter_mut().zip(&e).for_each(|(v, e)| *v *= e);
+                t.copy_from_slice(z);
+                exact_c(&t, z);
+            };
+            let mut rng = crate::rng::SplitMix64::new(11);
+            let rhs: Vec<f64> = (0..n).map(|l| e[l] * rng.range(-1.0, 1.0)).collect();
+            let v = cg_iterations(&b_op, &|r, z| f.apply(r, z), &rhs, 1e-8);
+            let x = cg_iterations(&b_op, &exact, &rhs, 1e-8);
+            println!("h = {h}: {n} cells, V-cycle {v}, exact factor {x} CG iterations");
+            counts.push((v, x));
+        }
+        for &(v, x) in &counts {
+            assert!(x <= v && v as f64 <= 1.3 * x as f64, "{counts:?}");
+        }
+        // The exact factor's growth per halving is at most the spectrum's, (3.90/2.73)^½ ≈ 1.2.
+        for w in counts.windows(2) {
+            assert!(w[1].1 as f64 <= 1.2 * w[0].1 as f64, "{counts:?}");
+        }
+    }
+
+    /// Over the spectrum a grid has (λ ≤ 12/h²) the best ratio of any shift grows as h falls,
+    /// towards the whole-line ratio: even with exact cycles, CG needs more iterations at
+    /// κ = h = 0.3 than at 0.6 (τ = 10⁻³: 2.73, 3.90, 4.32 at h = 0.6, 0.3, 0.15; 4.41 on the
+    /// whole line; docs/performance.md).
+    #[test]
+    fn best_ratio_over_the_grids_spectrum_grows_as_h_falls() {
+        let (tau, s) = (1e-3f64, 1.6);
+        let c = tau.cbrt();
+        let best = |lmax: f64| {
+            (0..=200)
+                .map(|i| c * 4f64.powf(-2.0 + 4.0 * i as f64 / 200.0))
+                .map(|a| factor_ratio_upto(tau, s, a, lmax))
+                .fold(f64::INFINITY, f64::min)
+        };
+        let whole = factor_ratio(tau, s, best_shift(tau, s));
+        let r: Vec<f64> = [0.6f64, 0.3, 0.15]
+            .iter()
+            .map(|h| best(12.0 / (h * h)))
+            .collect();
+        println!("best ratio at h = 0.6, 0.3, 0.15: {r:?}; whole line {whole}");
+        assert!(
+            r[0] < r[1] && r[1] < r[2] && r[2] <= whole + 1e-9,
+            "{r:?} {whole}"
+        );
+        assert!(
+            (r[0] - 2.73).abs() < 0.01 && (r[1] - 3.90).abs() < 0.01,
+            "{r:?}"
+        );
+        assert!((whole - 4.41).abs() < 0.01, "{whole}");
+        // With infinite λ_max the two functions agree.
+        assert_eq!(
+            factor_ratio_upto(tau, s, c, f64::INFINITY),
+            factor_ratio(tau, s, c)
+        );
     }
 
     /// q(λ)/(1 + aλ)³ with the chosen a stays within a factor 7 for τ from 10⁻⁴ to 1.
