@@ -214,7 +214,7 @@ fn run() -> Result<()> {
             {
                 capsid::stage2::Outcome::Finished(s) => {
                     println!(
-                        "{}: {} steps, t = {}, particles {} (stage one {}), defects {} -> {}, asphericity {:.3e}, {:.3} s/step, GMRES {:.1} / CG {:.1} iterations per step, peak memory {:.0} MiB",
+                        "{}: {} steps, t = {}, particles {} (stage one {}), defects {} -> {}, asphericity {:.3e}, {:.3} s/step, φ {:.1} s + density {:.1} s in this process, GMRES {:.1} / CG {:.1} iterations per step, peak memory {:.0} MiB",
                         s.scene_name,
                         s.steps,
                         s.simulated_time,
@@ -224,6 +224,8 @@ fn run() -> Result<()> {
                         s.defects_final,
                         s.asphericity,
                         s.seconds_per_step,
+                        s.phase_seconds.map_or(0.0, |p| p.phi),
+                        s.phase_seconds.map_or(0.0, |p| p.density),
                         s.mean_phi_iterations,
                         s.mean_rho_iterations,
                         s.peak_memory_mb

@@ -523,8 +523,9 @@ pub struct Morph {
     pub state: MorphState,
     /// [`profile_margin`] of the last step attempted (also of one that failed).
     pub last_profile_margin: f64,
-    /// Wall seconds spent in the φ and in the density half of the steps this value ran:
-    /// where a run's time goes.
+    /// Wall seconds spent in the φ and in the density half of the steps this value ran, failed
+    /// ones (an adaptive step taken again) included: where a run's time goes. The density
+    /// relaxation of a fresh start ([`Morph::relax_density`]) is not counted.
     pub phase_seconds: PhaseSeconds,
     /// Scratch vectors of the solves, kept across steps.
     pool: Pool,
@@ -762,17 +763,16 @@ impl Morph {
         let phi_m = &self.state.phi;
         let mut phi = self.pool.copy(phi_m);
         // The cells the step changed (None: possibly all).
-        let (stats, e_m, e_pooled, changed, delta) = match self.p.phi_solver {
-            PhiSolver::Full => {
-                let (stats, e_m) = self.phi_step_full(phi_m, &mut phi, margin_out)?;
-                (stats, e_m, false, None, Vec::new())
-            }
-            PhiSolver::Band => {
-                let b = self.phi_step_band(phi_m, &mut phi, margin_out)?;
-                (b.stats, b.e_m, b.e_pooled, b.changed, b.delta)
-            }
+        let solved = match self.p.phi_solver {
+            PhiSolver::Full => self
+                .phi_step_full(phi_m, &mut phi, margin_out)
+                .map(|(stats, e_m)| (stats, e_m, false, None, Vec::new())),
+            PhiSolver::Band => self
+                .phi_step_band(phi_m, &mut phi, margin_out)
+                .map(|b| (b.stats, b.e_m, b.e_pooled, b.changed, b.delta)),
         };
         self.phase_seconds.phi += clock.elapsed().as_secs_f64();
+        let (stats, e_m, e_pooled, changed, delta) = solved?;
         let margin = *margin_out;
         let mut stats = stats;
         // Only the changed cells need checking: the others kept φ_m, checked at its own step.

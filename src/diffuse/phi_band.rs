@@ -309,11 +309,33 @@ pub struct CoarseSpace {
     agg: Vec<u32>,
     /// n on each core cell.
     basis: Vec<f64>,
+    /// The core cells of block a, ascending: `members[member_start[a]..member_start[a + 1]]`.
+    /// The restriction sums them in this order, that of a serial pass over the core.
+    member_start: Vec<u32>,
+    members: Vec<u32>,
     n_coarse: usize,
     coarse: CoarseSolve,
     /// Scratch of [`CoarseSpace::cycle`], [`CoarseSpace::cycle_red_black`] and
     /// [`CoarseSpace::correct`] (residual, coarse vector, sweep vector), kept across applications.
     scratch: RefCell<[Vec<f64>; 3]>,
+}
+
+/// The cells of each of the `n` blocks of `agg` (`u32::MAX`: none), ascending, as CSR.
+fn block_members(agg: &[u32], n: usize) -> (Vec<u32>, Vec<u32>) {
+    let mut start = vec![0u32; n + 1];
+    for &a in agg.iter().filter(|&&a| a != u32::MAX) {
+        start[a as usize + 1] += 1;
+    }
+    for a in 0..n {
+        start[a + 1] += start[a];
+    }
+    let mut fill = start.clone();
+    let mut members = vec![0u32; start[n] as usize];
+    for (l, &a) in agg.iter().enumerate().filter(|(_, &a)| a != u32::MAX) {
+        members[fill[a as usize] as usize] = l as u32;
+        fill[a as usize] += 1;
+    }
+    (start, members)
 }
 
 /// The CSR matrix of rows given as (column → value) maps, columns ascending.
@@ -536,9 +558,12 @@ impl CoarseSpace {
             return None;
         }
         let chol = crate::solvers::direct::Cholesky::new(&csr_of_rows(&rows)).ok()?;
+        let (member_start, members) = block_members(&agg, n_coarse);
         Some(CoarseSpace {
             agg,
             basis: near_null.to_vec(),
+            member_start,
+            members,
             n_coarse,
             coarse: CoarseSolve::Exact(chol),
             scratch: RefCell::new(Default::default()),
@@ -597,9 +622,12 @@ impl CoarseSpace {
             .map(|k| keys.binary_search(k).unwrap() as u32)
             .collect();
         let lower = Lower::new(rows, group, keys.len(), lower)?;
+        let (member_start, members) = block_members(&agg, n1);
         Some(CoarseSpace {
             agg,
             basis: near_null.to_vec(),
+            member_start,
+            members,
             n_coarse: n1,
             coarse: CoarseSolve::Cycle(Box::new(lower)),
             scratch: RefCell::new(Default::default()),
@@ -721,11 +749,15 @@ impl CoarseSpace {
     fn correct_with(&self, r: &[f64], z: &mut [f64], rc: &mut Vec<f64>) {
         rc.clear();
         rc.resize(self.n_coarse, 0.0);
-        for (l, &a) in self.agg.iter().enumerate() {
-            if a != u32::MAX {
-                rc[a as usize] += self.basis[l] * r[l];
+        let (start, members, basis, agg) =
+            (&self.member_start, &self.members, &self.basis, &self.agg);
+        for_each_indexed(rc, |a, v| {
+            let mut s = 0.0;
+            for &l in &members[start[a] as usize..start[a + 1] as usize] {
+                s += basis[l as usize] * r[l as usize];
             }
-        }
+            *v = s;
+        });
         match &self.coarse {
             CoarseSolve::Exact(chol) => {
                 if chol.solve_in_place(rc).is_err() {
@@ -734,11 +766,13 @@ impl CoarseSpace {
             }
             CoarseSolve::Cycle(lower) => lower.solve(rc),
         }
-        for (l, &a) in self.agg.iter().enumerate() {
+        let rc = &*rc;
+        for_each_indexed(&mut z[..agg.len()], |l, v| {
+            let a = agg[l];
             if a != u32::MAX {
-                z[l] += self.basis[l] * rc[a as usize];
+                *v += basis[l] * rc[a as usize];
             }
-        }
+        });
     }
 
     /// One symmetric two-level cycle for Qz = r from z = 0 (`q_residual(x, r, out)`:

@@ -162,8 +162,9 @@ pub struct MorphSummary {
     pub mean_phi_iterations: f64,
     pub mean_rho_iterations: f64,
     pub seconds_per_step: f64,
-    /// Wall seconds of the φ and the density halves of the steps run by this process (a
-    /// resumed run counts its own steps only; absent in summaries of older builds).
+    /// Wall seconds of the φ and the density halves of the steps run by this process, failed
+    /// ones included (a resumed run counts its own steps only, unlike `wall_time_s`; absent in
+    /// summaries of older builds).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub phase_seconds: Option<crate::diffuse::evolution::PhaseSeconds>,
     pub peak_memory_mb: f64,
