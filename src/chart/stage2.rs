@@ -479,7 +479,9 @@ fn failure_charts(
                 (p.t_reached + base.tau) / t_end
             };
             pr.push((d, reached));
-            delta_rows.push((row, p.surface));
+            // Only the DDL runs are compared with the DDL reference shape.
+            let surface = p.surface.filter(|_| label.starts_with("DDL"));
+            delta_rows.push((row, surface));
         }
         margin_series.push(Series::new(
             format!("{label}: min profile margin"),
