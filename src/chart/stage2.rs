@@ -437,8 +437,16 @@ fn failure_charts(
     )?;
     let mut margin_series = Vec::new();
     let mut reached_series = Vec::new();
-    for (label, base, from, deltas, t_end) in [
-        ("DDL 32, M_N = 120", &ddl_base, from32, &deltas_ddl, 0.1),
+    // The last field: whether the model's runs are compared with the DDL reference shape.
+    for (label, base, from, deltas, t_end, is_ddl) in [
+        (
+            "DDL 32, M_N = 120",
+            &ddl_base,
+            from32,
+            &deltas_ddl,
+            0.1,
+            true,
+        ),
         (
             "VBS 9, M_N = 300",
             &merged(
@@ -448,6 +456,7 @@ fn failure_charts(
             from9.as_path(),
             &deltas_vbs,
             1.0,
+            false,
         ),
     ] {
         let (mut pm, mut pr) = (Vec::new(), Vec::new());
@@ -459,7 +468,7 @@ fn failure_charts(
             let mut row = p.json();
             row["model"] = json!(label);
             row["delta"] = json!(d);
-            if label.starts_with("DDL") {
+            if is_ddl {
                 if d == 1e-4 {
                     ref_ddl = p.surface.clone();
                 }
@@ -480,7 +489,7 @@ fn failure_charts(
             };
             pr.push((d, reached));
             // Only the DDL runs are compared with the DDL reference shape.
-            let surface = p.surface.filter(|_| label.starts_with("DDL"));
+            let surface = p.surface.filter(|_| is_ddl);
             delta_rows.push((row, surface));
         }
         margin_series.push(Series::new(
