@@ -17,6 +17,7 @@
 use super::band::Band;
 use super::grid::Grid;
 use super::par::for_each_indexed;
+use super::phi_band::block_members;
 use std::cell::RefCell;
 
 /// Symmetric red–black Gauss–Seidel sweeps before and after the coarse correction.
@@ -207,21 +208,8 @@ impl Level {
         let (coarse, perm) = Level::colored(mass, nbr, coef, ijk);
         let pos = inverse(&perm);
         self.parent = parent.iter().map(|&a| pos[a as usize]).collect();
-        let mut start = vec![0u32; coarse.len() + 1];
-        for &a in &self.parent[..self.n_red] {
-            start[a as usize + 1] += 1;
-        }
-        for a in 0..coarse.len() {
-            start[a + 1] += start[a];
-        }
-        let mut fill = start.clone();
-        let mut children = vec![0u32; self.n_red];
-        for (l, &a) in self.parent[..self.n_red].iter().enumerate() {
-            children[fill[a as usize] as usize] = l as u32;
-            fill[a as usize] += 1;
-        }
-        self.red_start = start;
-        self.red_children = children;
+        (self.red_start, self.red_children) =
+            block_members(&self.parent[..self.n_red], coarse.len());
         coarse
     }
 }

@@ -320,8 +320,9 @@ pub struct CoarseSpace {
     scratch: RefCell<[Vec<f64>; 3]>,
 }
 
-/// The cells of each of the `n` blocks of `agg` (`u32::MAX`: none), ascending, as CSR.
-fn block_members(agg: &[u32], n: usize) -> (Vec<u32>, Vec<u32>) {
+/// The cells of each of the `n` blocks of `agg` (`u32::MAX`: none), ascending, as CSR: block a
+/// has `members[start[a]..start[a + 1]]`. Also the red children of the density multigrid.
+pub(super) fn block_members(agg: &[u32], n: usize) -> (Vec<u32>, Vec<u32>) {
     let mut start = vec![0u32; n + 1];
     for &a in agg.iter().filter(|&&a| a != u32::MAX) {
         start[a as usize + 1] += 1;
