@@ -257,6 +257,29 @@ fn write_ckpt(dir: &Path, version: u32, head: &serde_json::Value, arrays: &[(Str
     .unwrap();
 }
 
+/// Run `sc` into `dir` until it stops after `steps` steps, leaving its checkpoint.
+fn stopped_after(sc: &MorphScene, dir: &Path, steps: usize) {
+    let stop = Stage2Options {
+        stop_after: Some(steps),
+        ..quiet()
+    };
+    assert!(matches!(
+        stage2::run(sc, stage_one(), dir, &stop).unwrap(),
+        Outcome::Stopped { step } if step == steps
+    ));
+}
+
+/// The error of resuming `sc` from the checkpoint in `dir`, which must be refused.
+fn refused_resume(sc: &MorphScene, dir: &Path) -> Stage2Error {
+    let resume = Stage2Options {
+        resume: true,
+        ..quiet()
+    };
+    stage2::run(sc, stage_one(), dir, &resume)
+        .err()
+        .expect("the resume must be refused")
+}
+
 // ---------------------------------------------------------------------------------------------
 // 1. A sphere with uniform κ_N stays a sphere.
 // ---------------------------------------------------------------------------------------------
@@ -1330,6 +1353,15 @@ fn morph_new_refuses_stabilization_below_epsilon() {
 // The φ band
 // ---------------------------------------------------------------------------------------------
 
+/// max |φ_a − φ_b| over the grid.
+fn max_phi_difference(a: &Morph, b: &Morph) -> f64 {
+    a.state
+        .phi
+        .iter()
+        .zip(&b.state.phi)
+        .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()))
+}
+
 /// Symmetric Hausdorff distance of the isosurfaces φ = ½ of two states on one grid.
 fn iso_hausdorff(a: &Morph, b: &Morph) -> f64 {
     let mesh = |m: &Morph| {
@@ -1389,12 +1421,7 @@ fn band_phi_solver_matches_the_full_grid() {
     let (band, its_band, cells_band) = run(PhiSolver::Band, DEFAULT_PHI_BAND_TOL);
     println!("full: {its_full:?} on {cells_full} cells; band: {its_band:?} on {cells_band} cells");
     assert!(cells_band < cells_full);
-    let dphi = full
-        .state
-        .phi
-        .iter()
-        .zip(&band.state.phi)
-        .fold(0.0f64, |a, (x, y)| a.max((x - y).abs()));
+    let dphi = max_phi_difference(&full, &band);
     let eb = band.energies().unwrap();
     let ab = iso_radius(&band).1;
     let hd = iso_hausdorff(&full, &band);
@@ -1451,12 +1478,7 @@ fn phi_guess_saves_iterations_and_ends_where_the_zero_start_does() {
     };
     let (zero, its_zero) = run(PhiGuess::Zero, 1e-11, 8);
     let (last, its_last) = run(PhiGuess::LastStep, 1e-11, 8);
-    let dphi = zero
-        .state
-        .phi
-        .iter()
-        .zip(&last.state.phi)
-        .fold(0.0f64, |a, (x, y)| a.max((x - y).abs()));
+    let dphi = max_phi_difference(&zero, &last);
     let (ez, el) = (zero.energies().unwrap(), last.energies().unwrap());
     let rel = |a: f64, b: f64| (a - b).abs() / a.abs().max(1e-300);
     println!(
@@ -1865,22 +1887,11 @@ fn band_phi_solver_matches_the_full_grid_where_phi_overshoots() {
 fn version_4_checkpoint_is_refused() {
     let sc = morph_scene(serde_json::json!({}));
     let out = tmpdir("ckpt-v4");
-    let stop = Stage2Options {
-        stop_after: Some(1),
-        ..quiet()
-    };
-    stage2::run(&sc, stage_one(), &out, &stop).unwrap();
+    stopped_after(&sc, &out, 1);
     let (meta, arrays) = read_ckpt(&out);
     assert_eq!(stage2::CHECKPOINT_VERSION, 5);
     write_ckpt(&out, 4, &meta, &arrays);
-    let resume = Stage2Options {
-        resume: true,
-        ..quiet()
-    };
-    let msg = stage2::run(&sc, stage_one(), &out, &resume)
-        .err()
-        .expect("must fail")
-        .to_string();
+    let msg = refused_resume(&sc, &out).to_string();
     println!("{msg}");
     assert!(msg.contains("schema_version") && msg.contains('4'), "{msg}");
     assert!(!out.join("summary.json").exists());
@@ -1894,20 +1905,12 @@ fn version_4_checkpoint_is_refused() {
 fn checkpoint_with_a_broken_phi_increment_is_refused() {
     let sc = morph_scene(serde_json::json!({}));
     let out = tmpdir("ckpt-increment");
-    let stop = Stage2Options {
-        stop_after: Some(2),
-        ..quiet()
-    };
-    stage2::run(&sc, stage_one(), &out, &stop).unwrap();
+    stopped_after(&sc, &out, 2);
     let (meta, arrays) = read_ckpt(&out);
     assert!(meta["state"]["phi_increment_tau"].as_f64().unwrap() > 0.0);
     let (cells, values) = ("state.phi_increment.cells", "state.phi_increment.values");
     let n_inc = arrays.iter().find(|(n, _)| n == cells).unwrap().1.len();
     assert!(n_inc > 1);
-    let resume = Stage2Options {
-        resume: true,
-        ..quiet()
-    };
     for (what, named) in [
         ("missing", values),
         ("short", values),
@@ -1932,10 +1935,7 @@ fn checkpoint_with_a_broken_phi_increment_is_refused() {
             _ => arrays.iter_mut().find(|(n, _)| n == values).unwrap().1[0] = f64::NAN,
         }
         write_ckpt(&out, stage2::CHECKPOINT_VERSION, &meta, &arrays);
-        let msg = stage2::run(&sc, stage_one(), &out, &resume)
-            .err()
-            .expect("must fail")
-            .to_string();
+        let msg = refused_resume(&sc, &out).to_string();
         println!("{what}: {msg}");
         assert!(msg.contains(named), "{what}: {msg}");
         assert!(!out.join("summary.json").exists());
@@ -2006,14 +2006,7 @@ fn check_run_refuses_results_of_older_numerics() {
     assert!(!ok && err.contains("version 1"), "{err}");
     // A checkpoint of this build is current too.
     let c = tmpdir("numerics_ckpt");
-    let stop = Stage2Options {
-        stop_after: Some(2),
-        ..quiet()
-    };
-    assert!(matches!(
-        stage2::run(&sc, stage_one(), &c, &stop).unwrap(),
-        Outcome::Stopped { step: 2 }
-    ));
+    stopped_after(&sc, &c, 2);
     let ck = c.join(stage2::CHECKPOINT_FILE);
     assert!(check(&ck).0);
     let (ok, err) = check(&c.join("no_such_checkpoint.bin"));
@@ -2026,13 +2019,7 @@ fn check_run_refuses_results_of_older_numerics() {
     let before = std::fs::read(&ck).unwrap();
     let (ok, err) = check(&ck);
     assert!(!ok && err.contains("numerics_version"), "{err}");
-    let resume = Stage2Options {
-        resume: true,
-        ..quiet()
-    };
-    let e = stage2::run(&sc, stage_one(), &c, &resume)
-        .err()
-        .expect("an older checkpoint must be refused");
+    let e = refused_resume(&sc, &c);
     assert!(
         matches!(e, Stage2Error::Checkpoint { .. }) && e.to_string().contains("numerics_version"),
         "{e}"
@@ -2204,20 +2191,9 @@ fn checkpoint_with_a_missing_or_short_array_is_refused() {
         "adaptive": {"tol": 1e-3, "tau_max": 0.005}
     }));
     let d = tmpdir("ckpt-arrays");
-    let stop = Stage2Options {
-        stop_after: Some(3),
-        ..quiet()
-    };
-    assert!(matches!(
-        stage2::run(&sc, stage_one(), &d, &stop).unwrap(),
-        Outcome::Stopped { step: 3 }
-    ));
+    stopped_after(&sc, &d, 3);
     let ck = d.join(stage2::CHECKPOINT_FILE);
     let (head, arrays) = read_ckpt(&d);
-    let resume = Stage2Options {
-        resume: true,
-        ..quiet()
-    };
     let cases: [(&str, &str); 2] = [
         ("adaptive.phi_prev", "is missing"),
         ("state.rho", "entries"),
@@ -2233,9 +2209,7 @@ fn checkpoint_with_a_missing_or_short_array_is_refused() {
         }
         write_ckpt(&d, stage2::CHECKPOINT_VERSION, &head, &named);
         let before = std::fs::read(&ck).unwrap();
-        let e = stage2::run(&sc, stage_one(), &d, &resume)
-            .err()
-            .expect("must be refused");
+        let e = refused_resume(&sc, &d);
         let msg = e.to_string();
         assert!(
             matches!(e, Stage2Error::Checkpoint { .. })

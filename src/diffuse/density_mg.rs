@@ -424,19 +424,30 @@ mod tests {
         }
     }
 
-    fn shell(h: f64) -> (Grid, Band) {
-        let g = Grid::from_box([-3.0; 3], [3.0; 3], h).unwrap();
+    /// The band of E = scale·v(d) + 10⁻⁶ where v(d) > 10⁻³ (0 elsewhere), d the signed distance
+    /// inside the sphere of `radius`, in the box [−half, half]³ at spacing h.
+    fn radial_band(
+        half: f64,
+        radius: f64,
+        h: f64,
+        scale: f64,
+        v: impl Fn(f64) -> f64 + Sync,
+    ) -> (Grid, Band) {
+        let g = Grid::from_box([-half; 3], [half; 3], h).unwrap();
         let e: Vec<f64> = g.sample(|x| {
-            let d = 2.0 - (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
-            let v = (-d * d / 0.3).exp();
-            if v > 1e-3 {
-                v + 1e-6
+            let val = v(radius - (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt());
+            if val > 1e-3 {
+                scale * val + 1e-6
             } else {
                 0.0
             }
         });
         let band = Band::new(&g, &e);
         (g, band)
+    }
+
+    fn shell(h: f64) -> (Grid, Band) {
+        radial_band(3.0, 2.0, h, 1.0, |d| (-d * d / 0.3).exp())
     }
 
     /// The factored preconditioner is symmetric and positive definite on a band with walls.
@@ -467,19 +478,10 @@ mod tests {
     /// The density shell of a sphere of radius 4 at κ = h: E = e_κ of the tanh profile
     /// (∝ sech⁴(d/(√2κ))/κ), cut at 10⁻³ of its peak, plus ξ = 10⁻⁶.
     fn thin_shell(h: f64) -> (Grid, Band) {
-        let g = Grid::from_box([-6.0; 3], [6.0; 3], h).unwrap();
-        let e: Vec<f64> = g.sample(|x| {
-            let d = 4.0 - (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
+        radial_band(6.0, 4.0, h, 1.0 / h, |d| {
             let c = (d / (2f64.sqrt() * h)).cosh();
-            let v = 1.0 / (c * c * c * c);
-            if v > 1e-3 {
-                v / h + 1e-6
-            } else {
-                0.0
-            }
-        });
-        let band = Band::new(&g, &e);
-        (g, band)
+            1.0 / (c * c * c * c)
+        })
     }
 
     /// Preconditioned CG iterations for B x = b to `tol` relative residual from x = 0.

@@ -229,12 +229,7 @@ impl Checkpointer {
         // The array `want`, taken out of `arrays`, of one value per cell; `why` says why it must
         // be there.
         let mut take = |want: &str, why: &str| -> Result<Vec<f64>, Stage2Error> {
-            let Some(i) = arrays.iter().position(|(n, _)| n == want) else {
-                return Err(refuse(format!(
-                    "array `{want}` is missing{why}; remove it or run without --resume"
-                )));
-            };
-            let (_, a) = arrays.swap_remove(i);
+            let a = take_named(&mut arrays, want, why).map_err(refuse)?;
             if a.len() != cells {
                 return Err(refuse(format!(
                     "array `{want}` has {} entries, {cells} expected (the grid has {cells} cells); remove it or run without --resume",
@@ -297,6 +292,21 @@ impl Checkpointer {
     }
 }
 
+/// The array `want`, taken out of `arrays`; where it is missing, the refusal says so and `why`
+/// it must be there.
+fn take_named(
+    arrays: &mut Vec<(String, Vec<f64>)>,
+    want: &str,
+    why: &str,
+) -> Result<Vec<f64>, String> {
+    match arrays.iter().position(|(name, _)| name == want) {
+        Some(i) => Ok(arrays.swap_remove(i).1),
+        None => Err(format!(
+            "array `{want}` is missing{why}; remove it or run without --resume"
+        )),
+    }
+}
+
 /// The band step's increment from the checkpoint's arrays: cells increasing and inside the grid
 /// of `n` cells, one finite value per cell.
 fn take_increment(
@@ -304,13 +314,9 @@ fn take_increment(
     tau: f64,
     n: usize,
 ) -> Result<PhiIncrement, String> {
-    let why = " (field `state.phi_increment_tau` says there is an increment); remove it or run without --resume";
-    let mut take = |want: &str| match arrays.iter().position(|(name, _)| name == want) {
-        Some(i) => Ok(arrays.swap_remove(i).1),
-        None => Err(format!("array `{want}` is missing{why}")),
-    };
-    let cells = take(INCREMENT_CELLS)?;
-    let values = take(INCREMENT_VALUES)?;
+    let why = " (field `state.phi_increment_tau` says there is an increment)";
+    let cells = take_named(arrays, INCREMENT_CELLS, why)?;
+    let values = take_named(arrays, INCREMENT_VALUES, why)?;
     if values.len() != cells.len() {
         return Err(format!(
             "array `{INCREMENT_VALUES}` has {} entries, {} expected (one per cell of `{INCREMENT_CELLS}`); remove it or run without --resume",
