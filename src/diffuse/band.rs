@@ -38,12 +38,26 @@ impl Band {
     pub fn new_in(grid: &Grid, e_full: &[f64], local: &mut Vec<u32>) -> Self {
         assert_eq!(e_full.len(), grid.len(), "band: E has the grid's length");
         let cells: Vec<usize> = (0..e_full.len()).filter(|&i| e_full[i] > 0.0).collect();
+        let e = cells.iter().map(|&c| e_full[c]).collect();
+        Self::of_cells(grid, cells, e, local)
+    }
+
+    /// The band of the cells `cells` (ascending) with E = `e` (> 0) on them: bitwise the band
+    /// [`Band::new_in`] builds from the grid vector of these values (0 elsewhere), without that
+    /// vector.
+    pub fn of_cells(grid: &Grid, cells: Vec<usize>, e: Vec<f64>, local: &mut Vec<u32>) -> Self {
         assert!(
             cells.len() < u32::MAX as usize,
             "band: too many cells for u32 indices"
         );
-        if local.len() != e_full.len() {
-            *local = vec![u32::MAX; e_full.len()];
+        assert_eq!(cells.len(), e.len(), "band: one E per cell");
+        debug_assert!(
+            cells.windows(2).all(|w| w[0] < w[1]),
+            "band: cells ascending"
+        );
+        let n = grid.len();
+        if local.len() != n {
+            *local = vec![u32::MAX; n];
         }
         for (l, &c) in cells.iter().enumerate() {
             local[c] = l as u32;
@@ -60,7 +74,7 @@ impl Band {
                     if let Some(q) = *q {
                         if local_map[q] != u32::MAX {
                             nb[f] = local_map[q];
-                            cf[f] = FaceMean::Harmonic.eval(e_full[p], e_full[q]);
+                            cf[f] = FaceMean::Harmonic.eval(e[l], e[local_map[q] as usize]);
                         }
                     }
                 }
@@ -70,14 +84,13 @@ impl Band {
         for &c in &cells {
             local[c] = u32::MAX;
         }
-        let e = cells.iter().map(|&c| e_full[c]).collect();
         Band {
             cells,
             e,
             nbr,
             coef,
             inv_h2: 1.0 / (grid.h * grid.h),
-            grid_len: e_full.len(),
+            grid_len: n,
         }
     }
 

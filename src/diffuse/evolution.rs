@@ -391,7 +391,7 @@ pub fn profile_margin(kappa: f64, kappa_n: &[f64], sigma: &[f64], e: &[f64], cut
 }
 
 /// Fields of the diffuse evolution.
-#[derive(Clone, Debug, serde::Serialize, serde::Deserialize, PartialEq)]
+#[derive(Debug, serde::Serialize, serde::Deserialize, PartialEq)]
 pub struct MorphState {
     pub phi: Vec<f64>,
     pub rho: Vec<f64>,
@@ -410,6 +410,42 @@ pub struct MorphState {
     /// state so that a resumed run repeats the straight one.
     #[serde(default)]
     pub phi_increment: Option<PhiIncrement>,
+}
+
+impl Clone for MorphState {
+    fn clone(&self) -> Self {
+        let mut c = MorphState {
+            phi: Vec::new(),
+            rho: Vec::new(),
+            mu: Vec::new(),
+            time: 0.0,
+            step: 0,
+            density_spectral_tau: None,
+            phi_increment: None,
+        };
+        c.clone_from(self);
+        c
+    }
+
+    /// Into the vectors already held (the run keeps a copy of the state every step).
+    fn clone_from(&mut self, o: &Self) {
+        let MorphState {
+            phi,
+            rho,
+            mu,
+            time,
+            step,
+            density_spectral_tau,
+            phi_increment,
+        } = o;
+        self.phi.clone_from(phi);
+        self.rho.clone_from(rho);
+        self.mu.clone_from(mu);
+        self.time = *time;
+        self.step = *step;
+        self.density_spectral_tau = *density_spectral_tau;
+        self.phi_increment.clone_from(phi_increment);
+    }
 }
 
 /// Per-cell coefficients of the linearised φ step ([`Morph::phi_coefs`]): G''(φ_m), the affine
@@ -455,27 +491,34 @@ impl PhiRhs {
     }
 }
 
+/// e_κ(φ_m) as the density step needs it: where it builds its band from.
+enum DensitySource {
+    /// ρ is frozen: no density step.
+    Frozen,
+    /// On the whole grid.
+    Grid(Vec<f64>),
+    /// The band itself: its cells {e > band_cut · max e} (ascending) and e there, when the band
+    /// lies inside the φ band's C ∪ G (where e_κ was computed).
+    Cells { cells: Vec<usize>, e: Vec<f64> },
+}
+
 /// Result of the band φ step.
 struct BandStep {
     stats: StepStats,
-    /// e_κ(φ_m), correct on the density band (empty when ρ is frozen).
-    e_m: Vec<f64>,
-    /// Whether `e_m` was taken from the pool (then it goes back after the step; a fresh one
-    /// would grow the pool by a vector per step).
-    e_pooled: bool,
+    e_m: DensitySource,
     /// The cells φ changed on (the core), `None` after the whole-grid fallback.
     changed: Option<Vec<usize>>,
     /// φ − φ_m on `changed` (empty after the fallback).
     delta: Vec<f64>,
 }
 
-/// Result of one density step.
+/// Result of one density step: ρ and μ on the band (off it ρ keeps its value and μ = 0).
 struct DensityUpdate {
+    /// The band's cells (ascending), the unknowns.
+    cells: Vec<usize>,
     rho: Vec<f64>,
     mu: Vec<f64>,
     iterations: usize,
-    /// Band cells (the unknowns).
-    cells: usize,
     /// `auto` ran the spectral CG (a fallback, or sticky from an earlier one).
     used_spectral: bool,
 }
@@ -608,20 +651,32 @@ impl Morph {
     }
 
     fn band_into(&self, e: &[f64], out: &mut [f64]) {
-        let emax = e.iter().cloned().fold(0.0, f64::max);
-        let cut = self.p.band_cut * emax;
+        let cut = self.band_cut_of(e);
         for (o, &v) in out.iter_mut().zip(e) {
             *o = if v > cut { v + self.p.xi } else { 0.0 };
         }
     }
 
+    /// The band's threshold `band_cut · max e` (max over `e` and 0).
+    fn band_cut_of(&self, e: &[f64]) -> f64 {
+        self.p.band_cut * e.iter().cloned().fold(0.0, f64::max)
+    }
+
     /// The band of `e` as a compact cell set with its face coefficients.
     pub fn band_set(&self, e: &[f64]) -> Band {
-        let mut full = self.pool.scratch(e.len());
-        self.band_into(e, &mut full);
-        Band::new_in(
+        let cut = self.band_cut_of(e);
+        let cells: Vec<usize> = (0..e.len()).filter(|&c| e[c] > cut).collect();
+        let e_band = cells.iter().map(|&c| e[c]).collect();
+        self.band_of_cells(cells, e_band)
+    }
+
+    /// The band on `cells` (ascending, each with e > cut) with e there, E = e + ξ.
+    fn band_of_cells(&self, cells: Vec<usize>, e: Vec<f64>) -> Band {
+        let e_band = e.into_iter().map(|v| v + self.p.xi).collect();
+        Band::of_cells(
             &self.grid,
-            &full,
+            cells,
+            e_band,
             &mut self.band_local.lock().expect("lock"),
         )
     }
@@ -719,25 +774,19 @@ impl Morph {
         let e = self.e_kappa(&phi)?;
         let mut iterations = Vec::with_capacity(steps);
         for _ in 0..steps {
-            let res = self.density_step(&phi, &phi, &e);
-            let DensityUpdate {
-                rho,
-                mu,
-                iterations: its,
-                used_spectral: spectral,
-                ..
-            } = match res {
+            let res = self.density_step(&phi, &phi, self.band_set(&e));
+            let d = match res {
                 Ok(v) => v,
                 Err(err) => {
                     self.p.tau = saved;
                     return Err(err);
                 }
             };
-            self.install_density(rho, mu);
-            if spectral {
+            self.install_density(&d);
+            if d.used_spectral {
                 self.note_spectral_fallback();
             }
-            iterations.push(its);
+            iterations.push(d.iterations);
         }
         self.p.tau = saved;
         Ok(iterations)
@@ -766,13 +815,13 @@ impl Morph {
         let solved = match self.p.phi_solver {
             PhiSolver::Full => self
                 .phi_step_full(phi_m, &mut phi, margin_out)
-                .map(|(stats, e_m)| (stats, e_m, false, None, Vec::new())),
+                .map(|(stats, e_m)| (stats, DensitySource::Grid(e_m), None, Vec::new())),
             PhiSolver::Band => self
                 .phi_step_band(phi_m, &mut phi, margin_out)
-                .map(|b| (b.stats, b.e_m, b.e_pooled, b.changed, b.delta)),
+                .map(|b| (b.stats, b.e_m, b.changed, b.delta)),
         };
         self.phase_seconds.phi += clock.elapsed().as_secs_f64();
-        let (stats, e_m, e_pooled, changed, delta) = solved?;
+        let (stats, e_m, changed, delta) = solved?;
         let margin = *margin_out;
         let mut stats = stats;
         // Only the changed cells need checking: the others kept φ_m, checked at its own step.
@@ -807,18 +856,20 @@ impl Morph {
         }
         if self.p.couple_density {
             let clock = std::time::Instant::now();
-            let d = self.density_step(&self.state.phi, &phi, &e_m);
+            let band = match e_m {
+                DensitySource::Grid(e) => self.band_set(&e),
+                DensitySource::Cells { cells, e } => self.band_of_cells(cells, e),
+                DensitySource::Frozen => unreachable!("a density step with ρ coupled"),
+            };
+            let d = self.density_step(&self.state.phi, &phi, band);
             self.phase_seconds.density += clock.elapsed().as_secs_f64();
             let d = d?;
-            self.install_density(d.rho, d.mu);
+            self.install_density(&d);
             if d.used_spectral {
                 self.note_spectral_fallback();
             }
             stats.rho_iterations = d.iterations;
-            stats.band_cells = d.cells;
-        }
-        if e_pooled {
-            self.pool.put(e_m);
+            stats.band_cells = d.cells.len();
         }
         let old = std::mem::replace(&mut self.state.phi, phi);
         self.pool.put(old);
@@ -1040,18 +1091,25 @@ impl Morph {
         let tol = p.phi_band_tol;
         let e_out = 6.0 * k * tol * tol / (grid.h * grid.h) + (tol * (1.0 + tol)).powi(2) / k;
         // The density band {e > cut} inside C ∪ G: e_m off C ∪ G is then 0 to the density step.
-        let (e_m, e_pooled, margin) = if !p.couple_density {
+        let (e_m, margin) = if !p.couple_density {
             (
-                Vec::new(),
-                false,
+                DensitySource::Frozen,
                 profile_margin(k, &kn_e, &sigma_all_e, &e_e, cut),
             )
         } else if e_out < cut {
-            let mut e = self.pool.zeros(n);
-            for (&c, &v) in cells.iter().zip(&e_e) {
-                e[c] = v;
-            }
-            (e, true, profile_margin(k, &kn_e, &sigma_all_e, &e_e, cut))
+            // The cells of C and G ascending each, merged: the band in grid order.
+            let mut pairs: Vec<(usize, f64)> = cells
+                .iter()
+                .zip(&e_e)
+                .filter(|(_, &v)| v > cut)
+                .map(|(&c, &v)| (c, v))
+                .collect();
+            pairs.sort_unstable_by_key(|&(c, _)| c);
+            let (cells, e) = pairs.into_iter().unzip();
+            (
+                DensitySource::Cells { cells, e },
+                profile_margin(k, &kn_e, &sigma_all_e, &e_e, cut),
+            )
         } else {
             // The density band may reach off C ∪ G: the margin over the whole grid too (σ with
             // the band's A_m, as in the solve).
@@ -1061,7 +1119,7 @@ impl Morph {
                 .collect();
             let cut = p.band_cut * e.iter().cloned().fold(0.0, f64::max);
             let margin = profile_margin(k, kn, &sigma, &e, cut);
-            (e, false, margin)
+            (DensitySource::Grid(e), margin)
         };
         *margin_out = margin;
         let wm_phim: f64 = w_e.iter().zip(&f_e).map(|(a, b)| a * b).sum();
@@ -1287,8 +1345,7 @@ impl Morph {
             stats.phi_inner_iterations = inner;
             return Ok(BandStep {
                 stats,
-                e_m,
-                e_pooled: false,
+                e_m: DensitySource::Grid(e_m),
                 changed: None,
                 delta: Vec::new(),
             });
@@ -1303,18 +1360,20 @@ impl Morph {
                 ..Default::default()
             },
             e_m,
-            e_pooled,
             changed: Some(band.cells),
             delta: delta_out,
         })
     }
 
-    /// ρ and μ of a density step into the state, the old vectors back to the pool.
-    fn install_density(&mut self, rho: Vec<f64>, mu: Vec<f64>) {
-        let old_rho = std::mem::replace(&mut self.state.rho, rho);
-        let old_mu = std::mem::replace(&mut self.state.mu, mu);
-        self.pool.put(old_rho);
-        self.pool.put(old_mu);
+    /// ρ and μ of a density step into the state, in place: ρ on the band, μ on the band and 0
+    /// off it.
+    fn install_density(&mut self, d: &DensityUpdate) {
+        let s = &mut self.state;
+        s.mu.iter_mut().for_each(|v| *v = 0.0);
+        for (l, &c) in d.cells.iter().enumerate() {
+            s.rho[c] = d.rho[l];
+            s.mu[c] = d.mu[l];
+        }
     }
 
     fn note_spectral_fallback(&mut self) {
@@ -1329,13 +1388,12 @@ impl Morph {
         &self,
         phi_m: &[f64],
         phi: &[f64],
-        e_m: &[f64],
+        band: Band,
     ) -> Result<DensityUpdate, MorphError> {
         let grid = &self.grid;
         let n = grid.len();
         let p = &self.p;
         let (k, tau) = (p.kappa, p.tau);
-        let band = self.band_set(e_m);
         let nb = band.len();
         let e = &band.e;
         let rho_full = &self.state.rho;
@@ -1470,17 +1528,11 @@ impl Morph {
                 what: format!("density left [−{RHO_BOUND}, {RHO_BOUND}] (max |ρ| = {rmax:.3e})"),
             });
         }
-        let mut rho = self.pool.copy(rho_full);
-        let mut mu_full = self.pool.zeros(n);
-        for (l, &c) in band.cells.iter().enumerate() {
-            rho[c] = rho_b[l];
-            mu_full[c] = mu[l];
-        }
         Ok(DensityUpdate {
-            rho,
-            mu: mu_full,
+            cells: band.cells,
+            rho: rho_b,
+            mu,
             iterations: iters,
-            cells: nb,
             used_spectral,
         })
     }

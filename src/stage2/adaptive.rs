@@ -80,7 +80,8 @@ pub struct StepControl {
 /// part of its JSON header.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct History {
-    pub phi: Vec<f64>,
+    /// Shared with the copy of the record kept each step.
+    pub phi: std::sync::Arc<Vec<f64>>,
 }
 
 /// The estimate err_n of the module doc over one field.

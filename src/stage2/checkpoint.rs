@@ -56,8 +56,9 @@ impl From<StepStats> for LastStats {
 pub(super) struct Record {
     pub series: TimeSeries,
     pub surfaces: Vec<SurfaceRef>,
-    /// The VTU text of each surface in `surfaces`, written to `<out>` when the run ends.
-    pub surface_vtu: Vec<String>,
+    /// The VTU text of each surface in `surfaces`, written to `<out>` when the run ends
+    /// (shared, so that the copy of the record kept each step does not copy the text).
+    pub surface_vtu: Vec<std::sync::Arc<String>>,
     pub next_output: usize,
     /// Sums of the φ and ρ iterations over the steps taken.
     pub iter_sums: (usize, usize),
@@ -246,7 +247,7 @@ impl Checkpointer {
         if record.control.as_ref().is_some_and(|c| c.tau_last > 0.0) {
             let why = " (field `control` says the adaptive step has a history)";
             record.history = Some(History {
-                phi: take(HISTORY_ARRAY, why)?,
+                phi: take(HISTORY_ARRAY, why)?.into(),
             });
         }
         let phi_increment = match meta.state.phi_increment_tau {

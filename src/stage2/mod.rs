@@ -298,10 +298,11 @@ fn fresh_start(
 }
 
 /// The state after the last step that passed: restored into the checkpoint on a failure.
-#[derive(Clone)]
 struct Good {
     state: MorphState,
-    kappa_n: Vec<f64>,
+    /// κ_N of `state` once a rebuild has replaced the run's (`None`: the run's is it), so that
+    /// κ_N, which changes only at rebuilds, is not copied every step.
+    kappa_n: Option<Vec<f64>>,
     record: Record,
 }
 
@@ -309,15 +310,30 @@ impl Good {
     fn of(m: &Morph, record: &Record) -> Good {
         Good {
             state: m.state.clone(),
-            kappa_n: m.kappa_n.clone(),
+            kappa_n: None,
             record: record.clone(),
         }
     }
 
+    /// `Good::of(m, record)` into the vectors already held.
+    fn refresh(&mut self, m: &Morph, record: &Record) {
+        self.state.clone_from(&m.state);
+        self.kappa_n = None;
+        self.record.clone_from(record);
+    }
+
+    /// κ_N of the run replaced by `kn` (a rebuild after the good state).
+    fn replace_kappa(&mut self, m: &mut Morph, kn: Vec<f64>) {
+        let old = std::mem::replace(&mut m.kappa_n, kn);
+        self.kappa_n.get_or_insert(old);
+    }
+
     /// Restore into `m` and write it as the checkpoint; the checkpoint's name for the error.
     fn save(&self, m: &mut Morph, ck: &Checkpointer, wall_s: f64) -> String {
-        m.state = self.state.clone();
-        m.kappa_n = self.kappa_n.clone();
+        m.state.clone_from(&self.state);
+        if let Some(kn) = &self.kappa_n {
+            m.kappa_n.clone_from(kn);
+        }
         ck.name(ck.save(m, &self.record, wall_s))
     }
 }
@@ -371,7 +387,7 @@ fn push_surface(record: &mut Record, surf: &crate::diffuse::isosurface::SurfaceM
         triangles: surf.triangles.clone(),
         point_data: surf.point_data.clone(),
     };
-    record.surface_vtu.push(vtu_string(&data));
+    record.surface_vtu.push(vtu_string(&data).into());
     record.surfaces.push(SurfaceRef { file, time });
 }
 
@@ -505,7 +521,7 @@ fn adaptive_step(
         };
         let st = match m.step() {
             Ok(_) if rose(m)? && ctl.retry(tau, tau_min).is_some() => {
-                m.state = good.state.clone();
+                m.state.clone_from(&good.state);
                 continue;
             }
             Ok(st) => st,
@@ -517,7 +533,7 @@ fn adaptive_step(
                         | MorphError::Solver { .. }
                 );
                 if retryable && ctl.retry(tau, tau_min).is_some() {
-                    m.state = good.state.clone();
+                    m.state.clone_from(&good.state);
                     continue;
                 }
                 return Err(err);
@@ -537,11 +553,11 @@ fn adaptive_step(
             });
         if ctl.judge(a, tau_min, tau, landed, err).accept {
             rec.history = Some(History {
-                phi: good.state.phi.clone(),
+                phi: good.state.phi.clone().into(),
             });
             return Ok(st);
         }
-        m.state = good.state.clone();
+        m.state.clone_from(&good.state);
     }
 }
 
@@ -674,7 +690,7 @@ pub fn run(
         if at_end(&m) {
             break;
         }
-        good = Good::of(&m, &rec);
+        good.refresh(&m, &rec);
         let stepped = match &scene.adaptive {
             None => m.step(),
             Some(a) => {
@@ -728,7 +744,7 @@ pub fn run(
             if parts.len() >= 4 && parts.iter().all(|p| p.coordination > 0) {
                 let (kn, floored) =
                     kappa::build_kappa(scene, &m, &parts, setup.art.resolved.lattice_spacing)?;
-                m.kappa_n = kn;
+                good.replace_kappa(&mut m, kn);
                 floor_cells = Some(floored);
                 // κ_N changed without a gradient step: the energy reference starts anew, and so
                 // does the adaptive step's history (the jump is not a local error of the step).
