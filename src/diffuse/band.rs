@@ -12,6 +12,7 @@ use super::grid::{FaceMean, Grid};
 use super::par::for_each_indexed;
 use rayon::prelude::*;
 
+#[derive(Clone)]
 pub struct Band {
     /// Grid index of each band cell, ascending.
     pub cells: Vec<usize>,

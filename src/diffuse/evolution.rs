@@ -623,8 +623,8 @@ impl Morph {
             phi_maps: Mutex::default(),
             band_local: Mutex::default(),
         };
-        let e = m.e_kappa(&m.state.phi)?;
-        m.a0 = m.grid.integrate(&e)?;
+        let phi = &m.state.phi;
+        m.a0 = m.grid.integrate_with(|p| m.e_kappa_at(phi, p));
         m.v0 = m.grid.integrate(&m.state.phi)?;
         if m.p.couple_density {
             m.refresh_mu()?;
@@ -709,57 +709,77 @@ impl Morph {
             .collect())
     }
 
+    /// The density band of the state's φ: bitwise `band_set(&e_kappa(φ))`, without the grid
+    /// vector e_κ (e_κ is evaluated twice per cell instead).
+    pub fn state_band(&self) -> Result<Band, MorphError> {
+        let (grid, phi) = (&self.grid, &self.state.phi);
+        grid.check("phi", phi)?;
+        let e_at = |p: usize| self.e_kappa_at(phi, p);
+        let emax = (0..grid.len())
+            .into_par_iter()
+            .map(e_at)
+            .reduce(|| 0.0, f64::max);
+        let cut = self.p.band_cut * emax;
+        let (cells, e): (Vec<usize>, Vec<f64>) = (0..grid.len())
+            .into_par_iter()
+            .filter_map(|p| Some((p, e_at(p))).filter(|&(_, v)| v > cut))
+            .unzip();
+        Ok(self.band_of_cells(cells, e))
+    }
+
+    /// e_κ(φ) at cell `p`: bitwise [`Morph::e_kappa`] there.
+    #[inline]
+    pub fn e_kappa_at(&self, phi: &[f64], p: usize) -> f64 {
+        let k = self.p.kappa;
+        0.5 * k * self.grid.grad_norm_sq_at(phi, p) + g_dw(phi[p]) / k
+    }
+
+    /// The energies of the state, bitwise those of the whole-grid vectors e_κ, w, the Helfrich
+    /// density and the band's PFC density, without forming any of them.
     pub fn energies(&self) -> Result<Energies, MorphError> {
         let s = &self.state;
-        let e = self.e_kappa(&s.phi)?;
-        let a = self.grid.integrate(&e)?;
-        let v = self.grid.integrate(&s.phi)?;
-        let w = self.w_of(&s.phi)?;
-        let hf: Vec<f64> = w
-            .iter()
-            .zip(&self.kappa_n)
-            .map(|(w, k)| 0.5 * k * w * w / self.p.kappa)
-            .collect();
-        let band = self.band_set(&e);
-        let g2 = self.grid.grad_norm_sq(&s.rho)?;
+        let grid = &self.grid;
+        grid.check("phi", &s.phi)?;
+        grid.check("rho", &s.rho)?;
+        grid.check("kappa_n", &self.kappa_n)?;
+        let (phi, k) = (&s.phi, self.p.kappa);
+        let a = grid.integrate_with(|p| self.e_kappa_at(phi, p));
+        let v = grid.integrate(phi)?;
+        let helfrich = grid.integrate_with(|p| {
+            let w = k * grid.laplacian_at(phi, p) - dg_dw(phi[p]) / k;
+            0.5 * self.kappa_n[p] * w * w / k
+        });
+        let band = self.state_band()?;
         let rho_b = band.gather(&s.rho);
         let lk = band.lap_e(&rho_b);
-        let pfc = band.scatter_zero(
-            &(0..band.len())
-                .map(|l| {
-                    let c = band.cells[l];
-                    (crate::potential::f_pot(rho_b[l], self.p.epsilon) - g2[c]
-                        + 0.5 * lk[l] * lk[l])
-                        * band.e[l]
-                })
-                .collect::<Vec<f64>>(),
-        );
-        let mass = band.scatter_zero(
-            &rho_b
-                .iter()
-                .zip(&band.e)
-                .map(|(r, e)| r * e)
-                .collect::<Vec<f64>>(),
-        );
+        let pfc: Vec<f64> = (0..band.len())
+            .map(|l| {
+                let c = band.cells[l];
+                (crate::potential::f_pot(rho_b[l], self.p.epsilon)
+                    - grid.grad_norm_sq_at(&s.rho, c)
+                    + 0.5 * lk[l] * lk[l])
+                    * band.e[l]
+            })
+            .collect();
+        let mass: Vec<f64> = rho_b.iter().zip(&band.e).map(|(r, e)| r * e).collect();
         Ok(Energies {
             a_kappa: a,
             v_kappa: v,
-            helfrich: self.grid.integrate(&hf)?,
+            helfrich,
             penalty_area: 0.5 * self.p.m_a * (a - self.a0).powi(2),
             penalty_volume: 0.5 * self.p.m_v * (v - self.v0).powi(2),
             pfc: if self.p.couple_density {
-                self.grid.integrate(&pfc)?
+                grid.integrate_cells(&band.cells, &pfc)
             } else {
                 0.0
             },
-            rho_mass: self.grid.integrate(&mass)?,
+            rho_mass: grid.integrate_cells(&band.cells, &mass),
         })
     }
 
     /// μ of the current state (on the band of the current φ).
     pub fn refresh_mu(&mut self) -> Result<(), MorphError> {
-        let e = self.e_kappa(&self.state.phi)?;
-        let band = self.band_set(&e);
+        let band = self.state_band()?;
         let rho = band.gather(&self.state.rho);
         self.state.mu = band.scatter_zero(&self.chemical_potential(&rho, &rho, &band));
         Ok(())
@@ -771,10 +791,10 @@ impl Morph {
         let saved = self.p.tau;
         self.p.tau = tau;
         let phi = self.state.phi.clone();
-        let e = self.e_kappa(&phi)?;
+        let band = self.state_band()?;
         let mut iterations = Vec::with_capacity(steps);
         for _ in 0..steps {
-            let res = self.density_step(&phi, &phi, self.band_set(&e));
+            let res = self.density_step(&phi, &phi, band.clone());
             let d = match res {
                 Ok(v) => v,
                 Err(err) => {

@@ -106,6 +106,9 @@ impl FaceMean {
     }
 }
 
+/// The chunk of [`Grid::integrate`]'s fixed summation order.
+const INTEGRATE_CHUNK: usize = 4096;
+
 /// Uniform cell-centred grid: `n` cells per axis of side `h`, lower box corner `origin`.
 /// See the module doc for the layout (x fastest) and the boundary condition.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -339,8 +342,63 @@ impl Grid {
     /// reproducible whatever the number of threads: mass checks compare such sums over time).
     pub fn integrate(&self, u: &[f64]) -> Result<f64, GridError> {
         self.check("u", u)?;
-        let partials: Vec<f64> = u.par_chunks(4096).map(|c| c.iter().sum::<f64>()).collect();
+        let partials: Vec<f64> = u
+            .par_chunks(INTEGRATE_CHUNK)
+            .map(|c| c.iter().sum::<f64>())
+            .collect();
         Ok(self.cell_volume() * partials.iter().sum::<f64>())
+    }
+
+    /// [`integrate`](Self::integrate) of the grid vector u_p = `f(p)`, bitwise, without it.
+    pub fn integrate_with(&self, f: impl Fn(usize) -> f64 + Sync) -> f64 {
+        let n = self.len();
+        let partials: Vec<f64> = (0..n.div_ceil(INTEGRATE_CHUNK))
+            .into_par_iter()
+            .map(|c| {
+                let lo = c * INTEGRATE_CHUNK;
+                (lo..n.min(lo + INTEGRATE_CHUNK)).map(&f).sum::<f64>()
+            })
+            .collect();
+        self.cell_volume() * partials.iter().sum::<f64>()
+    }
+
+    /// [`integrate`](Self::integrate) of the grid vector equal to `values` on the ascending
+    /// `cells` and 0 elsewhere, bitwise (the zeros are added where the whole-grid sum adds them,
+    /// which can matter only to the sign of a zero), without that vector.
+    pub fn integrate_cells(&self, cells: &[usize], values: &[f64]) -> f64 {
+        assert_eq!(cells.len(), values.len(), "integrate_cells: one value per cell");
+        let n = self.len();
+        let start = std::iter::empty::<f64>().sum::<f64>();
+        let zero_chunk = std::iter::repeat_n(0.0, INTEGRATE_CHUNK).sum::<f64>();
+        let mut partials = Vec::with_capacity(n.div_ceil(INTEGRATE_CHUNK));
+        let mut j = 0;
+        for c in 0..n.div_ceil(INTEGRATE_CHUNK) {
+            let (lo, hi) = (c * INTEGRATE_CHUNK, n.min((c + 1) * INTEGRATE_CHUNK));
+            if j == cells.len() || cells[j] >= hi {
+                partials.push(if hi - lo == INTEGRATE_CHUNK {
+                    zero_chunk
+                } else {
+                    std::iter::repeat_n(0.0, hi - lo).sum::<f64>()
+                });
+                continue;
+            }
+            let mut acc = start;
+            let mut next = lo;
+            while j < cells.len() && cells[j] < hi {
+                debug_assert!(cells[j] >= next, "integrate_cells: cells ascending");
+                if cells[j] > next {
+                    acc += 0.0;
+                }
+                acc += values[j];
+                next = cells[j] + 1;
+                j += 1;
+            }
+            if next < hi {
+                acc += 0.0;
+            }
+            partials.push(acc);
+        }
+        self.cell_volume() * partials.iter().sum::<f64>()
     }
 
     /// Validates the grid and the length of a field named `field`.

@@ -4,7 +4,8 @@ use super::particles::Particle3;
 use super::scene::{MorphScene, StiffnessModel};
 use super::Stage2Error;
 use crate::diffuse::evolution::Morph;
-use crate::stiffness::{limit_neighbour_ratio, Ddl, Vbs, NEIGHBOUR_RATIO};
+use crate::stiffness::{limit_neighbour_ratio, Ddl, Stiffness, Vbs, NEIGHBOUR_RATIO};
+use rayon::prelude::*;
 
 /// κ_N at every cell centre for the scene's stiffness model, and the number of cells the VBS
 /// grid floor raised (0 for DDL).
@@ -21,7 +22,7 @@ pub(super) fn build_kappa(
                 .filter(|p| p.coordination != 6)
                 .map(|p| p.position)
                 .collect();
-            (Ddl::new(defects, m_n, a, delta)?.kappa_many(&centres(m)), 0)
+            (on_cells(m, &Ddl::new(defects, m_n, a, delta)?), 0)
         }
         StiffnessModel::Vbs { m_n, beta, delta } => {
             let (_, kn, raised) = vbs_kappa(m, parts, m_n, beta, delta)?;
@@ -30,13 +31,17 @@ pub(super) fn build_kappa(
     })
 }
 
-fn centres(m: &Morph) -> Vec<[f64; 3]> {
-    let g = &m.grid;
-    (0..g.len())
-        .map(|p| {
-            let [i, j, k] = g.ijk(p);
-            g.centre(i, j, k)
-        })
+/// The centre of cell `p`.
+fn centre(m: &Morph, p: usize) -> [f64; 3] {
+    let [i, j, k] = m.grid.ijk(p);
+    m.grid.centre(i, j, k)
+}
+
+/// κ_N at every cell centre: bitwise `kappa_many` of the list of centres, without the list.
+fn on_cells(m: &Morph, s: &impl Stiffness) -> Vec<f64> {
+    (0..m.grid.len())
+        .into_par_iter()
+        .map(|p| s.kappa(centre(m, p)))
         .collect()
 }
 
@@ -49,20 +54,11 @@ pub fn vbs_kappa(
     beta: f64,
     delta: f64,
 ) -> Result<(Vbs, Vec<f64>, usize), Stage2Error> {
-    let centres = centres(m);
-    let e = m
-        .e_kappa(&m.state.phi)
-        .map_err(|err| Stage2Error::Evolution {
-            err,
-            checkpoint: "(none)".into(),
-        })?;
-    let band = m.band(&e);
-    let band_pts: Vec<[f64; 3]> = centres
-        .iter()
-        .zip(&band)
-        .filter(|(_, b)| **b > 0.0)
-        .map(|(c, _)| *c)
-        .collect();
+    let band = m.state_band().map_err(|err| Stage2Error::Evolution {
+        err,
+        checkpoint: "(none)".into(),
+    })?;
+    let band_pts: Vec<[f64; 3]> = band.cells.iter().map(|&c| centre(m, c)).collect();
     let vbs = Vbs::new(
         parts.iter().map(|p| p.position).collect(),
         parts.iter().map(|p| p.g).collect(),
@@ -74,7 +70,7 @@ pub fn vbs_kappa(
     // The clamp point g̃ = g̃_min is one cell with κ_N = δκ_N among neighbours ~10⁴× stiffer at
     // δκ_N = 1e-4; the floor keeps its profile. On Fig 7.6 at δκ_N = 1 it raises 0 cells at
     // N = 9 but 2 at N = 93 (docs/study.md).
-    let mut kn = vbs.kappa_many(&centres);
+    let mut kn = on_cells(m, &vbs);
     let raised = limit_neighbour_ratio(&m.grid, &mut kn, NEIGHBOUR_RATIO);
     Ok((vbs, kn, raised))
 }

@@ -4,6 +4,7 @@ use crate::diffuse::evolution::{Morph, MorphError};
 use crate::mesh::{norm, normalize, sub};
 use crate::particles::{coordination_delaunay, neighbours_delaunay, ParticleError};
 use serde::{Deserialize, Serialize};
+use rayon::prelude::*;
 use std::collections::BTreeSet;
 
 /// A particle detected in 3-D.
@@ -19,67 +20,66 @@ pub struct Particle3 {
 pub fn particles_3d(m: &Morph) -> Result<Vec<Particle3>, MorphError> {
     let g = &m.grid;
     let s = &m.state;
-    let e = m.e_kappa(&s.phi)?;
-    let band = m.band(&e);
-    let rt: Vec<f64> = e.iter().zip(&s.rho).map(|(a, b)| a * b).collect();
+    g.check("rho", &s.rho)?;
+    // The maxima lie on the band (E > 0); ρ̃ is evaluated where it is read, so that no
+    // grid-sized vector is formed.
+    let band = m.state_band()?;
+    let rt = |q: usize| m.e_kappa_at(&s.phi, q) * s.rho[q];
+    let rho_b = band.gather(&s.rho);
+    let lap = band.lap_e(&rho_b);
     let [nx, ny, nz] = g.n;
-    let mut found = Vec::new();
-    let grad2 = g.grad_norm_sq(&s.rho)?;
-    let mut div = vec![0.0; g.len()];
-    g.div_a_grad(&band, &s.rho, &mut div)?;
-    for k in 1..nz.saturating_sub(1) {
-        for j in 1..ny.saturating_sub(1) {
-            for i in 1..nx.saturating_sub(1) {
-                let c = g.idx(i, j, k);
-                if rt[c] <= 0.0 || band[c] <= 0.0 {
-                    continue;
-                }
-                let mut is_max = true;
-                'nb: for dk in -1i64..=1 {
-                    for dj in -1i64..=1 {
-                        for di in -1i64..=1 {
-                            if di == 0 && dj == 0 && dk == 0 {
-                                continue;
-                            }
-                            let q = g.idx(
-                                (i as i64 + di) as usize,
-                                (j as i64 + dj) as usize,
-                                (k as i64 + dk) as usize,
-                            );
-                            // Ties broken by index so a plateau gives one maximum.
-                            if rt[q] > rt[c] || (rt[q] == rt[c] && q < c) {
-                                is_max = false;
-                                break 'nb;
-                            }
+    let strides = [1usize, nx, nx * ny];
+    let mut found: Vec<(Particle3, f64)> = (0..band.len())
+        .into_par_iter()
+        .filter_map(|l| {
+            let c = band.cells[l];
+            let [i, j, k] = g.ijk(c);
+            if i == 0 || j == 0 || k == 0 || i + 1 >= nx || j + 1 >= ny || k + 1 >= nz {
+                return None;
+            }
+            let rc = rt(c);
+            if rc <= 0.0 {
+                return None;
+            }
+            for dk in -1i64..=1 {
+                for dj in -1i64..=1 {
+                    for di in -1i64..=1 {
+                        if di == 0 && dj == 0 && dk == 0 {
+                            continue;
+                        }
+                        let q = g.idx(
+                            (i as i64 + di) as usize,
+                            (j as i64 + dj) as usize,
+                            (k as i64 + dk) as usize,
+                        );
+                        // Ties broken by index so a plateau gives one maximum.
+                        let rq = rt(q);
+                        if rq > rc || (rq == rc && q < c) {
+                            return None;
                         }
                     }
                 }
-                if !is_max {
-                    continue;
-                }
-                let mut x = g.centre(i, j, k);
-                let strides = [1usize, nx, nx * ny];
-                for (ax, st) in strides.iter().enumerate() {
-                    let (a, b0, cc) = (rt[c - st], rt[c], rt[c + st]);
-                    let den = a - 2.0 * b0 + cc;
-                    if den < 0.0 {
-                        x[ax] += g.h * (0.5 * (a - cc) / den).clamp(-0.5, 0.5);
-                    }
-                }
-                let r = s.rho[c];
-                let lk = div[c] / band[c];
-                let f = crate::potential::f_pot(r, m.p.epsilon);
-                found.push((
-                    Particle3 {
-                        position: x,
-                        coordination: 0,
-                        g: f - grad2[c] - 0.5 * lk * lk,
-                    },
-                    rt[c],
-                ));
             }
-        }
-    }
+            let mut x = g.centre(i, j, k);
+            for (ax, st) in strides.iter().enumerate() {
+                let (a, b0, cc) = (rt(c - st), rc, rt(c + st));
+                let den = a - 2.0 * b0 + cc;
+                if den < 0.0 {
+                    x[ax] += g.h * (0.5 * (a - cc) / den).clamp(-0.5, 0.5);
+                }
+            }
+            let lk = lap[l];
+            let f = crate::potential::f_pot(rho_b[l], m.p.epsilon);
+            Some((
+                Particle3 {
+                    position: x,
+                    coordination: 0,
+                    g: f - g.grad_norm_sq_at(&s.rho, c) - 0.5 * lk * lk,
+                },
+                rc,
+            ))
+        })
+        .collect();
     // Maxima closer than half the lattice spacing are one particle (the layer is several cells
     // thick, so a particle can show two maxima); keep the higher ρ̃. Without this, VBS sees two
     // nearly coincident interpolation points and its weights explode.
