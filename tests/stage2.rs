@@ -974,6 +974,64 @@ fn blow_up_is_a_documented_error_with_a_checkpoint() {
     assert_eq!(m.state.phi, phi0);
 }
 
+/// The bits of every field of a state, for comparisons that tell −0 from +0.
+fn state_bits(s: &capsid::diffuse::evolution::MorphState) -> Vec<Vec<u64>> {
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<u64>>();
+    let inc = s.phi_increment.as_ref();
+    vec![
+        bits(&s.phi),
+        bits(&s.rho),
+        bits(&s.mu),
+        vec![s.time.to_bits(), s.step as u64],
+        s.density_spectral_tau
+            .map(f64::to_bits)
+            .into_iter()
+            .collect(),
+        inc.map(|i| i.cells.iter().map(|&c| c as u64).collect())
+            .unwrap_or_default(),
+        inc.map(|i| bits(&i.values)).unwrap_or_default(),
+        inc.map(|i| vec![i.tau.to_bits()]).unwrap_or_default(),
+    ]
+}
+
+/// `Morph::undo_step` takes the last step back bitwise (the driver relies on it instead of
+/// keeping a copy of the state): with the band and the whole-grid φ solve, ρ coupled; the step
+/// taken again repeats itself bitwise; only one step can be taken back, and a failed step leaves
+/// nothing to take back.
+#[test]
+fn undo_step_restores_the_state_bitwise() {
+    for solver in [PhiSolver::Band, PhiSolver::Full] {
+        let mut p = params(15.0, 0.0, 0.001, true);
+        p.phi_solver = solver;
+        let (mut m, art) = morph_from_artifact(p, 0.6);
+        m.kappa_n = ico_ddl(art.resolved.radius, 120.0).kappa_many(&cell_centres(&m.grid));
+        assert!(!m.undo_step(), "{solver:?}: no step yet");
+        m.step().unwrap();
+        let before = state_bits(&m.state);
+        m.step().unwrap();
+        let after = state_bits(&m.state);
+        for (f, name) in [(0, "phi"), (1, "rho"), (2, "mu")] {
+            assert_ne!(before[f], after[f], "{solver:?}: the step changes {name}");
+        }
+        assert!(m.undo_step(), "{solver:?}");
+        assert!(state_bits(&m.state) == before, "{solver:?}: undone bitwise");
+        assert!(!m.undo_step(), "{solver:?}: one step back only");
+        m.step().unwrap();
+        assert!(
+            state_bits(&m.state) == after,
+            "{solver:?}: the step repeats"
+        );
+        // A step that fails changes nothing and leaves nothing to take back.
+        let kept = m.kappa_n[m.grid.len() / 2];
+        let mid = m.grid.len() / 2;
+        m.kappa_n[mid] = f64::NAN;
+        m.step().expect_err("NaN κ_N");
+        m.kappa_n[mid] = kept;
+        assert!(state_bits(&m.state) == after, "{solver:?}: a failed step");
+        assert!(!m.undo_step(), "{solver:?}: nothing to take back");
+    }
+}
+
 /// Run a scene that must be refused before anything is written; returns the message.
 fn refused(name: &str, extra: serde_json::Value) -> String {
     let dir = tmpdir(name);

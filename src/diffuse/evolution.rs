@@ -506,10 +506,67 @@ enum DensitySource {
 struct BandStep {
     stats: StepStats,
     e_m: DensitySource,
-    /// The cells φ changed on (the core), `None` after the whole-grid fallback.
-    changed: Option<Vec<usize>>,
-    /// φ − φ_m on `changed` (empty after the fallback).
-    delta: Vec<f64>,
+    update: PhiUpdate,
+}
+
+/// The new φ of a step.
+enum PhiUpdate {
+    /// φ = φ_m + δ on the core cells `cells` (ascending), φ_m elsewhere.
+    Core { cells: Vec<usize>, delta: Vec<f64> },
+    /// The whole grid (the whole-grid solve).
+    Grid(Vec<f64>),
+}
+
+impl PhiUpdate {
+    /// `f(φ)` for each cell the step changed (φ_m + δ on the core: the sum `add_core` forms).
+    fn each_changed(&self, phi_m: &[f64], mut f: impl FnMut(f64)) {
+        match self {
+            PhiUpdate::Core { cells, delta } => {
+                cells.iter().zip(delta).for_each(|(&c, &d)| f(phi_m[c] + d))
+            }
+            PhiUpdate::Grid(phi) => phi.iter().for_each(|&v| f(v)),
+        }
+    }
+
+    /// φ − φ_m on the ascending cells `band`.
+    fn difference_on(&self, phi_m: &[f64], band: &[usize]) -> Vec<f64> {
+        match self {
+            PhiUpdate::Grid(phi) => band.iter().map(|&c| phi[c] - phi_m[c]).collect(),
+            PhiUpdate::Core { cells, delta } => {
+                let mut j = 0;
+                band.iter()
+                    .map(|&c| {
+                        while j < cells.len() && cells[j] < c {
+                            j += 1;
+                        }
+                        let phi = if j < cells.len() && cells[j] == c {
+                            phi_m[c] + delta[j]
+                        } else {
+                            phi_m[c]
+                        };
+                        phi - phi_m[c]
+                    })
+                    .collect()
+            }
+        }
+    }
+}
+
+/// What one step changed, to take it back exactly ([`Morph::undo_step`]): the old values on the
+/// cells the step wrote, so that a run need not keep a copy of the whole state.
+struct StepUndo {
+    time: f64,
+    step: usize,
+    density_spectral_tau: Option<f64>,
+    phi_increment: Option<PhiIncrement>,
+    /// φ_m on the core cells, or the whole old φ after a whole-grid step.
+    phi: PhiUpdate,
+    /// The density band of the step and ρ_m there.
+    rho_cells: Vec<usize>,
+    rho: Vec<f64>,
+    /// μ_m where it was not +0 (every other cell held +0).
+    mu_cells: Vec<usize>,
+    mu: Vec<f64>,
 }
 
 /// Result of one density step: ρ and μ on the band (off it ρ keeps its value and μ = 0).
@@ -575,6 +632,8 @@ pub struct Morph {
     /// Grid maps of the φ band and the density band builds, kept across steps.
     phi_maps: Mutex<PhiBandMaps>,
     band_local: Mutex<Vec<u32>>,
+    /// What the last step changed, while it can be taken back ([`Morph::undo_step`]).
+    undo: Option<StepUndo>,
 }
 
 impl Morph {
@@ -622,6 +681,7 @@ impl Morph {
             pool: Pool::default(),
             phi_maps: Mutex::default(),
             band_local: Mutex::default(),
+            undo: None,
         };
         let phi = &m.state.phi;
         m.a0 = m.grid.integrate_with(|p| m.e_kappa_at(phi, p));
@@ -779,6 +839,7 @@ impl Morph {
 
     /// μ of the current state (on the band of the current φ).
     pub fn refresh_mu(&mut self) -> Result<(), MorphError> {
+        self.undo = None;
         let band = self.state_band()?;
         let rho = band.gather(&self.state.rho);
         self.state.mu = band.scatter_zero(&self.chemical_potential(&rho, &rho, &band));
@@ -788,13 +849,20 @@ impl Morph {
     /// The paper's first step: the diffuse PFC alone (φ fixed, D_tφ = 0) for `steps` steps of
     /// `tau`; returns the CG iterations of each step.
     pub fn relax_density(&mut self, tau: f64, steps: usize) -> Result<Vec<usize>, MorphError> {
+        self.undo = None;
         let saved = self.p.tau;
         self.p.tau = tau;
         let phi = self.state.phi.clone();
         let band = self.state_band()?;
         let mut iterations = Vec::with_capacity(steps);
         for _ in 0..steps {
-            let res = self.density_step(&phi, &phi, band.clone());
+            // φ − φ_m of a step that changes no cell (0, or NaN where φ is not finite).
+            let unchanged = PhiUpdate::Core {
+                cells: Vec::new(),
+                delta: Vec::new(),
+            };
+            let dphi = unchanged.difference_on(&phi, &band.cells);
+            let res = self.density_step(&phi, &dphi, band.clone());
             let d = match res {
                 Ok(v) => v,
                 Err(err) => {
@@ -827,30 +895,27 @@ impl Morph {
     }
 
     fn step_inner(&mut self, margin_out: &mut f64) -> Result<StepStats, MorphError> {
+        self.undo = None;
         let tau = self.p.tau;
         let clock = std::time::Instant::now();
         let phi_m = &self.state.phi;
-        let mut phi = self.pool.copy(phi_m);
-        // The cells the step changed (None: possibly all).
         let solved = match self.p.phi_solver {
-            PhiSolver::Full => self
-                .phi_step_full(phi_m, &mut phi, margin_out)
-                .map(|(stats, e_m)| (stats, DensitySource::Grid(e_m), None, Vec::new())),
+            PhiSolver::Full => {
+                let mut phi = self.pool.copy(phi_m);
+                self.phi_step_full(phi_m, &mut phi, margin_out)
+                    .map(|(stats, e_m)| (stats, DensitySource::Grid(e_m), PhiUpdate::Grid(phi)))
+            }
             PhiSolver::Band => self
-                .phi_step_band(phi_m, &mut phi, margin_out)
-                .map(|b| (b.stats, b.e_m, b.changed, b.delta)),
+                .phi_step_band(phi_m, margin_out)
+                .map(|b| (b.stats, b.e_m, b.update)),
         };
         self.phase_seconds.phi += clock.elapsed().as_secs_f64();
-        let (stats, e_m, changed, delta) = solved?;
+        let (stats, e_m, update) = solved?;
         let margin = *margin_out;
         let mut stats = stats;
         // Only the changed cells need checking: the others kept φ_m, checked at its own step.
-        let changed_values = |f: &mut dyn FnMut(f64)| match &changed {
-            Some(cells) => cells.iter().for_each(|&c| f(phi[c])),
-            None => phi.iter().for_each(|&v| f(v)),
-        };
         let mut finite = true;
-        changed_values(&mut |v| finite &= v.is_finite());
+        update.each_changed(phi_m, |v| finite &= v.is_finite());
         if !finite {
             return Err(MorphError::BlowUp {
                 step: self.state.step + 1,
@@ -861,7 +926,7 @@ impl Morph {
         // The double well holds φ in [0, 1] up to small overshoots; far outside, the step has
         // lost the profile (seen at M_N = 300, τ = 0.1: the energy grew 10³⁰× before any NaN).
         let (mut lo, mut hi) = (f64::MAX, f64::MIN);
-        changed_values(&mut |v| {
+        update.each_changed(phi_m, |v| {
             lo = lo.min(v);
             hi = hi.max(v);
         });
@@ -874,39 +939,114 @@ impl Morph {
                 margin,
             });
         }
-        if self.p.couple_density {
+        let density = if self.p.couple_density {
             let clock = std::time::Instant::now();
             let band = match e_m {
                 DensitySource::Grid(e) => self.band_set(&e),
                 DensitySource::Cells { cells, e } => self.band_of_cells(cells, e),
                 DensitySource::Frozen => unreachable!("a density step with ρ coupled"),
             };
-            let d = self.density_step(&self.state.phi, &phi, band);
+            let dphi = update.difference_on(phi_m, &band.cells);
+            let d = self.density_step(phi_m, &dphi, band);
             self.phase_seconds.density += clock.elapsed().as_secs_f64();
-            let d = d?;
-            self.install_density(&d);
+            Some(d?)
+        } else {
+            None
+        };
+        // Nothing fails from here on: the state takes the step, and the undo its old values.
+        let s = &mut self.state;
+        let (mu_cells, mu): (Vec<usize>, Vec<f64>) = match &density {
+            Some(_) => {
+                s.mu.iter()
+                    .enumerate()
+                    .filter(|(_, v)| v.to_bits() != 0)
+                    .map(|(c, &v)| (c, v))
+                    .unzip()
+            }
+            None => (Vec::new(), Vec::new()),
+        };
+        let (rho_cells, rho) = match &density {
+            Some(d) => (d.cells.clone(), d.cells.iter().map(|&c| s.rho[c]).collect()),
+            None => (Vec::new(), Vec::new()),
+        };
+        let mut undo = StepUndo {
+            time: s.time,
+            step: s.step,
+            density_spectral_tau: s.density_spectral_tau,
+            phi_increment: None,
+            phi: PhiUpdate::Grid(Vec::new()),
+            rho_cells,
+            rho,
+            mu_cells,
+            mu,
+        };
+        if let Some(d) = &density {
+            self.install_density(d);
             if d.used_spectral {
                 self.note_spectral_fallback();
             }
             stats.rho_iterations = d.iterations;
             stats.band_cells = d.cells.len();
         }
-        let old = std::mem::replace(&mut self.state.phi, phi);
-        self.pool.put(old);
-        // Kept for the next step's start only (not with the zero start).
-        self.state.phi_increment = changed
-            .filter(|_| self.p.phi_guess == PhiGuess::LastStep)
-            .map(|mut cells| {
-                cells.shrink_to_fit();
-                PhiIncrement {
-                    tau,
-                    cells,
-                    values: delta,
+        let s = &mut self.state;
+        let increment = match update {
+            PhiUpdate::Core { cells, delta } => {
+                let old: Vec<f64> = cells.iter().map(|&c| s.phi[c]).collect();
+                for (&c, &d) in cells.iter().zip(&delta) {
+                    s.phi[c] += d;
                 }
-            });
-        self.state.time += tau;
-        self.state.step += 1;
+                // Kept for the next step's start only (not with the zero start).
+                let inc = (self.p.phi_guess == PhiGuess::LastStep).then(|| PhiIncrement {
+                    tau,
+                    cells: cells.clone(),
+                    values: delta,
+                });
+                undo.phi = PhiUpdate::Core { cells, delta: old };
+                inc
+            }
+            PhiUpdate::Grid(phi) => {
+                undo.phi = PhiUpdate::Grid(std::mem::replace(&mut s.phi, phi));
+                None
+            }
+        };
+        undo.phi_increment = std::mem::replace(&mut s.phi_increment, increment);
+        s.time += tau;
+        s.step += 1;
+        self.undo = Some(undo);
         Ok(stats)
+    }
+
+    /// Takes back the last step, exactly (the state is bitwise what it was before it); false if
+    /// there is none to take back (no step yet, or the last one failed and changed nothing).
+    pub fn undo_step(&mut self) -> bool {
+        // Only onto the state the step left (a state replaced since is not this step's).
+        let Some(u) = self.undo.take().filter(|u| self.state.step == u.step + 1) else {
+            return false;
+        };
+        let s = &mut self.state;
+        match u.phi {
+            PhiUpdate::Core { cells, delta } => {
+                for (&c, &v) in cells.iter().zip(&delta) {
+                    s.phi[c] = v;
+                }
+            }
+            PhiUpdate::Grid(phi) => {
+                let new = std::mem::replace(&mut s.phi, phi);
+                self.pool.put(new);
+            }
+        }
+        for (&c, &v) in u.rho_cells.iter().zip(&u.rho) {
+            s.rho[c] = v;
+            s.mu[c] = 0.0;
+        }
+        for (&c, &v) in u.mu_cells.iter().zip(&u.mu) {
+            s.mu[c] = v;
+        }
+        s.time = u.time;
+        s.step = u.step;
+        s.density_spectral_tau = u.density_spectral_tau;
+        s.phi_increment = u.phi_increment;
+        true
     }
 
     /// The per-cell coefficients of the linearised φ step (both φ solvers) at the cells
@@ -1065,12 +1205,7 @@ impl Morph {
     /// is the whole-grid sum when M_V ≠ 0); the stopping norm ‖rhs‖ is approximate: over the core,
     /// with ⟨w_m, φ_m⟩ over C ∪ G only. Falls back to [`Morph::phi_step_full`]
     /// when the band solve fails.
-    fn phi_step_band(
-        &self,
-        phi_m: &[f64],
-        phi: &mut [f64],
-        margin_out: &mut f64,
-    ) -> Result<BandStep, MorphError> {
+    fn phi_step_band(&self, phi_m: &[f64], margin_out: &mut f64) -> Result<BandStep, MorphError> {
         let grid = &self.grid;
         let n = grid.len();
         let p = &self.p;
@@ -1340,7 +1475,6 @@ impl Morph {
             let mut delta = guess.clone().unwrap_or_else(|| vec![0.0; nc]);
             match fgmres(&op_band, &pre_band, &res, &mut delta, &band_params) {
                 Ok(info) => {
-                    band.add_core(&delta, phi);
                     delta_out = delta;
                     outer += info.iterations;
                     solved = true;
@@ -1360,14 +1494,14 @@ impl Morph {
         if !solved {
             // The band preconditioner failed (FGMRES did not converge in PHI_BAND_MAX_ITERS):
             // this step is solved on the whole grid instead (`phi_cells` = all cells says so).
-            let (mut stats, e_m) = self.phi_step_full(phi_m, phi, margin_out)?;
+            let mut phi = self.pool.copy(phi_m);
+            let (mut stats, e_m) = self.phi_step_full(phi_m, &mut phi, margin_out)?;
             stats.phi_iterations += outer;
             stats.phi_inner_iterations = inner;
             return Ok(BandStep {
                 stats,
                 e_m: DensitySource::Grid(e_m),
-                changed: None,
-                delta: Vec::new(),
+                update: PhiUpdate::Grid(phi),
             });
         }
         band.cells.truncate(nc);
@@ -1380,8 +1514,10 @@ impl Morph {
                 ..Default::default()
             },
             e_m,
-            changed: Some(band.cells),
-            delta: delta_out,
+            update: PhiUpdate::Core {
+                cells: band.cells,
+                delta: delta_out,
+            },
         })
     }
 
@@ -1407,7 +1543,7 @@ impl Morph {
     fn density_step(
         &self,
         phi_m: &[f64],
-        phi: &[f64],
+        dphi: &[f64],
         band: Band,
     ) -> Result<DensityUpdate, MorphError> {
         let grid = &self.grid;
@@ -1426,9 +1562,10 @@ impl Morph {
             .cells
             .par_iter()
             .zip(&rho_m)
-            .map(|(&c, &r)| {
+            .zip(dphi)
+            .map(|((&c, &r), &dp)| {
                 let div = grid.div_a_grad_at(arith, rho_full, phi_m, c);
-                (k * div - dg_dw(phi_m[c]) * r / k) * (phi[c] - phi_m[c]) / tau
+                (k * div - dg_dw(phi_m[c]) * r / k) * dp / tau
             })
             .collect();
         let s = 1.0 - p.epsilon + p.stabilization;

@@ -366,7 +366,11 @@ impl Grid {
     /// `cells` and 0 elsewhere, bitwise (the zeros are added where the whole-grid sum adds them,
     /// which can matter only to the sign of a zero), without that vector.
     pub fn integrate_cells(&self, cells: &[usize], values: &[f64]) -> f64 {
-        assert_eq!(cells.len(), values.len(), "integrate_cells: one value per cell");
+        assert_eq!(
+            cells.len(),
+            values.len(),
+            "integrate_cells: one value per cell"
+        );
         let n = self.len();
         let start = std::iter::empty::<f64>().sum::<f64>();
         let zero_chunk = std::iter::repeat_n(0.0, INTEGRATE_CHUNK).sum::<f64>();
@@ -574,6 +578,50 @@ mod tests {
     fn grid(m: usize) -> Grid {
         let hi = [0, 1, 2].map(|a| LO[a] + L[a]);
         Grid::from_box(LO, hi, 1.0 / m as f64).unwrap()
+    }
+
+    /// The fused sums are `integrate` of the vector they do not form, bit for bit: over random
+    /// values, and over sparse cells whose values include −0 (the sign of a zero sum depends on
+    /// where the zeros are added), on a grid whose length is not a multiple of the chunk.
+    #[test]
+    fn fused_integrals_equal_integrate_bitwise() {
+        let g = grid(20);
+        let n = g.len();
+        assert_ne!(n % INTEGRATE_CHUNK, 0);
+        let mut rng = SplitMix64::new(7);
+        let u: Vec<f64> = (0..n).map(|_| rng.uniform() - 0.5).collect();
+        let full = g.integrate(&u).unwrap();
+        assert_eq!(g.integrate_with(|p| u[p]).to_bits(), full.to_bits());
+        for (every, neg_zero) in [(1, false), (3, false), (4097, false), (5, true), (n, true)] {
+            let cells: Vec<usize> = (0..n).step_by(every).collect();
+            let values: Vec<f64> = cells
+                .iter()
+                .map(|&c| if neg_zero && c % 2 == 0 { -0.0 } else { u[c] })
+                .collect();
+            let mut scattered = vec![0.0; n];
+            for (&c, &v) in cells.iter().zip(&values) {
+                scattered[c] = v;
+            }
+            let want = g.integrate(&scattered).unwrap();
+            let got = g.integrate_cells(&cells, &values);
+            assert_eq!(
+                got.to_bits(),
+                want.to_bits(),
+                "every {every}, −0 {neg_zero}"
+            );
+        }
+        // Only −0 values: the whole-grid sum is +0, and so is the sparse one.
+        let cells: Vec<usize> = vec![0, 1, 4096];
+        let got = g.integrate_cells(&cells, &[-0.0; 3]);
+        let mut scattered = vec![0.0; n];
+        for &c in &cells {
+            scattered[c] = -0.0;
+        }
+        assert_eq!(got.to_bits(), g.integrate(&scattered).unwrap().to_bits());
+        assert_eq!(
+            g.integrate_cells(&[], &[]).to_bits(),
+            g.integrate(&vec![0.0; n]).unwrap().to_bits()
+        );
     }
 
     fn local(x: [f64; 3]) -> [f64; 3] {

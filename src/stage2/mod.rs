@@ -50,7 +50,7 @@ pub use scene::{MorphScene, StiffnessModel};
 pub use steady::{steady_rates, Measure, Steady, StopInfo};
 
 use crate::artifact::DefectsArtifact;
-use crate::diffuse::evolution::{layer_width, profile, Morph, MorphError, MorphParams, MorphState};
+use crate::diffuse::evolution::{layer_width, profile, Morph, MorphError, MorphParams};
 use crate::diffuse::grid::Grid;
 use crate::diffuse::init::DensityExtension;
 use crate::io::{sha256_file, vtu_string, DirLock, IoError, Staging, TriMeshData};
@@ -297,29 +297,53 @@ fn fresh_start(
     Ok((record, floored))
 }
 
-/// The state after the last step that passed: restored into the checkpoint on a failure.
+/// The state after the last step that passed: restored into the checkpoint on a failure. The
+/// run's state is at most one step past it, and that step is taken back by
+/// [`Morph::undo_step`], so the fields are not copied (but for φ where the adaptive step needs
+/// it).
 struct Good {
-    state: MorphState,
-    /// κ_N of `state` once a rebuild has replaced the run's (`None`: the run's is it), so that
-    /// κ_N, which changes only at rebuilds, is not copied every step.
+    /// `state.step` of the good state.
+    step: usize,
+    /// Its φ (adaptive runs: the local error estimate reads it).
+    phi: Option<Vec<f64>>,
+    /// κ_N of the good state once a rebuild has replaced the run's (`None`: the run's is it), so
+    /// that κ_N, which changes only at rebuilds, is not copied every step.
     kappa_n: Option<Vec<f64>>,
     record: Record,
 }
 
 impl Good {
-    fn of(m: &Morph, record: &Record) -> Good {
+    fn of(m: &Morph, record: &Record, keep_phi: bool) -> Good {
         Good {
-            state: m.state.clone(),
+            step: m.state.step,
+            phi: keep_phi.then(|| m.state.phi.clone()),
             kappa_n: None,
             record: record.clone(),
         }
     }
 
-    /// `Good::of(m, record)` into the vectors already held.
+    /// `Good::of(m, record, …)` into the vectors already held.
     fn refresh(&mut self, m: &Morph, record: &Record) {
-        self.state.clone_from(&m.state);
+        self.step = m.state.step;
+        if let Some(phi) = &mut self.phi {
+            phi.clone_from(&m.state.phi);
+        }
         self.kappa_n = None;
         self.record.clone_from(record);
+    }
+
+    /// The good state's φ (adaptive runs only).
+    fn phi(&self) -> &[f64] {
+        self.phi.as_deref().expect("adaptive runs keep the good φ")
+    }
+
+    /// The good state back into `m`: the step taken since, if any, undone.
+    fn restore(&self, m: &mut Morph) {
+        if m.state.step != self.step {
+            let undone = m.undo_step();
+            assert!(undone, "the run is one step past its good state");
+        }
+        assert_eq!(m.state.step, self.step, "the good state restored");
     }
 
     /// κ_N of the run replaced by `kn` (a rebuild after the good state).
@@ -330,7 +354,7 @@ impl Good {
 
     /// Restore into `m` and write it as the checkpoint; the checkpoint's name for the error.
     fn save(&self, m: &mut Morph, ck: &Checkpointer, wall_s: f64) -> String {
-        m.state.clone_from(&self.state);
+        self.restore(m);
         if let Some(kn) = &self.kappa_n {
             m.kappa_n.clone_from(kn);
         }
@@ -521,7 +545,7 @@ fn adaptive_step(
         };
         let st = match m.step() {
             Ok(_) if rose(m)? && ctl.retry(tau, tau_min).is_some() => {
-                m.state.clone_from(&good.state);
+                good.restore(m);
                 continue;
             }
             Ok(st) => st,
@@ -533,7 +557,7 @@ fn adaptive_step(
                         | MorphError::Solver { .. }
                 );
                 if retryable && ctl.retry(tau, tau_min).is_some() {
-                    m.state.clone_from(&good.state);
+                    good.restore(m);
                     continue;
                 }
                 return Err(err);
@@ -548,16 +572,14 @@ fn adaptive_step(
             .history
             .as_ref()
             .filter(|_| ctl.tau_last > 0.0)
-            .map(|h| {
-                adaptive::local_error(&h.phi, &good.state.phi, &m.state.phi, ctl.tau_last, tau)
-            });
+            .map(|h| adaptive::local_error(&h.phi, good.phi(), &m.state.phi, ctl.tau_last, tau));
         if ctl.judge(a, tau_min, tau, landed, err).accept {
             rec.history = Some(History {
-                phi: good.state.phi.clone().into(),
+                phi: good.phi().to_vec().into(),
             });
             return Ok(st);
         }
-        m.state.clone_from(&good.state);
+        good.restore(m);
     }
 }
 
@@ -647,7 +669,7 @@ pub fn run(
     let mut last_ckpt = Instant::now();
     let mut steps_here = 0usize;
     let mut steady_stop = false;
-    let mut good = Good::of(&m, &rec);
+    let mut good = Good::of(&m, &rec, scene.adaptive.is_some());
     loop {
         let t = m.state.time;
         let is_output = rec.next_output < outputs.len() && t >= outputs[rec.next_output] - t_eps;
@@ -794,7 +816,7 @@ pub fn run(
     ) {
         Ok(s) => s,
         Err(e) => {
-            let end = Good::of(&m, &rec);
+            let end = Good::of(&m, &rec, false);
             return Err(saved(e, &mut m, &end, wall(&start)));
         }
     };

@@ -3,8 +3,8 @@
 use crate::diffuse::evolution::{Morph, MorphError};
 use crate::mesh::{norm, normalize, sub};
 use crate::particles::{coordination_delaunay, neighbours_delaunay, ParticleError};
-use serde::{Deserialize, Serialize};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeSet;
 
 /// A particle detected in 3-D.
