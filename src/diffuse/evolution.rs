@@ -1252,15 +1252,24 @@ impl Morph {
                 profile_margin(k, &kn_e, &sigma_all_e, &e_e, cut),
             )
         } else if e_out < cut {
-            // The cells of C and G ascending each, merged: the band in grid order.
-            let mut pairs: Vec<(usize, f64)> = cells
-                .iter()
-                .zip(&e_e)
-                .filter(|(_, &v)| v > cut)
-                .map(|(&c, &v)| (c, v))
-                .collect();
-            pairs.sort_unstable_by_key(|&(c, _)| c);
-            let (cells, e) = pairs.into_iter().unzip();
+            // The cells of C and of G are ascending each: merged, the band in grid order.
+            let (core, ghost) = cells.split_at(nc);
+            let (e_core, e_ghost) = e_e.split_at(nc);
+            let (mut i, mut j) = (0, 0);
+            let (mut cells, mut e) = (Vec::new(), Vec::new());
+            while i < nc || j < ghost.len() {
+                let (c, v) = if j == ghost.len() || (i < nc && core[i] < ghost[j]) {
+                    i += 1;
+                    (core[i - 1], e_core[i - 1])
+                } else {
+                    j += 1;
+                    (ghost[j - 1], e_ghost[j - 1])
+                };
+                if v > cut {
+                    cells.push(c);
+                    e.push(v);
+                }
+            }
             (
                 DensitySource::Cells { cells, e },
                 profile_margin(k, &kn_e, &sigma_all_e, &e_e, cut),
