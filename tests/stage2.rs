@@ -1407,6 +1407,23 @@ fn morph_new_refuses_stabilization_below_epsilon() {
     }
 }
 
+#[test]
+fn morph_new_refuses_a_negative_xi() {
+    use capsid::diffuse::evolution::MorphError;
+    let g = cube(5.0, 0.6, 1.45);
+    let n = g.len();
+    for xi in [-1e-6, f64::NAN] {
+        let mut p = params(15.0, 0.0, 0.01, true);
+        p.xi = xi;
+        let phi = g.sample(|x| profile(5.0 - norm(x), KAPPA));
+        match Morph::new(g, p, vec![1.0; n], phi, vec![-0.3; n]) {
+            Err(e @ MorphError::Parameter { field: "xi", .. }) => println!("{e}"),
+            Err(e) => panic!("wrong error: {e}"),
+            Ok(_) => panic!("ξ = {xi} was accepted"),
+        }
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // The φ band
 // ---------------------------------------------------------------------------------------------

@@ -659,6 +659,13 @@ impl Morph {
                 ),
             });
         }
+        // ξ ≥ 0 keeps E = e_κ + ξ > 0 on every cell e_κ > cut selects (the band's definition).
+        if !(p.xi.is_finite() && p.xi >= 0.0) {
+            return Err(MorphError::Parameter {
+                field: "xi",
+                why: format!("must be finite and ≥ 0 (got {})", p.xi),
+            });
+        }
         let n = grid.len();
         let mut m = Morph {
             spectral: NeumannSpectral::new(&grid),
@@ -895,7 +902,13 @@ impl Morph {
     }
 
     fn step_inner(&mut self, margin_out: &mut f64) -> Result<StepStats, MorphError> {
-        self.undo = None;
+        if let Some(StepUndo {
+            phi: PhiUpdate::Grid(old),
+            ..
+        }) = self.undo.take()
+        {
+            self.pool.put(old);
+        }
         let tau = self.p.tau;
         let clock = std::time::Instant::now();
         let phi_m = &self.state.phi;
@@ -1018,6 +1031,8 @@ impl Morph {
 
     /// Takes back the last step, exactly (the state is bitwise what it was before it); false if
     /// there is none to take back (no step yet, or the last one failed and changed nothing).
+    /// It holds for the state the step left: a caller that replaces `state` after a step must
+    /// not undo it (only the step number is checked).
     pub fn undo_step(&mut self) -> bool {
         // Only onto the state the step left (a state replaced since is not this step's).
         let Some(u) = self.undo.take().filter(|u| self.state.step == u.step + 1) else {

@@ -622,6 +622,25 @@ mod tests {
             g.integrate_cells(&[], &[]).to_bits(),
             g.integrate(&vec![0.0; n]).unwrap().to_bits()
         );
+        // Every cell −0 but one, in front, in the middle or at the end of a chunk: the sum is −0
+        // only where no zero is added, so each of the three zero additions is seen.
+        for gap in [0, 5, n - 1] {
+            let cells: Vec<usize> = (0..n).filter(|&c| c != gap).collect();
+            let values = vec![-0.0; cells.len()];
+            let mut scattered = vec![-0.0; n];
+            scattered[gap] = 0.0;
+            let want = g.integrate(&scattered).unwrap();
+            assert_eq!(
+                want.to_bits(),
+                0.0f64.to_bits(),
+                "gap {gap}: a zero makes it +0"
+            );
+            let got = g.integrate_cells(&cells, &values);
+            assert_eq!(got.to_bits(), want.to_bits(), "gap {gap}");
+        }
+        let all: Vec<usize> = (0..n).collect();
+        let got = g.integrate_cells(&all, &vec![-0.0; n]);
+        assert_eq!(got.to_bits(), (-0.0f64).to_bits(), "no zero added: −0");
     }
 
     fn local(x: [f64; 3]) -> [f64; 3] {
