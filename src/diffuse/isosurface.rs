@@ -363,17 +363,15 @@ pub fn extract_isosurface(
     } else {
         1.0
     };
-    let d: Vec<f64> = phi
-        .par_iter()
-        .map(|&v| {
-            let x = v - iso;
-            if x > 0.0 {
-                x.max(eta)
-            } else {
-                x.min(-eta)
-            }
-        })
-        .collect();
+    // Evaluated where read, so that no grid-sized vector is formed.
+    let d = |p: usize| {
+        let x = phi[p] - iso;
+        if x > 0.0 {
+            x.max(eta)
+        } else {
+            x.min(-eta)
+        }
+    };
 
     let [nx, ny, nz] = grid.n;
     // Padded lattice: node (I, J, K), I ∈ 0..=nx+1, is cell I−1; I = 0 and I = nx+1 are ghosts.
@@ -382,7 +380,7 @@ pub fn extract_isosurface(
         if i == 0 || j == 0 || k == 0 || i > nx || j > ny || k > nz {
             None
         } else {
-            Some(d[(i - 1) + nx * ((j - 1) + ny * (k - 1))])
+            Some(d((i - 1) + nx * ((j - 1) + ny * (k - 1))))
         }
     };
     let tets = freudenthal_tets();
@@ -477,7 +475,7 @@ pub fn extract_isosurface(
             let (plo, phi_) = (pos(lo), pos(hi));
             let (a, b, t) = match (is_real(lo), is_real(hi)) {
                 (true, true) => {
-                    let (da, db) = (d[cell(lo)], d[cell(hi)]);
+                    let (da, db) = (d(cell(lo)), d(cell(hi)));
                     (cell(lo), cell(hi), da / (da - db))
                 }
                 (true, false) => (cell(lo), cell(lo), 0.5),
