@@ -605,8 +605,11 @@ impl Preconditioner for SpectralPrecond<'_> {
         match self.scale {
             None => self.sp.solve(self.symbol, r, z),
             Some(sc) => {
-                let rs: Vec<f64> = r.iter().zip(sc).map(|(a, b)| a * b).collect();
-                self.sp.solve(self.symbol, &rs, z);
+                // In place: no grid-sized vector per application.
+                z.iter_mut()
+                    .zip(r.iter().zip(sc))
+                    .for_each(|(z, (a, b))| *z = a * b);
+                self.sp.solve_in_place(self.symbol, z);
                 z.iter_mut().zip(sc).for_each(|(a, b)| *a *= b);
             }
         }
@@ -1137,14 +1140,19 @@ impl Morph {
         let rhs_at = PhiRhs::new(self, wm_phim);
         let (c0, vol_sign, area_rank_one) = (rhs_at.c0, rhs_at.vol_sign, rhs_at.area_rank_one);
         let kn = &self.kappa_n;
-        let lin_w = |x: &[f64]| -> Vec<f64> {
-            let mut lap = vec![0.0; n];
-            grid.laplacian(x, &mut lap).expect("sizes checked");
-            (0..n).map(|i| k * lap[i] - ddg[i] * x[i] / k).collect()
-        };
+        // The operator's vectors come from the pool: fresh grid-sized ones would be mapped (and
+        // page-faulted) anew at every application.
+        let pool = &self.pool;
         let op = FnOperator::new(n, |x: &[f64], y: &mut [f64]| {
-            let w = lin_w(x);
-            let knw: Vec<f64> = w.iter().zip(kn).map(|(a, b)| a * b).collect();
+            let mut w = pool.scratch(n);
+            grid.laplacian(x, &mut w).expect("sizes checked");
+            for i in 0..n {
+                w[i] = k * w[i] - ddg[i] * x[i] / k;
+            }
+            let mut knw = pool.scratch(n);
+            for i in 0..n {
+                knw[i] = w[i] * kn[i];
+            }
             grid.laplacian(&knw, y).expect("sizes checked");
             // Implicit volume penalty: the rank-one term M_V h³ Σφ (explicit, it is unstable once
             // τ M_V |Ω| / (γκ) > 2, |Ω| the whole box).

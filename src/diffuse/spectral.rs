@@ -87,6 +87,11 @@ impl NeumannSpectral {
     /// z = p(−Δ_h)⁻¹ r for a symbol p(λ) > 0.
     pub fn solve(&self, symbol: &(dyn Fn(f64) -> f64 + Sync), r: &[f64], z: &mut [f64]) {
         z.copy_from_slice(r);
+        self.solve_in_place(symbol, z);
+    }
+
+    /// [`solve`](Self::solve) with the right-hand side in `z`, overwritten by the solution.
+    pub fn solve_in_place(&self, symbol: &(dyn Fn(f64) -> f64 + Sync), z: &mut [f64]) {
         for axis in 0..3 {
             self.transform(z, axis, false);
         }
