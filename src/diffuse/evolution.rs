@@ -391,7 +391,7 @@ pub fn profile_margin(kappa: f64, kappa_n: &[f64], sigma: &[f64], e: &[f64], cut
 }
 
 /// Fields of the diffuse evolution.
-#[derive(Debug, serde::Serialize, serde::Deserialize, PartialEq)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize, PartialEq)]
 pub struct MorphState {
     pub phi: Vec<f64>,
     pub rho: Vec<f64>,
@@ -410,42 +410,6 @@ pub struct MorphState {
     /// state so that a resumed run repeats the straight one.
     #[serde(default)]
     pub phi_increment: Option<PhiIncrement>,
-}
-
-impl Clone for MorphState {
-    fn clone(&self) -> Self {
-        let mut c = MorphState {
-            phi: Vec::new(),
-            rho: Vec::new(),
-            mu: Vec::new(),
-            time: 0.0,
-            step: 0,
-            density_spectral_tau: None,
-            phi_increment: None,
-        };
-        c.clone_from(self);
-        c
-    }
-
-    /// Into the vectors already held (the run keeps a copy of the state every step).
-    fn clone_from(&mut self, o: &Self) {
-        let MorphState {
-            phi,
-            rho,
-            mu,
-            time,
-            step,
-            density_spectral_tau,
-            phi_increment,
-        } = o;
-        self.phi.clone_from(phi);
-        self.rho.clone_from(rho);
-        self.mu.clone_from(mu);
-        self.time = *time;
-        self.step = *step;
-        self.density_spectral_tau = *density_spectral_tau;
-        self.phi_increment.clone_from(phi_increment);
-    }
 }
 
 /// Per-cell coefficients of the linearised φ step ([`Morph::phi_coefs`]): G''(φ_m), the affine
@@ -864,14 +828,14 @@ impl Morph {
         self.p.tau = tau;
         let phi = self.state.phi.clone();
         let band = self.state_band()?;
+        // φ − φ_m of a step that changes no cell (0, or NaN where φ is not finite).
+        let unchanged = PhiUpdate::Core {
+            cells: Vec::new(),
+            delta: Vec::new(),
+        };
+        let dphi = unchanged.difference_on(&phi, &band.cells);
         let mut iterations = Vec::with_capacity(steps);
         for _ in 0..steps {
-            // φ − φ_m of a step that changes no cell (0, or NaN where φ is not finite).
-            let unchanged = PhiUpdate::Core {
-                cells: Vec::new(),
-                delta: Vec::new(),
-            };
-            let dphi = unchanged.difference_on(&phi, &band.cells);
             let res = self.density_step(&phi, &dphi, band.clone());
             let d = match res {
                 Ok(v) => v,
