@@ -13,6 +13,17 @@
 //! red–black Gauss–Seidel smooths what the coarse level cannot see (forward before, backward
 //! after the coarse correction). The cycle is a fixed symmetric positive definite operator, so
 //! P⁻¹ = C E C E C is one too and plain CG applies.
+//!
+//! The three cycles give C r, C E C r and C E C E C r on the way, so any combination
+//! P⁻¹ = c₀C + c₁CEC + CECEC costs the same three cycles. With M = C^½EC^½ it is
+//! C^½ p(M) C^½, p(x) = x² + c₁x + c₀, and for exact cycles P⁻¹B has the eigenvalues of
+//! r(λ) = q(λ) x p(x), x = 1/(1 + aλ). Writing p(x) = (x − x₀)² + m with m > 0 keeps P⁻¹
+//! symmetric positive definite for any x₀ and any cycle (M is, whatever its largest
+//! eigenvalue), and [`design`] chooses a, x₀, m to minimise max r / min r over the spectrum a
+//! grid of spacing h can have, 0 ≤ λ ≤ 24/h² (Gershgorin with harmonic face means): a root of
+//! p near the top of the spectrum cancels the cubic growth of q there. At τ = 10⁻³ the ratio
+//! falls from 4.15 (p(x) = x², the best a) to 2.66 at h = 0.3 and from 3.44 to 1.84 at h = 0.6
+//! (test `designed_polynomial_lowers_the_ratio`).
 
 use super::band::Band;
 use super::grid::Grid;
@@ -230,17 +241,23 @@ pub struct Factored {
     perm: Vec<u32>,
     /// E at each level-0 position.
     e: Vec<f64>,
-    /// The shift a.
-    pub shift: f64,
+    /// The shift a and the polynomial p.
+    pub design: Design,
     /// Scratch vectors per level: right-hand sides, corrections, products.
     work: RefCell<[Vec<Vec<f64>>; 3]>,
+    /// c₀ C r + c₁ C E C r on level 0.
+    acc: RefCell<Vec<f64>>,
 }
 
 impl Factored {
     /// The preconditioner of E q(Λ), q(λ) = 1 + τλ(s − 2λ + λ²), on `band`.
     pub fn new(grid: &Grid, band: &Band, tau: f64, s: f64) -> Self {
-        let shift = best_shift(tau, s);
-        let scale = shift / (grid.h * grid.h);
+        Self::with_design(grid, band, design(tau, s, 24.0 / (grid.h * grid.h)))
+    }
+
+    /// The same with a given shift and polynomial.
+    pub fn with_design(grid: &Grid, band: &Band, design: Design) -> Self {
+        let scale = design.shift / (grid.h * grid.h);
         let n = band.len();
         let mut nbr = Vec::with_capacity(n);
         let mut coef = Vec::with_capacity(n);
@@ -277,8 +294,9 @@ impl Factored {
             levels,
             perm,
             e,
-            shift,
+            design,
             work: RefCell::new(work),
+            acc: RefCell::new(vec![0.0; n]),
         }
     }
 
@@ -344,11 +362,13 @@ impl Factored {
         lv.smooth(false, SWEEPS, r, z);
     }
 
-    /// z = C E C E C r ≈ B⁻¹r up to the factor q(Λ)/(1 + aΛ)³. The three cycles run in
-    /// colour order, so the band is permuted once in and once out.
+    /// z = (c₀C + c₁CEC + CECEC) r ≈ B⁻¹r up to the factor q(Λ)x p(x), x = (1 + aΛ)⁻¹.
+    /// The three cycles run in colour order, so the band is permuted once in and once out.
     pub fn apply(&self, r: &[f64], z: &mut [f64]) {
         let mut work = self.work.borrow_mut();
+        let mut acc = self.acc.borrow_mut();
         let [rs, zs, az] = &mut *work;
+        let [c0, c1] = self.design.coefficients();
         for (v, &l) in rs[0].iter_mut().zip(&self.perm) {
             *v = r[l as usize];
         }
@@ -360,9 +380,14 @@ impl Factored {
                     .for_each(|(v, (z, e))| *v = z * e);
             }
             self.cycle_at(0, rs, zs, az);
+            match pass {
+                0 => acc.iter_mut().zip(&zs[0]).for_each(|(a, z)| *a = c0 * z),
+                1 => acc.iter_mut().zip(&zs[0]).for_each(|(a, z)| *a += c1 * z),
+                _ => {}
+            }
         }
-        for (&v, &l) in zs[0].iter().zip(&self.perm) {
-            z[l as usize] = v;
+        for ((&v, a), &l) in zs[0].iter().zip(acc.iter()).zip(&self.perm) {
+            z[l as usize] = v + a;
         }
     }
 }
@@ -391,6 +416,150 @@ pub fn factor_ratio_upto(tau: f64, s: f64, a: f64, lambda_max: f64) -> f64 {
         hi = hi.max(r);
     }
     hi / lo
+}
+
+/// The shift a and the polynomial p(x) = (x − x₀)² + m of the preconditioner
+/// P⁻¹ = C^½ p(M) C^½ (module docs), with the ratio max r / min r it reaches.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Design {
+    pub shift: f64,
+    pub x0: f64,
+    pub m: f64,
+    pub ratio: f64,
+}
+
+impl Design {
+    /// p(x) = x², the best shift over λ ≥ 0 ([`best_shift`]): P⁻¹ = C E C E C.
+    pub fn cubic(tau: f64, s: f64) -> Design {
+        let shift = best_shift(tau, s);
+        Design {
+            shift,
+            x0: 0.0,
+            m: 0.0,
+            ratio: factor_ratio(tau, s, shift),
+        }
+    }
+
+    /// [c₀, c₁] of p(x) = x² + c₁x + c₀.
+    pub fn coefficients(&self) -> [f64; 2] {
+        [self.x0 * self.x0 + self.m, -2.0 * self.x0]
+    }
+}
+
+/// max r / min r over 0 ≤ λ ≤ `lambda_max` (λ = 0 and the log grid of [`factor_ratio_upto`])
+/// for r(λ) = q(λ) x ((x − x₀)² + m), x = 1/(1 + aλ).
+pub fn design_ratio(tau: f64, s: f64, a: f64, x0: f64, m: f64, lambda_max: f64) -> f64 {
+    assert!(lambda_max > 1e-6, "design_ratio: λ_max = {lambda_max}");
+    let span = lambda_max.min(1e8).log10() + 6.0;
+    let r0 = (1.0 - x0) * (1.0 - x0) + m;
+    let (mut lo, mut hi) = (r0, r0);
+    for i in 0..=600 {
+        let l = 10f64.powf(-6.0 + span * i as f64 / 600.0);
+        let q = 1.0 + tau * l * (s - 2.0 * l + l * l);
+        let x = 1.0 / (1.0 + a * l);
+        let r = q * x * ((x - x0) * (x - x0) + m);
+        lo = lo.min(r);
+        hi = hi.max(r);
+    }
+    hi / lo
+}
+
+/// The [`Design`] with the smallest [`design_ratio`] over 0 ≤ λ ≤ `lambda_max`: Nelder–Mead in
+/// (ln a, x₀, ln m) from six starts, against p(x) = x² with the best shift over the same range
+/// (x₀ = m = 0), which it replaces only where it is better. Deterministic; the designs are
+/// memoised, since τ and h change rarely within a run.
+pub fn design(tau: f64, s: f64, lambda_max: f64) -> Design {
+    type Memo = std::sync::Mutex<Vec<([u64; 3], Design)>>;
+    static MEMO: std::sync::OnceLock<Memo> = std::sync::OnceLock::new();
+    let key = [tau.to_bits(), s.to_bits(), lambda_max.to_bits()];
+    let memo = MEMO.get_or_init(Default::default);
+    if let Some(d) = memo.lock().expect("memo").iter().find(|(k, _)| *k == key) {
+        return d.1;
+    }
+    let c = tau.cbrt();
+    let cubic = (0..=80)
+        .map(|i| c * 4f64.powf(-1.0 + 2.0 * i as f64 / 80.0))
+        .map(|a| (factor_ratio_upto(tau, s, a, lambda_max), a))
+        .fold((f64::INFINITY, c), |b, x| if x.0 < b.0 { x } else { b });
+    let mut best = Design {
+        shift: cubic.1,
+        x0: 0.0,
+        m: 0.0,
+        ratio: cubic.0,
+    };
+    let f = |p: &[f64; 3]| design_ratio(tau, s, p[0].exp(), p[1], p[2].exp(), lambda_max);
+    for a in [0.3 * c, c] {
+        for x0 in [0.0, 0.1, 0.3] {
+            let (p, r) = nelder_mead(&f, [a.ln(), x0, 0.01f64.ln()], [0.5, 0.1, 1.0]);
+            if r < best.ratio {
+                best = Design {
+                    shift: p[0].exp(),
+                    x0: p[1],
+                    m: p[2].exp(),
+                    ratio: r,
+                };
+            }
+        }
+    }
+    let mut memo = memo.lock().expect("memo");
+    if memo.len() >= 64 {
+        memo.clear();
+    }
+    memo.push((key, best));
+    best
+}
+
+/// Nelder–Mead (reflection 1, expansion 2, contraction ½, shrink ½) from `start` with the
+/// initial simplex steps `step`; at most 3000 iterations or until the values agree to 10⁻¹².
+fn nelder_mead(f: &dyn Fn(&[f64; 3]) -> f64, start: [f64; 3], step: [f64; 3]) -> ([f64; 3], f64) {
+    let mut pts: Vec<([f64; 3], f64)> = (0..4)
+        .map(|i| {
+            let mut p = start;
+            if i > 0 {
+                p[i - 1] += step[i - 1];
+            }
+            (p, f(&p))
+        })
+        .collect();
+    let comb = |a: &[f64; 3], b: &[f64; 3], t: f64| -> [f64; 3] {
+        [0, 1, 2].map(|k| a[k] + t * (b[k] - a[k]))
+    };
+    for _ in 0..3000 {
+        pts.sort_by(|a, b| a.1.total_cmp(&b.1));
+        if pts[3].1 - pts[0].1 <= 1e-12 * pts[0].1.abs() {
+            break;
+        }
+        let centre = [0, 1, 2].map(|k| (pts[0].0[k] + pts[1].0[k] + pts[2].0[k]) / 3.0);
+        let worst = pts[3];
+        let refl = comb(&centre, &worst.0, -1.0);
+        let fr = f(&refl);
+        if fr < pts[0].1 {
+            let exp = comb(&centre, &worst.0, -2.0);
+            let fe = f(&exp);
+            pts[3] = if fe < fr { (exp, fe) } else { (refl, fr) };
+        } else if fr < pts[2].1 {
+            pts[3] = (refl, fr);
+        } else {
+            let (con, fc) = if fr < worst.1 {
+                let p = comb(&centre, &worst.0, -0.5);
+                (p, f(&p))
+            } else {
+                let p = comb(&centre, &worst.0, 0.5);
+                (p, f(&p))
+            };
+            if fc < worst.1.min(fr) {
+                pts[3] = (con, fc);
+            } else {
+                let b = pts[0].0;
+                for p in pts.iter_mut().skip(1) {
+                    p.0 = comb(&b, &p.0, 0.5);
+                    p.1 = f(&p.0);
+                }
+            }
+        }
+    }
+    pts.sort_by(|a, b| a.1.total_cmp(&b.1));
+    (pts[0].0, pts[0].1)
 }
 
 /// The shift a in [τ^⅓/4, 4τ^⅓] that minimises [`factor_ratio`].
@@ -464,7 +633,15 @@ mod tests {
     #[test]
     fn factored_preconditioner_is_spd_with_a_mass_dominated_coarsest_level() {
         let (g, band) = shell(0.3);
-        let f = Factored::new(&g, &band, 1e-7, 1.6);
+        let d = design(1e-7, 1.6, 24.0 / (0.3 * 0.3));
+        let f = Factored::with_design(
+            &g,
+            &band,
+            Design {
+                shift: best_shift(1e-7, 1.6),
+                ..d
+            },
+        );
         let last = f.levels.last().unwrap();
         assert!(f.depth() >= 2, "levels {:?}", f.sizes());
         assert!(
@@ -517,8 +694,9 @@ mod tests {
     /// The density matrix of κ = h shells at h = 0.6, 0.3, 0.15 (τ = 10⁻³), CG to 10⁻⁸ from
     /// zero with P⁻¹ = C E C E C for C the V-cycle and for C = (E + aK)⁻¹ solved to 10⁻¹²: how
     /// much of the growth of the iteration count with 1/h is the cycle's and how much the
-    /// spectrum's (`best_ratio_over_the_grids_spectrum_grows_as_h_falls`). Measured: V-cycle
-    /// 17, 20, 24; exact factor 17, 18, 20.
+    /// spectrum's (`best_ratio_over_the_grids_spectrum_grows_as_h_falls`), for p(x) = x² and for
+    /// the designed polynomial. Measured: p(x) = x², V-cycle 17, 20, 24, exact factor 17, 18,
+    /// 20; designed, V-cycle 10, 15, 22, exact factor 10, 14, 16.
     #[test]
     fn v_cycle_costs_few_iterations_over_the_exact_factor() {
         let (tau, s) = (1e-3, 1.6);
@@ -536,65 +714,92 @@ mod tests {
                     y[i] = e[i] * x[i] + tau * y[i];
                 }
             };
-            let f = Factored::new(&g, &band, tau, s);
-            // A = E + aK, the operator the cycle approximates (level 0 of the hierarchy).
-            let a = f.shift;
-            let a_op = |x: &[f64], y: &mut [f64]| {
-                band.k_apply(x, y);
-                for i in 0..n {
-                    y[i] = e[i] * x[i] + a * y[i];
-                }
-            };
-            let exact_c = |r: &[f64], z: &mut [f64]| {
-                // CG for A z = r preconditioned by the V-cycle, to 10⁻¹².
-                let (mut x, mut rr, mut zz, mut ap) =
-                    (vec![0.0; n], r.to_vec(), vec![0.0; n], vec![0.0; n]);
-                let dot = |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
-                let rn0 = dot(r, r).sqrt();
-                f.cycle(&rr, &mut zz);
-                let mut p = zz.clone();
-                let mut rz = dot(&rr, &zz);
-                for _ in 0..200 {
-                    a_op(&p, &mut ap);
-                    let alpha = rz / dot(&p, &ap);
-                    x.iter_mut().zip(&p).for_each(|(x, p)| *x += alpha * p);
-                    rr.iter_mut().zip(&ap).for_each(|(r, q)| *r -= alpha * q);
-                    if dot(&rr, &rr).sqrt() <= 1e-12 * rn0 {
-                        break;
+            let count = |design: Design| {
+                let f = Factored::with_design(&g, &band, design);
+                let [c0, c1] = design.coefficients();
+                // A = E + aK, the operator the cycle approximates (level 0 of the hierarchy).
+                let a = f.design.shift;
+                let a_op = |x: &[f64], y: &mut [f64]| {
+                    band.k_apply(x, y);
+                    for i in 0..n {
+                        y[i] = e[i] * x[i] + a * y[i];
                     }
+                };
+                let exact_c = |r: &[f64], z: &mut [f64]| {
+                    // CG for A z = r preconditioned by the V-cycle, to 10⁻¹².
+                    let (mut x, mut rr, mut zz, mut ap) =
+                        (vec![0.0; n], r.to_vec(), vec![0.0; n], vec![0.0; n]);
+                    let dot =
+                        |u: &[f64], v: &[f64]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f64>();
+                    let rn0 = dot(r, r).sqrt();
                     f.cycle(&rr, &mut zz);
-                    let rz_new = dot(&rr, &zz);
-                    let beta = rz_new / rz;
-                    rz = rz_new;
-                    p.iter_mut().zip(&zz).for_each(|(p, z)| *p = z + beta * *p);
-                }
-                z.copy_from_slice(&x);
+                    let mut p = zz.clone();
+                    let mut rz = dot(&rr, &zz);
+                    for _ in 0..200 {
+                        a_op(&p, &mut ap);
+                        let alpha = rz / dot(&p, &ap);
+                        x.iter_mut().zip(&p).for_each(|(x, p)| *x += alpha * p);
+                        rr.iter_mut().zip(&ap).for_each(|(r, q)| *r -= alpha * q);
+                        if dot(&rr, &rr).sqrt() <= 1e-12 * rn0 {
+                            break;
+                        }
+                        f.cycle(&rr, &mut zz);
+                        let rz_new = dot(&rr, &zz);
+                        let beta = rz_new / rz;
+                        rz = rz_new;
+                        p.iter_mut().zip(&zz).for_each(|(p, z)| *p = z + beta * *p);
+                    }
+                    z.copy_from_slice(&x);
+                };
+                // c₀A⁻¹r + c₁A⁻¹EA⁻¹r + A⁻¹EA⁻¹EA⁻¹r.
+                let exact = |r: &[f64], z: &mut [f64]| {
+                    let (mut t, mut acc) = (vec![0.0; n], vec![0.0; n]);
+                    exact_c(r, z);
+                    for pass in 1..3 {
+                        let c = if pass == 1 { c0 } else { c1 };
+                        acc.iter_mut().zip(z.iter()).for_each(|(a, z)| *a += c * z);
+                        t.iter_mut()
+                            .zip(z.iter().zip(&e))
+                            .for_each(|(t, (z, e))| *t = z * e);
+                        exact_c(&t, z);
+                    }
+                    z.iter_mut().zip(&acc).for_each(|(z, a)| *z += a);
+                };
+                let mut rng = crate::rng::SplitMix64::new(11);
+                let rhs: Vec<f64> = (0..n).map(|l| e[l] * rng.range(-1.0, 1.0)).collect();
+                let v = cg_iterations(&b_op, &|r, z| f.apply(r, z), &rhs, 1e-8);
+                let x = cg_iterations(&b_op, &exact, &rhs, 1e-8);
+                (v, x)
             };
-            let exact = |r: &[f64], z: &mut [f64]| {
-                let mut t = vec![0.0; n];
-                exact_c(r, &mut t);
-                t.iter_mut().zip(&e).for_each(|(v, e)| *v *= e);
-                exact_c(&t, z);
-                z.iter_mut().zip(&e).for_each(|(v, e)| *v *= e);
-                t.copy_from_slice(z);
-                exact_c(&t, z);
-            };
-            let mut rng = crate::rng::SplitMix64::new(11);
-            let rhs: Vec<f64> = (0..n).map(|l| e[l] * rng.range(-1.0, 1.0)).collect();
-            let v = cg_iterations(&b_op, &|r, z| f.apply(r, z), &rhs, 1e-8);
-            let x = cg_iterations(&b_op, &exact, &rhs, 1e-8);
-            println!("h = {h}: {n} cells, V-cycle {v}, exact factor {x} CG iterations");
-            counts.push((v, x));
+            let designed = design(tau, s, 24.0 / (h * h));
+            let (v, x) = count(designed);
+            let (vc, xc) = count(Design::cubic(tau, s));
+            println!(
+                "h = {h}: {n} cells; designed p: V-cycle {v}, exact factor {x}; \
+                 p(x) = x²: V-cycle {vc}, exact factor {xc} CG iterations"
+            );
+            counts.push([v, x, vc, xc]);
         }
-        // The cycle costs at most 30 % more iterations than the exact factor (it may tie or,
-        // being another operator, do one better).
-        for &(v, x) in &counts {
-            assert!(x <= v + 1 && v as f64 <= 1.3 * x as f64, "{counts:?}");
+        // The cycle costs at most 30 % more iterations than the exact factor of the cubic (it
+        // may tie or, being another operator, do better) and 40 % more than that of the
+        // designed polynomial, whose root near the top of the spectrum asks more of the cycle
+        // (at h = 0.15 the cycle, not the spectrum, is what bounds it).
+        for c in &counts {
+            assert!(c[2] as f64 <= 1.3 * c[3] as f64, "{counts:?}");
+            assert!(c[0] as f64 <= 1.4 * c[1] as f64, "{counts:?}");
         }
-        // The exact factor's count grows by at most 1.2× per halving of h, about what the
+        // The cubic's exact factor grows by at most 1.2× per halving of h, about what the
         // spectrum alone gives (test above).
         for w in counts.windows(2) {
-            assert!(w[1].1 as f64 <= 1.2 * w[0].1 as f64, "{counts:?}");
+            assert!(w[1][3] as f64 <= 1.2 * w[0][3] as f64, "{counts:?}");
+        }
+        // The designed polynomial saves at least a fifth of the cycle's iterations at
+        // h = 0.6 and 0.3, and never costs more.
+        for (k, c) in counts.iter().enumerate() {
+            assert!(c[0] <= c[2], "{counts:?}");
+            if k < 2 {
+                assert!(c[0] as f64 <= 0.8 * c[2] as f64, "{counts:?}");
+            }
         }
     }
 
@@ -653,6 +858,39 @@ mod tests {
         );
         assert!(r[0] < 0.75 * whole, "{r:?} {whole}");
         assert!((whole - 4.41).abs() < 0.01, "{whole}");
+    }
+
+    /// The designed polynomial lowers the ratio of p(x) = x² with the best shift over the same
+    /// spectrum, 0 ≤ λ ≤ 24/h², by at least a fifth at τ from 10⁻³ to 0.1 and h = 0.6, 0.3;
+    /// and it is no worse than an independent minimisation (SciPy's Nelder–Mead from 12 starts):
+    /// 1.84, 2.66 at τ = 10⁻³; 2.44, 3.31 at 10⁻²; 3.29, 4.53 at 0.1 (ours: 4.29).
+    #[test]
+    fn designed_polynomial_lowers_the_ratio() {
+        let expect = [
+            (1e-3, 0.6, 1.84),
+            (1e-3, 0.3, 2.66),
+            (1e-2, 0.6, 2.44),
+            (1e-2, 0.3, 3.31),
+            (0.1, 0.6, 3.29),
+            (0.1, 0.3, 4.53),
+        ];
+        for (tau, h, want) in expect {
+            let lmax = 24.0 / (h * h);
+            let d = design(tau, 1.6, lmax);
+            let cubic = (0..=200)
+                .map(|i| tau.cbrt() * 4f64.powf(-2.0 + 4.0 * i as f64 / 200.0))
+                .map(|a| factor_ratio_upto(tau, 1.6, a, lmax))
+                .fold(f64::INFINITY, f64::min);
+            println!("τ = {tau}, h = {h}: {d:?}, p(x) = x²: {cubic:.3}");
+            assert!(d.m > 0.0 && d.shift > 0.0, "{d:?}");
+            let check = design_ratio(tau, 1.6, d.shift, d.x0, d.m, lmax);
+            assert_eq!(check, d.ratio);
+            assert!(d.ratio <= 1.01 * want, "τ = {tau}, h = {h}: {d:?}");
+            assert!(
+                d.ratio < 0.8 * cubic,
+                "τ = {tau}, h = {h}: {d:?} against {cubic}"
+            );
+        }
     }
 
     /// q(λ)/(1 + aλ)³ with the chosen a stays within a factor 7 for τ from 10⁻⁴ to 1.

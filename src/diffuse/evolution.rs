@@ -24,7 +24,7 @@
 //! Then A_κ = (√2/6)·area for a sharp layer; A₀ = A_κ(φ(0)) absorbs the factor in P_A.
 
 use super::band::Band;
-use super::density_mg::Factored;
+use super::density_mg::{Design, Factored};
 use super::grid::{Grid, GridError};
 use super::phi_band::{CoarseSpace as PhiCoarse, FourthOrder, LowerCycle, PhiBand, PhiBandMaps};
 use super::spectral::NeumannSpectral;
@@ -272,19 +272,23 @@ pub enum PhiPreconditioner {
 /// `spectral_density_preconditioner_converges_where_jacobi_stalls`,
 /// `auto_density_preconditioner_follows_the_stiffness_rule`.
 ///
-/// `Factored` ([`super::density_mg`]): P⁻¹ = C E C E C, C one V-cycle on the band for
-/// E + aK (aggregation multigrid with red–black Gauss–Seidel, a ≈ τ^⅓), so that
-/// P⁻¹B = q(Λ)/(1 + aΛ)³ for exact C: its cost follows the band and its count grows far slower
-/// than Jacobi's (one density step on a sphere, tests/density.rs: 12 → 18 → 23 iterations when
-/// κ = h is halved twice, Jacobi 35 → 323 at the first halving; 16 at τ × 10, Jacobi 119).
-/// `Auto` runs it where [`DensityPreconditioner::by_stiffness`] says it wins (not on Fig 7.1 at
-/// κ = h = 0.6, where Jacobi is cheaper).
+/// `Factored` ([`super::density_mg`]): P⁻¹ = c₀C + c₁CEC + CECEC, C one V-cycle on the band
+/// for E + aK (aggregation multigrid with red–black Gauss–Seidel), a, c₀, c₁ designed for the
+/// spectrum of the grid (numerics version 6): its cost follows the band and its count grows far
+/// slower than Jacobi's (one density step on a sphere, tests/density.rs: 9 → 15 → 22 iterations
+/// when κ = h is halved twice, Jacobi 35 → 323 at the first halving). `FactoredCubic`: the same
+/// cycles as P⁻¹ = C E C E C with a ≈ τ^⅓, P⁻¹B = q(Λ)/(1 + aΛ)³ for exact C (the default up
+/// to numerics version 5, kept as the reference: 12 → 18 → 23). `Auto` runs `Factored` where
+/// [`DensityPreconditioner::by_stiffness`] says it wins (not on Fig 7.1 at κ = h = 0.6, where
+/// Jacobi is cheaper).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DensityPreconditioner {
     Jacobi,
     Spectral,
     Factored,
+    #[serde(rename = "factored_cubic")]
+    FactoredCubic,
     #[default]
     Auto,
 }
@@ -1636,11 +1640,16 @@ impl Morph {
             let f = Factored::new(grid, &band, tau, s);
             cg(&|r: &[f64], z: &mut [f64]| f.apply(r, z), x)
         };
+        let cubic_cg = |x: &mut [f64]| {
+            let f = Factored::with_design(grid, &band, Design::cubic(tau, s));
+            cg(&|r: &[f64], z: &mut [f64]| f.apply(r, z), x)
+        };
         let mut used_spectral = false;
         let solved = match p.density_preconditioner {
             DensityPreconditioner::Jacobi => cg(&jacobi, &mut x),
             DensityPreconditioner::Spectral => cg(&spectral, &mut x),
             DensityPreconditioner::Factored => factored_cg(&mut x),
+            DensityPreconditioner::FactoredCubic => cubic_cg(&mut x),
             DensityPreconditioner::Auto
                 if DensityPreconditioner::by_stiffness(tau, grid.h)
                     == DensityPreconditioner::Factored =>

@@ -124,8 +124,9 @@ pub struct SurfaceRef {
 /// three-level cycle for Q by default and the radial ρ extension (22 Dec 2026); 4: the
 /// red–black cycle for Q by default and red–black Gauss–Seidel in the factored density CG
 /// (22 Dec 2026); 5: the band φ solve starts from the last step's increment and holds the cells
-/// within 10⁻⁵ of bulk (was 10⁻⁶) by default (22 Dec 2026).
-pub const NUMERICS_VERSION: u32 = 5;
+/// within 10⁻⁵ of bulk (was 10⁻⁶) by default (22 Dec 2026); 6: the factored density CG's
+/// designed polynomial c₀C + c₁CEC + CECEC (25 Dec 2026).
+pub const NUMERICS_VERSION: u32 = 6;
 
 fn numerics_v1() -> u32 {
     1

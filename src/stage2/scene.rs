@@ -145,7 +145,8 @@ pub struct MorphScene {
     pub phi_preconditioner: PhiPreconditioner,
     /// Preconditioner of the density CG: "auto" (default: "factored" where τ/h⁶ ≥ 0.1, as
     /// `DensityPreconditioner::by_stiffness` says, else Jacobi, spectral if Jacobi stalls),
-    /// "jacobi", "spectral" or "factored" (multigrid on the band). "factored" is the cheaper
+    /// "jacobi", "spectral", "factored" (multigrid on the band) or "factored_cubic" (its
+    /// cycles combined as up to numerics version 5, the reference). "factored" is the cheaper
     /// where τ/h⁶ ≥ 0.1 (Fig 7.1 at κ = h ≤ 0.42, Figs 7.3–7.6), Jacobi below (Fig 7.1 at
     /// κ = h = 0.6).
     #[serde(default)]
