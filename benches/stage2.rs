@@ -304,8 +304,9 @@ fn phi_sphere(r: f64, h: f64, kappa: f64, half: f64, cycle: PhiQCycle) -> PhiSph
     }
 }
 
-/// Fig 7.4 (VBS 9, τ = 0.1, where the density CG was ¾ of the step) with both density
-/// preconditioners, 20 steps each.
+/// Fig 7.4 (VBS 9, τ = 0.1, where the Jacobi density CG was ¾ of the step) with each density
+/// preconditioner, 20 steps each: Jacobi, the whole-grid spectral one, the factored multigrid
+/// with its designed combination of cycles (what `auto` picks here) and with C E C E C.
 fn density_preconditioners(tmp: &Path, opts: &Stage2Options) {
     let steps = 20;
     let mut sc = prepare(
@@ -322,6 +323,8 @@ fn density_preconditioners(tmp: &Path, opts: &Stage2Options) {
     for pc in [
         DensityPreconditioner::Jacobi,
         DensityPreconditioner::Spectral,
+        DensityPreconditioner::Factored,
+        DensityPreconditioner::FactoredCubic,
     ] {
         sc.density_preconditioner = pc;
         let out = stage2::run(
