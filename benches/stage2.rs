@@ -13,7 +13,9 @@
 //! fig7_4, fig7_3, sphere, thin, margin); `margin` (Fig 7.1 and the 93-particle scene with the box
 //! margin doubled) runs only when named, and so does `adaptive` (the whole Fig 7.1 run, T = 1,
 //! with the fixed τ = 0.001 and with the adaptive step of `stages/fig7_1_adaptive.json` at two
-//! tolerances: time, steps and the final shape's distance to the fixed-step run).
+//! tolerances: time, steps and the final shape's distance to the fixed-step run), and `kappa`
+//! (the whole Fig 7.1 step, 100 steps, at κ = h = 0.6 and 0.3, the latter with both factored
+//! density combinations, in two interleaved rounds: the cost of halving κ and h).
 
 use capsid::diffuse::evolution::{
     profile, DensityPreconditioner, Morph, MorphParams, PhiPreconditioner, PhiQCycle, PhiSolver,
@@ -24,15 +26,19 @@ use capsid::stage1::{self, RunOptions};
 use capsid::stage2::{self, MorphScene, MorphSummary, Outcome, Stage2Options};
 use std::path::Path;
 
-/// The columns every table shares: cells, steps, s/step, φ and ρ iterations per step.
+/// The columns every table shares: cells, steps, s/step, φ and ρ iterations per step, φ and ρ
+/// unknowns (active cells) per step.
 fn run_columns(s: &MorphSummary) -> String {
+    let cells = |c: Option<f64>| c.map_or("—".to_string(), |c| format!("{c:.0}"));
     format!(
-        "{} | {} | {:.3} | {:.1} | {:.1}",
+        "{} | {} | {:.3} | {:.1} | {:.1} | {} / {}",
         s.grid_cells.iter().product::<usize>(),
         s.steps,
         s.seconds_per_step,
         s.mean_phi_iterations,
-        s.mean_rho_iterations
+        s.mean_rho_iterations,
+        cells(s.mean_phi_cells),
+        cells(s.mean_rho_cells)
     )
 }
 
@@ -103,6 +109,9 @@ fn main() {
     if named("adaptive") {
         adaptive(&tmp, &opts);
     }
+    if named("kappa") {
+        kappa_ratio(&tmp, &opts);
+    }
     let _ = std::fs::remove_dir_all(tmp);
 }
 
@@ -115,8 +124,8 @@ fn fig7_1(tmp: &Path, opts: &Stage2Options) {
         "stages/fig7_1.json",
         steps,
     );
-    println!("| scene | φ solve | cells | steps | s/step | GMRES it/step | CG it/step | peak memory [MiB] | projected T = 1 [min] |");
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("| scene | φ solve | cells | steps | s/step | GMRES it/step | CG it/step | φ / ρ unknowns per step | peak memory [MiB] | projected T = 1 [min] |");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     // All φ solves in one run, so their ratios are measured under the same load.
     for (solver, pc) in [
         (PhiSolver::Full, PhiPreconditioner::Mean),
@@ -156,8 +165,8 @@ fn fig7_3(tmp: &Path, opts: &Stage2Options) {
     );
     sc.phi_solver = PhiSolver::Band;
     println!();
-    println!("| scene | φ solve | cells | steps | s/step | GMRES it/step | CG it/step | peak memory [MiB] | projected T = 1 [min] |");
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("| scene | φ solve | cells | steps | s/step | GMRES it/step | CG it/step | φ / ρ unknowns per step | peak memory [MiB] | projected T = 1 [min] |");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     let out = stage2::run(
         &sc,
         &tmp.join("s1_n344/defects.json"),
@@ -317,9 +326,9 @@ fn density_preconditioners(tmp: &Path, opts: &Stage2Options) {
     );
     println!();
     println!(
-        "| scene | density preconditioner | cells | steps | s/step | GMRES it/step | CG it/step |"
+        "| scene | density preconditioner | cells | steps | s/step | GMRES it/step | CG it/step | φ / ρ unknowns per step |"
     );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|");
     for pc in [
         DensityPreconditioner::Jacobi,
         DensityPreconditioner::Spectral,
@@ -353,8 +362,8 @@ fn n93(tmp: &Path, opts: &Stage2Options) {
         steps,
     );
     println!();
-    println!("| scene | φ solve | cells | steps | s/step | GMRES it/step | CG it/step | peak memory [MiB] |");
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("| scene | φ solve | cells | steps | s/step | GMRES it/step | CG it/step | φ / ρ unknowns per step | peak memory [MiB] |");
+    println!("|---|---|---|---|---|---|---|---|---|");
     for solver in [PhiSolver::Full, PhiSolver::Band] {
         sc.phi_solver = solver;
         let out = stage2::run(
@@ -381,8 +390,8 @@ fn n93(tmp: &Path, opts: &Stage2Options) {
 /// 100 steps, the 93-particle scene for 5.
 fn margin(tmp: &Path, opts: &Stage2Options) {
     println!();
-    println!("| scene | margin L − R | cells | steps | s/step | GMRES it/step | CG it/step | peak memory [MiB] | asphericity | Hausdorff to normal | max rel. Δ energies |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| scene | margin L − R | cells | steps | s/step | GMRES it/step | CG it/step | φ / ρ unknowns per step | peak memory [MiB] | asphericity | Hausdorff to normal | max rel. Δ energies |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     for (s1, s2, dir, steps) in [
         ("stages/fig7_s1_n32.json", "stages/fig7_1.json", "s1", 100),
         (
@@ -457,8 +466,8 @@ fn adaptive(tmp: &Path, opts: &Stage2Options) {
     if let Some(a) = &mut fine.adaptive {
         a.tol = 1e-3;
     }
-    println!("| scene | step | wall [s] | cells | steps | s/step | GMRES it/step | CG it/step | rejected / retried | asphericity | Hausdorff to fixed [h] |");
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("| scene | step | wall [s] | cells | steps | s/step | GMRES it/step | CG it/step | φ / ρ unknowns per step | rejected / retried | asphericity | Hausdorff to fixed [h] |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut reference = None;
     for (label, sc) in [
         ("fixed τ = 0.001", &fixed),
@@ -491,5 +500,56 @@ fn adaptive(tmp: &Path, opts: &Stage2Options) {
             reference = Some(surf);
         }
         let _ = std::fs::remove_dir_all(&out);
+    }
+}
+
+/// Fig 7.1 for 100 steps at κ = h = 0.6 (`stages/fig7_1.json`, Jacobi density CG as `auto`
+/// picks it there) and at κ = h = 0.3 (`stages/study/kappa/fig7_1_k0.3.json`, factored, and
+/// the same with `factored_cubic`), in the order 0.6, 0.3, 0.3 cubic, 0.6, twice: wall and
+/// phase times and the ratio of each 0.3 run to the mean of its round's two 0.6 runs.
+fn kappa_ratio(tmp: &Path, opts: &Stage2Options) {
+    let steps = 100;
+    let dir = tmp.join("s1k");
+    let thick = prepare("stages/fig7_s1_n32.json", &dir, "stages/fig7_1.json", steps);
+    let mut thin: MorphScene =
+        scene::load(Path::new("stages/study/kappa/fig7_1_k0.3.json")).expect("stage-two scene");
+    thin.t_end = steps as f64 * thin.tau;
+    thin.output_times = vec![0.0, thin.t_end];
+    let mut cubic = thin.clone();
+    cubic.density_preconditioner = DensityPreconditioner::FactoredCubic;
+    let from = dir.join("defects.json");
+    println!();
+    println!("| round | κ = h | density CG | wall [s] | φ [s] | density [s] | cells | steps | s/step | GMRES it/step | CG it/step | φ / ρ unknowns per step | wall ÷ κ = 0.6 |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for round in 1..=2 {
+        let mut rows = Vec::new();
+        for (sc, label) in [
+            (&thick, "auto (jacobi)"),
+            (&thin, "factored"),
+            (&cubic, "factored_cubic"),
+            (&thick, "auto (jacobi)"),
+        ] {
+            let out = stage2::run(sc, &from, &tmp.join("s2k"), opts).expect("stage two");
+            let Outcome::Finished(s) = out else { continue };
+            rows.push((sc.kappa, label, *s));
+        }
+        let base: Vec<f64> = rows
+            .iter()
+            .filter(|r| r.0 == thick.kappa)
+            .map(|r| r.2.wall_time_s)
+            .collect();
+        let base = base.iter().sum::<f64>() / base.len().max(1) as f64;
+        for (kappa, label, s) in &rows {
+            let (phi, rho) = s
+                .phase_seconds
+                .as_ref()
+                .map_or((f64::NAN, f64::NAN), |p| (p.phi, p.density));
+            println!(
+                "| {round} | {kappa} | {label} | {:.2} | {phi:.2} | {rho:.2} | {} | {:.2} |",
+                s.wall_time_s,
+                run_columns(s),
+                s.wall_time_s / base
+            );
+        }
     }
 }

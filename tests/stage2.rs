@@ -562,6 +562,14 @@ fn end_to_end_scene_writes_consistent_outputs() {
     );
     assert_eq!((s.particles_stage1, s.particles_initial), (12, 12));
     assert_eq!(s.defects_initial, 12);
+    // The mean unknowns per step, the φ band core and the density band: both fewer than the
+    // grid's cells.
+    let cells = s.grid_cells.iter().product::<usize>() as f64;
+    let (pc, rc) = (s.mean_phi_cells.unwrap(), s.mean_rho_cells.unwrap());
+    assert!(
+        pc > 0.0 && pc < cells && rc > 0.0 && rc < cells,
+        "{pc} {rc} of {cells}"
+    );
     assert!(!out.join(stage2::CHECKPOINT_FILE).exists());
     // summary.json on disk is the returned summary.
     let back: MorphSummary =
@@ -698,6 +706,10 @@ fn resume_reproduces_the_straight_run_bitwise() {
     assert_eq!(
         (sa.mean_phi_iterations, sa.mean_rho_iterations),
         (sb.mean_phi_iterations, sb.mean_rho_iterations)
+    );
+    assert_eq!(
+        (sa.mean_phi_cells, sa.mean_rho_cells),
+        (sb.mean_phi_cells, sb.mean_rho_cells)
     );
     let (ta, tb) = (series(&a), series(&b));
     assert_eq!(ta["time"].as_array().unwrap().len(), 7);

@@ -298,6 +298,8 @@ fn summary(name: &str, k: f64, asph: f64, sha: &str) -> MorphSummary {
         wall_time_s: 60.0,
         mean_phi_iterations: 10.0,
         mean_rho_iterations: 20.0,
+        mean_phi_cells: None,
+        mean_rho_cells: None,
         seconds_per_step: 0.2,
         phase_seconds: None,
         peak_memory_mb: 40.0,

@@ -449,13 +449,25 @@ impl Design {
 /// max r / min r over 0 ≤ λ ≤ `lambda_max` (λ = 0 and the log grid of [`factor_ratio_upto`])
 /// for r(λ) = q(λ) x ((x − x₀)² + m), x = 1/(1 + aλ).
 pub fn design_ratio(tau: f64, s: f64, a: f64, x0: f64, m: f64, lambda_max: f64) -> f64 {
+    ratio_on(&samples(tau, s, lambda_max), a, x0, m)
+}
+
+/// (λ, q(λ)) on the log grid of [`design_ratio`].
+fn samples(tau: f64, s: f64, lambda_max: f64) -> Vec<(f64, f64)> {
     assert!(lambda_max > 1e-6, "design_ratio: λ_max = {lambda_max}");
     let span = lambda_max.min(1e8).log10() + 6.0;
+    (0..=600)
+        .map(|i| {
+            let l = 10f64.powf(-6.0 + span * i as f64 / 600.0);
+            (l, 1.0 + tau * l * (s - 2.0 * l + l * l))
+        })
+        .collect()
+}
+
+fn ratio_on(samples: &[(f64, f64)], a: f64, x0: f64, m: f64) -> f64 {
     let r0 = (1.0 - x0) * (1.0 - x0) + m;
     let (mut lo, mut hi) = (r0, r0);
-    for i in 0..=600 {
-        let l = 10f64.powf(-6.0 + span * i as f64 / 600.0);
-        let q = 1.0 + tau * l * (s - 2.0 * l + l * l);
+    for &(l, q) in samples {
         let x = 1.0 / (1.0 + a * l);
         let r = q * x * ((x - x0) * (x - x0) + m);
         lo = lo.min(r);
@@ -466,8 +478,8 @@ pub fn design_ratio(tau: f64, s: f64, a: f64, x0: f64, m: f64, lambda_max: f64) 
 
 /// The [`Design`] with the smallest [`design_ratio`] over 0 ≤ λ ≤ `lambda_max`: Nelder–Mead in
 /// (ln a, x₀, ln m) from six starts, against p(x) = x² with the best shift over the same range
-/// (x₀ = m = 0), which it replaces only where it is better. Deterministic; the designs are
-/// memoised, since τ and h change rarely within a run.
+/// (x₀ = m = 0), which it replaces only where it is better. Deterministic; up to 64 designs are
+/// memoised, so a fixed-step run designs once (an adaptive one once per new τ).
 pub fn design(tau: f64, s: f64, lambda_max: f64) -> Design {
     type Memo = std::sync::Mutex<Vec<([u64; 3], Design)>>;
     static MEMO: std::sync::OnceLock<Memo> = std::sync::OnceLock::new();
@@ -487,11 +499,14 @@ pub fn design(tau: f64, s: f64, lambda_max: f64) -> Design {
         m: 0.0,
         ratio: cubic.0,
     };
-    let f = |p: &[f64; 3]| design_ratio(tau, s, p[0].exp(), p[1], p[2].exp(), lambda_max);
+    let grid = samples(tau, s, lambda_max);
+    let f = |p: &[f64; 3]| ratio_on(&grid, p[0].exp(), p[1], p[2].exp());
     for a in [0.3 * c, c] {
         for x0 in [0.0, 0.1, 0.3] {
             let (p, r) = nelder_mead(&f, [a.ln(), x0, 0.01f64.ln()], [0.5, 0.1, 1.0]);
-            if r < best.ratio {
+            // m > 0 keeps P⁻¹ definite; an underflowed m or a non-finite point is refused.
+            let ok = p[2].exp() > 0.0 && p.iter().all(|v| v.is_finite());
+            if ok && r < best.ratio {
                 best = Design {
                     shift: p[0].exp(),
                     x0: p[1],

@@ -62,6 +62,9 @@ pub(super) struct Record {
     pub next_output: usize,
     /// Sums of the φ and ρ iterations over the steps taken.
     pub iter_sums: (usize, usize),
+    /// Sums of the φ and ρ unknowns (φ band core or grid, density band) over the steps taken.
+    #[serde(default)]
+    pub cell_sums: (usize, usize),
     /// Solver statistics of the last step (they go into the next time-series entry).
     pub last_stats: LastStats,
     /// F_H + P_A + P_V at the last recording (the decay check with ρ frozen).

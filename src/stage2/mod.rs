@@ -742,6 +742,8 @@ pub fn run(
                 rec.last_stats = st.into();
                 rec.iter_sums.0 += st.phi_iterations;
                 rec.iter_sums.1 += st.rho_iterations;
+                rec.cell_sums.0 += st.phi_cells;
+                rec.cell_sums.1 += st.band_cells;
             }
             Err(err) => {
                 let checkpoint = good.save(&mut m, &ck, wall(&start));
@@ -874,6 +876,8 @@ fn summarise(
         wall_time_s: wall,
         mean_phi_iterations: rec.iter_sums.0 as f64 / steps,
         mean_rho_iterations: rec.iter_sums.1 as f64 / steps,
+        mean_phi_cells: Some(rec.cell_sums.0 as f64 / steps),
+        mean_rho_cells: Some(rec.cell_sums.1 as f64 / steps),
         seconds_per_step: wall / steps,
         phase_seconds: Some(m.phase_seconds),
         peak_memory_mb: peak_memory_mb(),

@@ -162,6 +162,12 @@ pub struct MorphSummary {
     pub wall_time_s: f64,
     pub mean_phi_iterations: f64,
     pub mean_rho_iterations: f64,
+    /// Mean unknowns per step of the φ solve (band core cells, or every cell) and of the
+    /// density solve (its band); absent in summaries of older builds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mean_phi_cells: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mean_rho_cells: Option<f64>,
     pub seconds_per_step: f64,
     /// Wall seconds of the φ and the density halves of the steps run by this process, failed
     /// ones included (a resumed run counts its own steps only, unlike `wall_time_s`; absent in
