@@ -538,7 +538,8 @@ fn kappa_ratio(tmp: &Path, opts: &Stage2Options) {
             .filter(|r| r.0 == thick.kappa)
             .map(|r| r.2.wall_time_s)
             .collect();
-        let base = base.iter().sum::<f64>() / base.len().max(1) as f64;
+        // NaN when neither κ = 0.6 run of the round finished.
+        let base = base.iter().sum::<f64>() / base.len() as f64;
         for (kappa, label, s) in &rows {
             let (phi, rho) = s
                 .phase_seconds

@@ -22,8 +22,8 @@
 //! eigenvalue), and [`design`] chooses a, x₀, m to minimise max r / min r over the spectrum a
 //! grid of spacing h can have, 0 ≤ λ ≤ 24/h² (Gershgorin with harmonic face means): a root of
 //! p near the top of the spectrum cancels the cubic growth of q there. At τ = 10⁻³ the ratio
-//! falls from 4.15 (p(x) = x², the best a) to 2.66 at h = 0.3 and from 3.44 to 1.84 at h = 0.6
-//! (test `designed_polynomial_lowers_the_ratio`).
+//! over that range falls from 4.23 (p(x) = x² with the best a for the range) to 2.66 at h = 0.3
+//! and from 3.47 to 1.84 at h = 0.6 (test `designed_polynomial_lowers_the_ratio`).
 
 use super::band::Band;
 use super::grid::Grid;
@@ -234,7 +234,8 @@ fn inverse(perm: &[u32]) -> Vec<u32> {
     pos
 }
 
-/// The multigrid hierarchy of A = E + aK on the band and the preconditioner C E C E C.
+/// The multigrid hierarchy of A = E + aK on the band and the preconditioner
+/// c₀C + c₁CEC + CECEC.
 pub struct Factored {
     levels: Vec<Level>,
     /// Band index of each level-0 position (level 0 is the band in colour order).
@@ -516,12 +517,38 @@ pub fn design(tau: f64, s: f64, lambda_max: f64) -> Design {
             }
         }
     }
+    // The objective sees 601 samples: a design whose near-root fell between two of them would
+    // score better than it is. Check it on a grid ten times finer, else keep the cubic.
+    if best.m > 0.0 {
+        let fine = fine_ratio(tau, s, best, lambda_max);
+        if fine.is_nan() || fine > 1.05 * best.ratio {
+            best = Design {
+                shift: cubic.1,
+                x0: 0.0,
+                m: 0.0,
+                ratio: cubic.0,
+            };
+        }
+    }
     let mut memo = memo.lock().expect("memo");
     if memo.len() >= 64 {
         memo.clear();
     }
     memo.push((key, best));
     best
+}
+
+/// max r / min r of `d` over 0 ≤ λ ≤ `lambda_max` on 6001 log samples (ten times
+/// [`design_ratio`]'s).
+fn fine_ratio(tau: f64, s: f64, d: Design, lambda_max: f64) -> f64 {
+    let span = lambda_max.min(1e8).log10() + 6.0;
+    let fine: Vec<(f64, f64)> = (0..=6000)
+        .map(|i| {
+            let l = 10f64.powf(-6.0 + span * i as f64 / 6000.0);
+            (l, 1.0 + tau * l * (s - 2.0 * l + l * l))
+        })
+        .collect();
+    ratio_on(&fine, d.shift, d.x0, d.m)
 }
 
 /// Nelder–Mead (reflection 1, expansion 2, contraction ½, shrink ½) from `start` with the
@@ -641,6 +668,29 @@ mod tests {
         let f = Factored::new(&g, &band, 1e-2, 1.6);
         assert!(f.depth() > 2, "levels {:?}", f.sizes());
         check_spd(&f, band.len());
+    }
+
+    /// `apply` is c₀ C r + c₁ C E C r + C E C E C r built from single cycles (bitwise: the same
+    /// operations in the same order), with the designed c₀, c₁ ≠ 0.
+    #[test]
+    fn apply_is_the_designed_combination_of_cycles() {
+        let (g, band) = shell(0.3);
+        let f = Factored::new(&g, &band, 1e-3, 1.6);
+        let [c0, c1] = f.design.coefficients();
+        assert!(c0 > 0.0 && c1 < 0.0, "{:?}", f.design);
+        let n = band.len();
+        let mut rng = crate::rng::SplitMix64::new(7);
+        let r: Vec<f64> = (0..n).map(|_| rng.range(-1.0, 1.0)).collect();
+        let times_e =
+            |z: &[f64]| -> Vec<f64> { z.iter().zip(&band.e).map(|(z, e)| z * e).collect() };
+        let (mut z1, mut z2, mut z3) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        f.cycle(&r, &mut z1);
+        f.cycle(&times_e(&z1), &mut z2);
+        f.cycle(&times_e(&z2), &mut z3);
+        let want: Vec<f64> = (0..n).map(|l| z3[l] + (c0 * z1[l] + c1 * z2[l])).collect();
+        let mut got = vec![0.0; n];
+        f.apply(&r, &mut got);
+        assert_eq!(got, want);
     }
 
     /// The same when coarsening stops because the mass dominates (τ = 10⁻⁷, a small shift:
@@ -800,8 +850,14 @@ mod tests {
         // designed polynomial, whose root near the top of the spectrum asks more of the cycle
         // (at h = 0.15 the cycle, not the spectrum, is what bounds it).
         for c in &counts {
-            assert!(c[2] as f64 <= 1.3 * c[3] as f64, "{counts:?}");
-            assert!(c[0] as f64 <= 1.4 * c[1] as f64, "{counts:?}");
+            assert!(
+                c[3] <= c[2] + 1 && c[2] as f64 <= 1.3 * c[3] as f64,
+                "{counts:?}"
+            );
+            assert!(
+                c[1] <= c[0] + 1 && c[0] as f64 <= 1.4 * c[1] as f64,
+                "{counts:?}"
+            );
         }
         // The cubic's exact factor grows by at most 1.2× per halving of h, about what the
         // spectrum alone gives (test above).
