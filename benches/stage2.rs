@@ -10,7 +10,8 @@
 //! ratio splits the cost of a thinner interface into core cells, iterations and cost per cell.
 //! Absolute times are noisy on shared machines; compare the rows of one run.
 //! `cargo bench --bench stage2 -- fig7_3 sphere` runs only the sections named (fig7_1, n93,
-//! fig7_4, fig7_3, sphere, thin, margin); `margin` (Fig 7.1 and the 93-particle scene with the box
+//! fig7_4, fig7_3, sphere, thin, margin); `fig7_3_full` runs the Fig 7.3 section with the
+//! whole-grid solve after the band one (about 8 min, 5 GiB); `margin` (Fig 7.1 and the 93-particle scene with the box
 //! margin doubled) runs only when named, and so does `adaptive` (the whole Fig 7.1 run, T = 1,
 //! with the fixed τ = 0.001 and with the adaptive step of `stages/fig7_1_adaptive.json` at two
 //! tolerances: time, steps and the final shape's distance to the fixed-step run), and `kappa`
@@ -94,7 +95,7 @@ fn main() {
     if wanted("fig7_4") {
         density_preconditioners(&tmp, &opts);
     }
-    if wanted("fig7_3") {
+    if wanted("fig7_3") || named("fig7_3_full") {
         fig7_3(&tmp, &opts);
     }
     if wanted("sphere") {
@@ -154,7 +155,8 @@ fn fig7_1(tmp: &Path, opts: &Stage2Options) {
     }
 }
 
-/// Fig 7.3 (342 particles, R = 34.5, τ = 0.01, M_N = 1200, 173³ cells), 2 steps, band φ solve.
+/// Fig 7.3 (342 particles, R = 34.5, τ = 0.01, M_N = 1200, 173³ cells), 2 steps, band φ solve,
+/// and the whole-grid solve after it when `fig7_3_full` is named (about 8 min and 5 GiB).
 fn fig7_3(tmp: &Path, opts: &Stage2Options) {
     let steps = 2;
     let mut sc = prepare(
@@ -163,26 +165,39 @@ fn fig7_3(tmp: &Path, opts: &Stage2Options) {
         "stages/fig7_3.json",
         steps,
     );
-    sc.phi_solver = PhiSolver::Band;
     println!();
     println!("| scene | φ solve | cells | steps | s/step | GMRES it/step | CG it/step | φ / ρ unknowns per step | peak memory [MiB] | projected T = 1 [min] |");
     println!("|---|---|---|---|---|---|---|---|---|---|");
-    let out = stage2::run(
-        &sc,
-        &tmp.join("s1_n344/defects.json"),
-        &tmp.join("s2_n344"),
-        opts,
-    )
-    .expect("stage two");
-    if let Outcome::Finished(s) = out {
+    let full = named("fig7_3_full");
+    let solvers: &[PhiSolver] = if full {
+        &[PhiSolver::Band, PhiSolver::Full]
+    } else {
+        &[PhiSolver::Band]
+    };
+    for &solver in solvers {
+        sc.phi_solver = solver;
+        let out = stage2::run(
+            &sc,
+            &tmp.join("s1_n344/defects.json"),
+            &tmp.join("s2_n344"),
+            opts,
+        )
+        .expect("stage two");
+        if let Outcome::Finished(s) = out {
+            // The peak is the process's so far: the whole-grid row runs second.
+            println!(
+                "| fig7_3 (first {steps} steps) | {solver:?} | {} | {:.0} | {:.1} |",
+                run_columns(&s),
+                s.peak_memory_mb,
+                s.seconds_per_step * 100.0 / 60.0
+            );
+        }
+    }
+    if !full {
         println!(
-            "| fig7_3 (first {steps} steps) | band | {} | {:.0} | {:.1} |",
-            run_columns(&s),
-            s.peak_memory_mb,
-            s.seconds_per_step * 100.0 / 60.0
+            "(whole-grid solve not run: `cargo bench --bench stage2 -- fig7_3_full`; 200–244 s/step, docs/performance.md#fig-73)"
         );
     }
-    println!("(whole-grid solve, not run here: 200–244 s/step, docs/performance.md#fig-73)");
 }
 
 /// The φ step alone (ρ frozen, uniform κ_N = 120) of a diffuse sphere at the Fig 7.1 radius
