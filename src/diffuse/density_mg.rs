@@ -402,16 +402,29 @@ pub fn factor_ratio(tau: f64, s: f64, a: f64) -> f64 {
 /// min(`lambda_max`, 10⁸)): the spectrum of Λ on a grid of spacing h ends between 12/h² and
 /// 24/h² (Gershgorin with harmonic face means).
 pub fn factor_ratio_upto(tau: f64, s: f64, a: f64, lambda_max: f64) -> f64 {
-    assert!(lambda_max > 1e-6, "factor_ratio_upto: λ_max = {lambda_max}");
+    cubic_ratio_on(&samples(tau, s, lambda_max, 600), a)
+}
+
+/// (λ, q(λ)) at λ = 10⁻⁶ … min(`lambda_max`, 10⁸), `n` + 1 points evenly spaced in log λ.
+fn samples(tau: f64, s: f64, lambda_max: f64, n: usize) -> Vec<(f64, f64)> {
+    assert!(lambda_max > 1e-6, "spectrum samples: λ_max = {lambda_max}");
     let span = if lambda_max >= 1e8 {
         14.0
     } else {
         lambda_max.log10() + 6.0
     };
+    (0..=n)
+        .map(|i| {
+            let l = 10f64.powf(-6.0 + span * i as f64 / n as f64);
+            (l, 1.0 + tau * l * (s - 2.0 * l + l * l))
+        })
+        .collect()
+}
+
+/// max r / min r of r(λ) = q(λ)/(1 + aλ)³ over λ = 0 and `samples`.
+fn cubic_ratio_on(samples: &[(f64, f64)], a: f64) -> f64 {
     let (mut lo, mut hi) = (1.0f64, 1.0f64);
-    for i in 0..=600 {
-        let l = 10f64.powf(-6.0 + span * i as f64 / 600.0);
-        let q = 1.0 + tau * l * (s - 2.0 * l + l * l);
+    for &(l, q) in samples {
         let r = q / (1.0 + a * l).powi(3);
         lo = lo.min(r);
         hi = hi.max(r);
@@ -450,19 +463,7 @@ impl Design {
 /// max r / min r over 0 ≤ λ ≤ `lambda_max` (λ = 0 and the log grid of [`factor_ratio_upto`])
 /// for r(λ) = q(λ) x ((x − x₀)² + m), x = 1/(1 + aλ).
 pub fn design_ratio(tau: f64, s: f64, a: f64, x0: f64, m: f64, lambda_max: f64) -> f64 {
-    ratio_on(&samples(tau, s, lambda_max), a, x0, m)
-}
-
-/// (λ, q(λ)) on the log grid of [`design_ratio`].
-fn samples(tau: f64, s: f64, lambda_max: f64) -> Vec<(f64, f64)> {
-    assert!(lambda_max > 1e-6, "design_ratio: λ_max = {lambda_max}");
-    let span = lambda_max.min(1e8).log10() + 6.0;
-    (0..=600)
-        .map(|i| {
-            let l = 10f64.powf(-6.0 + span * i as f64 / 600.0);
-            (l, 1.0 + tau * l * (s - 2.0 * l + l * l))
-        })
-        .collect()
+    ratio_on(&samples(tau, s, lambda_max, 600), a, x0, m)
 }
 
 fn ratio_on(samples: &[(f64, f64)], a: f64, x0: f64, m: f64) -> f64 {
@@ -490,17 +491,18 @@ pub fn design(tau: f64, s: f64, lambda_max: f64) -> Design {
         return d.1;
     }
     let c = tau.cbrt();
-    let cubic = (0..=80)
+    let grid = samples(tau, s, lambda_max, 600);
+    let (ratio, shift) = (0..=80)
         .map(|i| c * 4f64.powf(-1.0 + 2.0 * i as f64 / 80.0))
-        .map(|a| (factor_ratio_upto(tau, s, a, lambda_max), a))
+        .map(|a| (cubic_ratio_on(&grid, a), a))
         .fold((f64::INFINITY, c), |b, x| if x.0 < b.0 { x } else { b });
-    let mut best = Design {
-        shift: cubic.1,
+    let cubic = Design {
+        shift,
         x0: 0.0,
         m: 0.0,
-        ratio: cubic.0,
+        ratio,
     };
-    let grid = samples(tau, s, lambda_max);
+    let mut best = cubic;
     let f = |p: &[f64; 3]| ratio_on(&grid, p[0].exp(), p[1], p[2].exp());
     for a in [0.3 * c, c] {
         for x0 in [0.0, 0.1, 0.3] {
@@ -520,14 +522,14 @@ pub fn design(tau: f64, s: f64, lambda_max: f64) -> Design {
     // The objective sees 601 samples: a design whose near-root fell between two of them would
     // score better than it is. Check it on a grid ten times finer, else keep the cubic.
     if best.m > 0.0 {
-        let fine = fine_ratio(tau, s, best, lambda_max);
+        let fine = ratio_on(
+            &samples(tau, s, lambda_max, 6000),
+            best.shift,
+            best.x0,
+            best.m,
+        );
         if fine.is_nan() || fine > 1.05 * best.ratio {
-            best = Design {
-                shift: cubic.1,
-                x0: 0.0,
-                m: 0.0,
-                ratio: cubic.0,
-            };
+            best = cubic;
         }
     }
     let mut memo = memo.lock().expect("memo");
@@ -536,19 +538,6 @@ pub fn design(tau: f64, s: f64, lambda_max: f64) -> Design {
     }
     memo.push((key, best));
     best
-}
-
-/// max r / min r of `d` over 0 ≤ λ ≤ `lambda_max` on 6001 log samples (ten times
-/// [`design_ratio`]'s).
-fn fine_ratio(tau: f64, s: f64, d: Design, lambda_max: f64) -> f64 {
-    let span = lambda_max.min(1e8).log10() + 6.0;
-    let fine: Vec<(f64, f64)> = (0..=6000)
-        .map(|i| {
-            let l = 10f64.powf(-6.0 + span * i as f64 / 6000.0);
-            (l, 1.0 + tau * l * (s - 2.0 * l + l * l))
-        })
-        .collect();
-    ratio_on(&fine, d.shift, d.x0, d.m)
 }
 
 /// Nelder–Mead (reflection 1, expansion 2, contraction ½, shrink ½) from `start` with the

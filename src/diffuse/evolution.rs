@@ -1636,25 +1636,26 @@ impl Morph {
                 &self.pool,
             )
         };
-        let factored_cg = |x: &mut [f64]| {
-            let f = Factored::new(grid, &band, tau, s);
-            cg(&|r: &[f64], z: &mut [f64]| f.apply(r, z), x)
-        };
-        let cubic_cg = |x: &mut [f64]| {
-            let f = Factored::with_design(grid, &band, Design::cubic(tau, s));
+        // The designed combination, or with `cubic` the version-5 C E C E C.
+        let factored_cg = |cubic: bool, x: &mut [f64]| {
+            let f = if cubic {
+                Factored::with_design(grid, &band, Design::cubic(tau, s))
+            } else {
+                Factored::new(grid, &band, tau, s)
+            };
             cg(&|r: &[f64], z: &mut [f64]| f.apply(r, z), x)
         };
         let mut used_spectral = false;
         let solved = match p.density_preconditioner {
             DensityPreconditioner::Jacobi => cg(&jacobi, &mut x),
             DensityPreconditioner::Spectral => cg(&spectral, &mut x),
-            DensityPreconditioner::Factored => factored_cg(&mut x),
-            DensityPreconditioner::FactoredCubic => cubic_cg(&mut x),
+            DensityPreconditioner::Factored => factored_cg(false, &mut x),
+            DensityPreconditioner::FactoredCubic => factored_cg(true, &mut x),
             DensityPreconditioner::Auto
                 if DensityPreconditioner::by_stiffness(tau, grid.h)
                     == DensityPreconditioner::Factored =>
             {
-                factored_cg(&mut x)
+                factored_cg(false, &mut x)
             }
             DensityPreconditioner::Auto
                 if self.state.density_spectral_tau.is_some_and(|t| tau >= t) =>
